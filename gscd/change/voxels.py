@@ -1,0 +1,202 @@
+"""Binary voxel grids over an axis-aligned box: multi-view mask voting, dilation, trilinear query.
+
+A grid of resolution (Nx, Ny, Nz) over the box [bbox_min, bbox_max] holds one sample per
+lattice node: node (i, j, k) sits at ``bbox_min + (i, j, k) * (bbox_max - bbox_min) / (N - 1)``,
+so the outermost nodes lie on the box faces (the authors' layout; it matches
+``grid_sample(..., align_corners=True)``, which makes the trilinear query exact at the nodes).
+
+Projection follows `gscd.cameras`: OpenCV axes, world-to-camera 4x4, pixel centres at +0.5;
+the pixel holding continuous point (u, v) is ``(floor(v), floor(u))``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+from scipy.ndimage import binary_dilation, generate_binary_structure
+
+
+@dataclass
+class VoxelGrid:
+    """Occupancy grid of one object, in the world frame it was built in (pre-change for moved/removed)."""
+
+    occupancy: np.ndarray
+    """(Nx, Ny, Nz) bool: node occupied (inside the object)."""
+    bbox_min: np.ndarray
+    """(3,) float64 world coordinates of node (0, 0, 0)."""
+    bbox_max: np.ndarray
+    """(3,) float64 world coordinates of node (Nx-1, Ny-1, Nz-1)."""
+
+    def __post_init__(self) -> None:
+        self.occupancy = np.asarray(self.occupancy, dtype=bool)
+        self.bbox_min = np.asarray(self.bbox_min, dtype=np.float64).reshape(3)
+        self.bbox_max = np.asarray(self.bbox_max, dtype=np.float64).reshape(3)
+        if self.occupancy.ndim != 3 or min(self.occupancy.shape) < 2:
+            raise ValueError(f"VoxelGrid.occupancy: expected (Nx, Ny, Nz) with every N >= 2, got {self.occupancy.shape}")
+        if not np.all(self.bbox_max > self.bbox_min):
+            raise ValueError(f"VoxelGrid: bbox_max {self.bbox_max} must exceed bbox_min {self.bbox_min} on every axis")
+
+    @property
+    def resolution(self) -> tuple[int, int, int]:
+        return tuple(int(n) for n in self.occupancy.shape)
+
+    @property
+    def spacing(self) -> np.ndarray:
+        """(3,) distance between neighbouring nodes along x, y, z."""
+        return (self.bbox_max - self.bbox_min) / (np.asarray(self.resolution) - 1)
+
+    def node_points(self) -> np.ndarray:
+        """(Nx, Ny, Nz, 3) float64 world coordinates of every node."""
+        return grid_nodes(self.bbox_min, self.bbox_max, self.resolution)
+
+    def occupied_points(self) -> np.ndarray:
+        """(M, 3) float64 world coordinates of the occupied nodes."""
+        idx = np.argwhere(self.occupancy)
+        return self.bbox_min + idx * self.spacing
+
+    def dilated(self, iterations: int = 1) -> "VoxelGrid":
+        """A copy dilated ``iterations`` times with the 26-neighbourhood."""
+        return VoxelGrid(dilate(self.occupancy, iterations), self.bbox_min.copy(), self.bbox_max.copy())
+
+    def query(self, points: np.ndarray) -> np.ndarray:
+        """(N, 3) world points -> (N,) bool: trilinear occupancy > 0.5 (False outside the box)."""
+        return query_occupancy(self, points) > 0.5
+
+
+def grid_nodes(bbox_min: np.ndarray, bbox_max: np.ndarray, resolution) -> np.ndarray:
+    """(3,), (3,), int or (3,) -> (Nx, Ny, Nz, 3) float64 node coordinates (faces included)."""
+    res = _resolution3(resolution)
+    axes = [np.linspace(bbox_min[a], bbox_max[a], res[a]) for a in range(3)]
+    return np.stack(np.meshgrid(*axes, indexing="ij"), -1)
+
+
+def expand_box(bbox_min: np.ndarray, bbox_max: np.ndarray, factor: float) -> tuple[np.ndarray, np.ndarray]:
+    """Scale a box about its centre: each extent becomes ``factor`` times longer. (3,), (3,) -> (3,), (3,)."""
+    if factor <= 0:
+        raise ValueError(f"box expansion factor: expected > 0, got {factor}")
+    lo, hi = np.asarray(bbox_min, np.float64), np.asarray(bbox_max, np.float64)
+    c, half = (lo + hi) / 2, (hi - lo) / 2 * factor
+    return c - half, c + half
+
+
+def _resolution3(resolution) -> tuple[int, int, int]:
+    res = np.broadcast_to(np.asarray(resolution, dtype=np.int64), (3,))
+    if np.any(res < 2):
+        raise ValueError(f"voxel resolution: expected >= 2 nodes per axis, got {res.tolist()}")
+    return tuple(int(r) for r in res)
+
+
+def dilate(occupancy: np.ndarray, iterations: int = 1) -> np.ndarray:
+    """(Nx, Ny, Nz) bool -> same shape, dilated with the full 3x3x3 structuring element."""
+    assert occupancy.ndim == 3
+    if iterations < 0:
+        raise ValueError(f"dilation iterations: expected >= 0, got {iterations}")
+    if iterations == 0:
+        return occupancy.astype(bool).copy()
+    return binary_dilation(occupancy, structure=generate_binary_structure(3, 3), iterations=iterations)
+
+
+def mask_votes(
+    points: np.ndarray, masks, Ks: np.ndarray, w2cs: np.ndarray, chunk: int = 1 << 20
+) -> tuple[np.ndarray, np.ndarray]:
+    """Count, per point, the views that see it and the views whose mask holds it.
+
+    Args:
+        points: (M, 3) world points.
+        masks: (V, H, W) bool array, or a sequence of V (H_v, W_v) bool masks (sizes may differ).
+        Ks: (V, 3, 3) intrinsics (+0.5 convention). w2cs: (V, 4, 4) world-to-camera.
+    Returns:
+        seen (M,) int32: views where the point is in front of the camera and inside the image;
+        inside (M,) int32: of those, views where the mask pixel is set.
+    """
+    points = np.asarray(points, dtype=np.float64)
+    assert points.ndim == 2 and points.shape[1] == 3, points.shape
+    V = len(masks)
+    Ks = np.asarray(Ks, np.float64)
+    w2cs = np.asarray(w2cs, np.float64)
+    assert Ks.shape == (V, 3, 3) and w2cs.shape == (V, 4, 4), (V, Ks.shape, w2cs.shape)
+    seen = np.zeros(len(points), np.int32)
+    inside = np.zeros(len(points), np.int32)
+    for v in range(V):
+        m = np.asarray(masks[v])
+        assert m.ndim == 2 and m.dtype == bool, (v, m.shape, m.dtype)
+        H, W = m.shape
+        for s in range(0, len(points), chunk):
+            rows, cols, ok = pixel_index(points[s : s + chunk], Ks[v], w2cs[v], W, H)
+            seen[s : s + chunk] += ok
+            inside[s : s + chunk] += ok & m[rows, cols]
+    return seen, inside
+
+
+def pixel_index(points: np.ndarray, K: np.ndarray, w2c: np.ndarray, W: int, H: int, near: float = 1e-6):
+    """(M, 3) world points -> (row (M,), col (M,), ok (M,) bool) of the pixel each lands in.
+
+    ``ok`` is False behind the camera (z <= near) or outside the W x H image; row/col are
+    clipped to the image there so they can still index safely.
+    """
+    Xc = points @ w2c[:3, :3].T + w2c[:3, 3]
+    z = Xc[:, 2]
+    front = z > near
+    zs = np.where(front, z, 1.0)
+    u = K[0, 0] * Xc[:, 0] / zs + K[0, 2]
+    v = K[1, 1] * Xc[:, 1] / zs + K[1, 2]
+    ok = front & (u >= 0) & (u < W) & (v >= 0) & (v < H)
+    cols = np.clip(np.floor(np.nan_to_num(u)), 0, W - 1).astype(np.int64)
+    rows = np.clip(np.floor(np.nan_to_num(v)), 0, H - 1).astype(np.int64)
+    return rows, cols, ok
+
+
+def vote_grid(
+    bbox_min: np.ndarray,
+    bbox_max: np.ndarray,
+    resolution,
+    masks: np.ndarray,
+    Ks: np.ndarray,
+    w2cs: np.ndarray,
+    vote_threshold: float = 0.95,
+    min_views: int = 1,
+    dilation: int = 1,
+) -> VoxelGrid:
+    """Multi-view mask fusion (paper eq. 6) on a grid over a box, then ``dilation`` passes.
+
+    A node is occupied when at least ``min_views`` views see it and it lies inside the mask in
+    at least ``vote_threshold`` of the views that see it.
+
+    Args:
+        bbox_min, bbox_max: (3,) box corners. resolution: nodes per axis, int or (3,).
+        masks: (V, H, W) bool or a list of V (H_v, W_v) bool. Ks: (V, 3, 3). w2cs: (V, 4, 4).
+    """
+    if not 0.0 < vote_threshold <= 1.0:
+        raise ValueError(f"vote_threshold: expected in (0, 1], got {vote_threshold}")
+    if len(masks) == 0:
+        raise ValueError("vote_grid: no views to vote with (masks is empty)")
+    res = _resolution3(resolution)
+    nodes = grid_nodes(np.asarray(bbox_min, float), np.asarray(bbox_max, float), res).reshape(-1, 3)
+    seen, inside = mask_votes(nodes, masks, Ks, w2cs)
+    occ = (seen >= max(min_views, 1)) & (inside >= vote_threshold * seen - 1e-9)
+    occ = dilate(occ.reshape(res), dilation)
+    return VoxelGrid(occ, bbox_min, bbox_max)
+
+
+def query_occupancy(grid: VoxelGrid, points: np.ndarray) -> np.ndarray:
+    """(N, 3) world points -> (N,) float32 trilinear occupancy in [0, 1]; 0 outside the box.
+
+    Uses ``torch.nn.functional.grid_sample`` (align_corners=True: normalised -1/+1 are the
+    first/last node). grid_sample's 5-D input is (N, C, D, H, W) indexed by (x->W, y->H, z->D),
+    so the (Nx, Ny, Nz) grid is passed transposed to (Nz, Ny, Nx).
+    """
+    points = np.asarray(points, dtype=np.float64)
+    assert points.ndim == 2 and points.shape[1] == 3, points.shape
+    out = np.zeros(len(points), np.float32)
+    in_box = np.all((points >= grid.bbox_min) & (points <= grid.bbox_max), axis=1)
+    if not in_box.any():
+        return out
+    normed = (points[in_box] - grid.bbox_min) / (grid.bbox_max - grid.bbox_min) * 2.0 - 1.0
+    vol = torch.from_numpy(np.ascontiguousarray(grid.occupancy.transpose(2, 1, 0))).float()[None, None]
+    g = torch.from_numpy(normed).float().view(1, 1, 1, -1, 3)
+    with torch.no_grad():
+        val = torch.nn.functional.grid_sample(vol, g, mode="bilinear", align_corners=True)
+    out[in_box] = val.view(-1).numpy()
+    return out
