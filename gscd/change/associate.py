@@ -1,0 +1,268 @@
+"""Change-aware object association across post-change detection views (method step 5, paper IV.D).
+
+Move-out masks (on the renders of the pre-change model) become object *templates*: a dense
+point cloud from the rendered depth, sparse features with 3D positions, and per-view mask
+embeddings. Templates grow view by view with a Hungarian assignment on cloud distances, each
+template also owning a "new object" option that costs its own size, and a match is kept only
+when the mask embeddings agree. Move-in masks (on the captures, no depth) are grouped across
+views by embedding similarity alone.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Literal
+
+import numpy as np
+from scipy.optimize import linear_sum_assignment
+
+from gscd.change.geometry import (
+    cloud_diameter,
+    cloud_distance,
+    cosine_similarity,
+    keypoints_in_mask,
+    keypoints_to_world,
+    mask_embedding,
+    mask_point_cloud,
+)
+
+
+@dataclass
+class AssociationParams:
+    """Parameters of the move-out / move-in association."""
+
+    cloud_distance: Literal["min_nn", "hausdorff"] = "min_nn"
+    """Template-to-mask cost: 'min_nn' = smallest nearest-neighbour distance between the clouds
+    (authors' code), 'hausdorff' = symmetric Hausdorff distance (paper's text)."""
+    min_similarity: float = 0.4
+    """A geometric match is accepted only if the embedding cosine similarity exceeds this."""
+    min_view_fraction: float = 0.25
+    """Templates seen in this fraction of the detection views or fewer are dropped."""
+    cloud_percentile: float = 98.0
+    """Per-mask clouds keep points within this percentile of distance to their median."""
+    mask_embedding: Literal["medoid", "l1_median"] = "medoid"
+    """Per-mask embedding: medoid of sampled vectors (code) or their L1-median (paper)."""
+    embedding_samples: int = 50
+    """Embedding vectors sampled inside each mask (<= 0: all mask pixels)."""
+    max_cloud_points: int = 20000
+    """Template clouds are strided down to at most this many points for distance queries
+    (the distances change by at most the point spacing; memory and time stay bounded)."""
+    seed: int = 0
+    """Seed of the embedding sampling."""
+
+
+@dataclass
+class MaskObservation:
+    """One mask in one detection view, with everything association and classification need."""
+
+    view: int
+    """Detection-view index (row in the detection camera table)."""
+    mask_index: int
+    """Index of the mask among that view's move-out (or move-in) masks."""
+    embedding: np.ndarray
+    """(C,) float32 representative embedding of the mask."""
+    keypoints: np.ndarray
+    """(M, 2) float32 keypoints inside the mask (+0.5 pixel convention)."""
+    descriptors: np.ndarray
+    """(M, D) float32 their descriptors."""
+    cloud: np.ndarray | None = None
+    """(N, 3) float64 world points from the rendered depth (move-out only)."""
+    points3d: np.ndarray | None = None
+    """(M, 3) float64 world positions of the keypoints (move-out only)."""
+
+
+@dataclass
+class Template:
+    """An object template (move-out) or a move-in group: observations of one object across views."""
+
+    observations: list[MaskObservation] = field(default_factory=list)
+
+    @property
+    def views(self) -> list[int]:
+        """Sorted distinct detection views the object was seen in."""
+        return sorted({o.view for o in self.observations})
+
+    @property
+    def embeddings(self) -> np.ndarray:
+        """(n_obs, C) the member embeddings."""
+        return np.stack([o.embedding for o in self.observations])
+
+    @property
+    def cloud(self) -> np.ndarray:
+        """(N, 3) union of the member clouds."""
+        clouds = [o.cloud for o in self.observations if o.cloud is not None]
+        return np.concatenate(clouds) if clouds else np.zeros((0, 3))
+
+    @property
+    def keypoints(self) -> np.ndarray:
+        return _cat([o.keypoints for o in self.observations], (0, 2))
+
+    @property
+    def descriptors(self) -> np.ndarray:
+        d = self.observations[0].descriptors.shape[1] if self.observations else 0
+        return _cat([o.descriptors for o in self.observations], (0, d))
+
+    @property
+    def points3d(self) -> np.ndarray:
+        return _cat([o.points3d for o in self.observations if o.points3d is not None], (0, 3))
+
+    @property
+    def feature_views(self) -> np.ndarray:
+        """(M,) int view of each feature in `keypoints` / `descriptors` / `points3d`."""
+        return np.concatenate([np.full(len(o.keypoints), o.view) for o in self.observations] or [np.zeros(0, int)])
+
+
+def _cat(arrays: list[np.ndarray], empty_shape: tuple[int, int]) -> np.ndarray:
+    return np.concatenate(arrays) if arrays else np.zeros(empty_shape)
+
+
+def select_features(
+    keypoints: np.ndarray, descriptors: np.ndarray, mask: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """Features of one image inside a mask: keypoints (M, 2) and descriptors (M, D) of the inputs
+    (N, 2), (N, D) whose keypoint (+0.5 convention) falls inside mask (H, W)."""
+    keypoints = np.asarray(keypoints, np.float32).reshape(-1, 2)
+    descriptors = np.asarray(descriptors, np.float32)
+    assert len(descriptors) == len(keypoints), (descriptors.shape, keypoints.shape)
+    inside = keypoints_in_mask(keypoints, mask)
+    return keypoints[inside], descriptors[inside]
+
+
+def move_out_observation(
+    view: int,
+    mask_index: int,
+    mask: np.ndarray,
+    depth: np.ndarray,
+    K: np.ndarray,
+    w2c: np.ndarray,
+    feature_map: np.ndarray,
+    keypoints: np.ndarray,
+    descriptors: np.ndarray,
+    params: AssociationParams,
+    valid: np.ndarray | None = None,
+) -> MaskObservation:
+    """Observation of one move-out mask (H, W) on the render of detection view ``view``.
+
+    depth (H, W) rendered z-depth; K (3, 3); w2c (4, 4); feature_map (C, h, w) the render's dense
+    segmenter embedding covering the image; keypoints (N, 2) / descriptors (N, D) of the whole
+    render; valid (H, W) optional pixels with trustworthy depth. Features whose depth is invalid
+    are dropped.
+    """
+    cloud = mask_point_cloud(depth, mask, K, w2c, params.cloud_percentile, valid)
+    kp, desc = select_features(keypoints, descriptors, mask)
+    pts, ok = keypoints_to_world(kp, depth, K, w2c)
+    if valid is not None:
+        ok &= keypoints_in_mask(kp, valid)
+    emb = mask_embedding(feature_map, mask, params.mask_embedding, params.embedding_samples, params.seed)
+    return MaskObservation(view, mask_index, emb, kp[ok], desc[ok], cloud=cloud, points3d=pts[ok])
+
+
+def move_in_observation(
+    view: int,
+    mask_index: int,
+    mask: np.ndarray,
+    feature_map: np.ndarray,
+    keypoints: np.ndarray,
+    descriptors: np.ndarray,
+    params: AssociationParams,
+) -> MaskObservation:
+    """Observation of one move-in mask (H, W) on the capture of detection view ``view``
+    (feature_map (C, h, w), keypoints (N, 2), descriptors (N, D) of the whole capture)."""
+    kp, desc = select_features(keypoints, descriptors, mask)
+    emb = mask_embedding(feature_map, mask, params.mask_embedding, params.embedding_samples, params.seed)
+    return MaskObservation(view, mask_index, emb, kp, desc)
+
+
+def _strided(points: np.ndarray, n_max: int) -> np.ndarray:
+    return points if len(points) <= n_max else points[:: int(np.ceil(len(points) / n_max))]
+
+
+def _max_similarity(template: Template, emb: np.ndarray) -> float:
+    # A template keeps every member embedding; its best agreement with the new mask counts, so a
+    # view-dependent appearance change of one member does not block the match.
+    return float(cosine_similarity(template.embeddings, emb[None]).max())
+
+
+def _assign_view(
+    templates: list[Template],
+    observations: list[MaskObservation],
+    cost: np.ndarray,
+    null_cost: np.ndarray,
+    min_similarity: float,
+) -> None:
+    """Hungarian step for one view: extend ``templates`` in place.
+
+    cost (T, M) template-to-mask cost; null_cost (T,) each template's "new object" cost. The
+    cost matrix is (T, M + T): every template may take any of T extra columns at its null cost.
+    """
+    T, M = cost.shape
+    new_templates = []
+    assigned = set()
+    if T and M:
+        full = np.concatenate([cost, np.repeat(null_cost[:, None], T, axis=1)], axis=1)
+        rows, cols = linear_sum_assignment(full)
+        for r, c in zip(rows, cols):
+            # The public code reads the similarity before checking that c is a real mask.
+            if c >= M:
+                continue
+            assigned.add(c)
+            if _max_similarity(templates[r], observations[c].embedding) > min_similarity:
+                templates[r].observations.append(observations[c])
+            else:
+                new_templates.append(Template([observations[c]]))
+    for j, obs in enumerate(observations):
+        if j not in assigned:
+            new_templates.append(Template([obs]))
+    templates.extend(new_templates)
+
+
+def keep_frequent(templates: list[Template], n_views: int, min_view_fraction: float) -> list[int]:
+    """Indices of templates seen in more than ``min_view_fraction * n_views`` distinct views."""
+    return [i for i, t in enumerate(templates) if len(t.views) > min_view_fraction * n_views]
+
+
+def associate_move_out(
+    observations: list[list[MaskObservation]], params: AssociationParams
+) -> tuple[list[Template], list[Template]]:
+    """Associate move-out masks across views into object templates.
+
+    observations: per detection view (in order), that view's move-out observations (may be
+    empty). Returns (kept templates, all templates before the visibility filter). With a single
+    view every mask is its own template and is kept.
+    """
+    n_views = len(observations)
+    if n_views == 0:
+        raise ValueError("associate_move_out: no detection views")
+    templates: list[Template] = []
+    for obs in observations:
+        for o in obs:
+            if o.cloud is None or len(o.cloud) == 0:
+                raise ValueError(f"associate_move_out: view {o.view} mask {o.mask_index} has an empty point cloud")
+        clouds = [_strided(t.cloud, params.max_cloud_points) for t in templates]
+        cost = np.array(
+            [[cloud_distance(c, o.cloud, params.cloud_distance) for o in obs] for c in clouds]
+        ).reshape(len(templates), len(obs))
+        null_cost = np.array([cloud_diameter(c) for c in clouds])
+        _assign_view(templates, obs, cost, null_cost, params.min_similarity)
+    kept = keep_frequent(templates, n_views, params.min_view_fraction)
+    return [templates[i] for i in kept], templates
+
+
+def associate_move_in(observations: list[list[MaskObservation]], params: AssociationParams) -> list[Template]:
+    """Group move-in masks across views by embedding similarity alone (no depth after the change).
+
+    observations: per detection view, that view's move-in observations. Cost = 1 - cosine
+    similarity (best over the group's members); the "new group" option costs 1 - min_similarity,
+    so a match needs similarity > min_similarity. All groups are returned (the visibility rule
+    for inserted objects is applied by classification).
+    """
+    groups: list[Template] = []
+    for obs in observations:
+        if groups and obs:
+            embs = np.stack([o.embedding for o in obs])
+            cost = np.stack([1.0 - cosine_similarity(g.embeddings, embs).max(0) for g in groups])
+        else:
+            cost = np.zeros((len(groups), len(obs)))
+        null_cost = np.full(len(groups), 1.0 - params.min_similarity)
+        _assign_view(groups, obs, cost, null_cost, params.min_similarity)
+    return groups
