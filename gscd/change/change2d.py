@@ -1,0 +1,319 @@
+"""2D change detection at one post-change view (paper IV.C; method notes step 4).
+
+Pipeline (`detect_changes`): pre-align the captured image onto the render with a homography,
+blur both, compare segmenter embeddings by cosine similarity, threshold by inverse Otsu (low
+similarity = change), take the boxes of large contours as prompts, keep confident
+box-prompted masks on the render (move-out) and on the capture (move-in), split into
+connected parts.
+
+Pixel convention: `gscd.cameras` (top-left pixel centre at (0.5, 0.5)). Boxes are xyxy pixel
+edges in that frame: the box of array pixels [r0..r1] x [c0..c1] is (c0, r0, c1 + 1, r1 + 1).
+Homographies map continuous +0.5 coordinates.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+# +0.5 convention <-> OpenCV's integer pixel centres.
+_SHIFT = np.array([[1.0, 0, 0.5], [0, 1.0, 0.5], [0, 0, 1.0]])
+_UNSHIFT = np.array([[1.0, 0, -0.5], [0, 1.0, -0.5], [0, 0, 1.0]])
+
+
+@dataclass
+class Change2dParams:
+    """Parameters of 2D change detection (defaults: the authors' code)."""
+
+    prealign: bool = True
+    """Warp the capture onto the render by a feature-matched homography before comparing."""
+    ransac_px: float = 5.0
+    """RANSAC reprojection threshold (pixels) of the pre-alignment homography."""
+    min_homography_inliers: int = 15
+    """Fewer RANSAC inliers than this: skip the warp (identity, all pixels valid)."""
+    max_keypoints: int = 2048
+    """Keypoints per image for the pre-alignment matching."""
+    blur_frac: float = 0.03
+    """Gaussian blur kernel size as a fraction of the image width (int(frac W), forced odd)."""
+    similarity_ceiling: float | None = None
+    """If set, a pixel is changed only if its similarity is also below this value (guards
+    against Otsu splitting an unchanged view's noise); None = Otsu alone, as the authors."""
+    min_area_frac: float = 0.01
+    """Smallest contour (cv2.contourArea) and mask component area, as a fraction of H W."""
+    box_expand: float = 0.0
+    """Grow each prompt box by this fraction of its width/height on every side (0 = authors)."""
+    score_threshold: float = 0.95
+    """Keep segmenter masks whose predicted IoU is strictly above this."""
+    segment_blurred: bool = False
+    """Prompt the segmenter on the blurred images instead of the sharp render / capture."""
+    map_boxes_to_capture: bool = True
+    """Map prompt boxes into the unwarped capture by the inverse homography for move-in masks."""
+
+
+@dataclass
+class ChangeResult:
+    """Output of `detect_changes` for one view of size H x W."""
+
+    similarity: np.ndarray
+    """(H, W) float32 cosine similarity of the blurred embeddings (render vs warped capture)."""
+    valid: np.ndarray
+    """(H, W) bool pixels the warped capture covers."""
+    change_mask: np.ndarray
+    """(H, W) bool inverse-Otsu change mask (times `valid`)."""
+    homography: np.ndarray
+    """(3, 3) float64 capture -> render pixel map (+0.5 convention); identity if not aligned."""
+    boxes: np.ndarray
+    """(K, 4) float32 prompt boxes on the render."""
+    move_out_masks: np.ndarray
+    """(L, H, W) bool masks on the render (old locations)."""
+    move_out_scores: np.ndarray
+    """(L,) float32 predicted IoU of each move-out mask."""
+    move_out_box: np.ndarray
+    """(L,) int64 index into `boxes` of the prompt that gave each move-out mask."""
+    move_in_masks: np.ndarray
+    """(L', H, W) bool masks on the (unwarped) capture (new locations)."""
+    move_in_scores: np.ndarray
+    """(L',) float32."""
+    move_in_box: np.ndarray
+    """(L',) int64 index into `boxes`."""
+    stats: dict = field(default_factory=dict)
+    """Diagnostics: homography inliers, Otsu threshold, counts."""
+
+
+def _check_rgb(img: np.ndarray, what: str) -> np.ndarray:
+    img = np.asarray(img)
+    if img.ndim != 3 or img.shape[2] != 3 or img.dtype != np.uint8:
+        raise ValueError(f"{what}: expected uint8 (H, W, 3), got {img.dtype} {img.shape}")
+    return img
+
+
+def prealign_homography(capture: np.ndarray, render: np.ndarray, matcher, ransac_px: float = 5.0,
+                        min_inliers: int = 15, max_keypoints: int = 2048):
+    """Warp the capture onto the render by a RANSAC homography from feature matches.
+
+    Args:
+        capture, render: uint8 (H, W, 3) images of the same size.
+        matcher: a `gscd.models.features.Matcher`.
+    Returns:
+        warped (H, W, 3) uint8 capture in the render's frame (0 outside), valid (H, W) bool,
+        Hm (3, 3) float64 mapping capture pixels to render pixels (+0.5 convention), and the
+        inlier count. With fewer than ``min_inliers`` inliers: (capture, all-True, identity, n).
+    """
+    capture, render = _check_rgb(capture, "capture"), _check_rgb(render, "render")
+    if capture.shape != render.shape:
+        raise ValueError(f"capture {capture.shape} and render {render.shape} must have the same size")
+    H, W = render.shape[:2]
+    f_cap = matcher.extract(capture, max_keypoints)
+    f_ren = matcher.extract(render, max_keypoints)
+    matches, _ = matcher.match(f_cap, f_ren, (H, W), (H, W))
+    identity = (capture.copy(), np.ones((H, W), bool), np.eye(3), 0)
+    if len(matches) < max(4, min_inliers):
+        return identity
+    src = f_cap.keypoints[matches[:, 0]].astype(np.float64) - 0.5
+    dst = f_ren.keypoints[matches[:, 1]].astype(np.float64) - 0.5
+    Hcv, inl = cv2.findHomography(src, dst, cv2.RANSAC, float(ransac_px))
+    n_inl = int(inl.sum()) if inl is not None else 0
+    if Hcv is None or n_inl < min_inliers or not np.all(np.isfinite(Hcv)):
+        return identity[:3] + (n_inl,)
+    warped = cv2.warpPerspective(capture, Hcv, (W, H), flags=cv2.INTER_LINEAR, borderValue=0)
+    valid = cv2.warpPerspective(np.ones((H, W), np.uint8), Hcv, (W, H), flags=cv2.INTER_NEAREST,
+                                borderValue=0).astype(bool)
+    return warped, valid, _SHIFT @ Hcv @ _UNSHIFT, n_inl
+
+
+def blur_kernel_size(W: int, frac: float = 0.03) -> int:
+    """Gaussian kernel side int(frac W), made odd by +1 when even (at least 1)."""
+    k = int(frac * W)
+    return max(1, k + 1 if k % 2 == 0 else k)
+
+
+def blur(image: np.ndarray, frac: float = 0.03) -> np.ndarray:
+    """Gaussian blur of a (H, W, C) image with kernel `blur_kernel_size(W, frac)` (sigma from size)."""
+    k = blur_kernel_size(image.shape[1], frac)
+    return image.copy() if k <= 1 else cv2.GaussianBlur(image, (k, k), 0)
+
+
+def similarity_map(emb_a, emb_b) -> np.ndarray:
+    """Per-pixel cosine similarity of two dense embeddings.
+
+    Args: emb_a, emb_b (C, H, W) tensors or arrays. Returns: (H, W) float32 in [-1, 1].
+    """
+    a, b = torch.as_tensor(emb_a).float(), torch.as_tensor(emb_b).float()
+    if a.ndim != 3 or a.shape != b.shape:
+        raise ValueError(f"similarity_map: expected two (C, H, W) of equal shape, got {tuple(a.shape)}, {tuple(b.shape)}")
+    return F.cosine_similarity(a, b, dim=0, eps=1e-8).numpy().astype(np.float32)
+
+
+def otsu_threshold(values: np.ndarray, bins: int = 256) -> float:
+    """Otsu's threshold of a 1D sample (maximises between-class variance over a histogram).
+
+    Returns t such that the classes are ``values < t`` and ``values >= t``.
+    """
+    v = np.asarray(values, np.float64).ravel()
+    lo, hi = float(v.min()), float(v.max())
+    if hi - lo < 1e-12:
+        return lo  # one value: nothing is below it
+    hist, edges = np.histogram(v, bins=bins, range=(lo, hi))
+    p = hist / hist.sum()
+    centers = 0.5 * (edges[:-1] + edges[1:])
+    w0 = np.cumsum(p)
+    m0 = np.cumsum(p * centers)
+    mt = m0[-1]
+    w1 = 1 - w0
+    with np.errstate(divide="ignore", invalid="ignore"):
+        between = (mt * w0 - m0) ** 2 / (w0 * w1)
+    between[~np.isfinite(between)] = -1
+    i = int(np.argmax(between[:-1]))
+    return float(edges[i + 1])
+
+
+def otsu_change_mask(sim: np.ndarray, valid: np.ndarray | None = None, ceiling: float | None = None) -> tuple[np.ndarray, float]:
+    """Inverse Otsu: pixels of low similarity are changed.
+
+    Args:
+        sim: (H, W) float similarity; valid: (H, W) bool (None = all). The threshold is computed
+            over valid pixels only, so the warp's empty border does not bias it.
+        ceiling: optional extra upper bound on a changed pixel's similarity.
+    Returns: mask (H, W) bool (``sim < t`` and valid), threshold t.
+    """
+    sim = np.asarray(sim, np.float32)
+    assert sim.ndim == 2, sim.shape
+    valid = np.ones(sim.shape, bool) if valid is None else np.asarray(valid, bool)
+    assert valid.shape == sim.shape, (valid.shape, sim.shape)
+    if not valid.any():
+        return np.zeros(sim.shape, bool), float("nan")
+    t = otsu_threshold(sim[valid])
+    if ceiling is not None:
+        t = min(t, float(ceiling))
+    return (sim < t) & valid, t
+
+
+def contour_boxes(mask: np.ndarray, min_area_frac: float = 0.01) -> np.ndarray:
+    """Boxes of the external contours whose area (cv2.contourArea) is >= min_area_frac H W.
+
+    Args: mask (H, W) bool. Returns: (K, 4) float32 xyxy pixel-edge boxes, sorted by area desc.
+    """
+    mask = np.asarray(mask)
+    assert mask.ndim == 2, mask.shape
+    H, W = mask.shape
+    contours, _ = cv2.findContours(mask.astype(np.uint8), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
+    keep = [(cv2.contourArea(c), cv2.boundingRect(c)) for c in contours]
+    keep = sorted([k for k in keep if k[0] >= min_area_frac * H * W], key=lambda k: -k[0])
+    if not keep:
+        return np.zeros((0, 4), np.float32)
+    return np.array([[x, y, x + w, y + h] for _, (x, y, w, h) in keep], np.float32)
+
+
+def expand_boxes(boxes: np.ndarray, frac: float, H: int, W: int) -> np.ndarray:
+    """Grow xyxy boxes by ``frac`` of their width/height on each side, clipped to the image.
+
+    (The public code grows the bottom edge twice; here every edge moves once.)
+    """
+    b = np.asarray(boxes, np.float32).reshape(-1, 4).copy()
+    dw, dh = (b[:, 2] - b[:, 0]) * frac, (b[:, 3] - b[:, 1]) * frac
+    b[:, 0] -= dw
+    b[:, 2] += dw
+    b[:, 1] -= dh
+    b[:, 3] += dh
+    b[:, [0, 2]] = b[:, [0, 2]].clip(0, W)
+    b[:, [1, 3]] = b[:, [1, 3]].clip(0, H)
+    return b
+
+
+def transform_boxes(boxes: np.ndarray, Hm: np.ndarray, H: int, W: int) -> np.ndarray:
+    """Axis-aligned boxes of the corners of xyxy boxes mapped by homography Hm, clipped.
+
+    Args: boxes (K, 4); Hm (3, 3) in the +0.5 convention. Returns (K, 4) float32.
+    """
+    b = np.asarray(boxes, np.float64).reshape(-1, 4)
+    if len(b) == 0:
+        return np.zeros((0, 4), np.float32)
+    corners = np.stack([b[:, [0, 1]], b[:, [2, 1]], b[:, [0, 3]], b[:, [2, 3]]], 1)  # (K, 4, 2)
+    ph = np.concatenate([corners, np.ones(corners.shape[:2] + (1,))], -1) @ Hm.T
+    xy = ph[..., :2] / ph[..., 2:3]
+    out = np.concatenate([xy.min(1), xy.max(1)], -1)
+    out[:, [0, 2]] = out[:, [0, 2]].clip(0, W)
+    out[:, [1, 3]] = out[:, [1, 3]].clip(0, H)
+    return out.astype(np.float32)
+
+
+def split_components(mask: np.ndarray, min_area_frac: float = 0.01) -> list[np.ndarray]:
+    """8-connected components of ``mask`` with >= min_area_frac H W pixels, largest first.
+
+    Args: mask (H, W) bool. Returns: list of (H, W) bool masks.
+    """
+    mask = np.asarray(mask)
+    assert mask.ndim == 2, mask.shape
+    H, W = mask.shape
+    n, labels, stats, _ = cv2.connectedComponentsWithStats(mask.astype(np.uint8), connectivity=8)
+    ids = [i for i in range(1, n) if stats[i, cv2.CC_STAT_AREA] >= min_area_frac * H * W]
+    ids.sort(key=lambda i: -stats[i, cv2.CC_STAT_AREA])
+    return [labels == i for i in ids]
+
+
+def _confident_parts(masks, scores, thr, min_area_frac, H, W):
+    out_m, out_s, out_b = [], [], []
+    for k, (m, s) in enumerate(zip(masks, scores)):
+        if s > thr:
+            for part in split_components(m, min_area_frac):
+                out_m.append(part)
+                out_s.append(s)
+                out_b.append(k)
+    stack = np.stack(out_m) if out_m else np.zeros((0, H, W), bool)
+    return stack, np.asarray(out_s, np.float32), np.asarray(out_b, np.int64)
+
+
+def detect_changes(render_rgb: np.ndarray, capture_rgb: np.ndarray, segmenter, matcher,
+                   params: Change2dParams | None = None) -> ChangeResult:
+    """Change masks at one view from the pre-change render and the post-change capture.
+
+    Args:
+        render_rgb: uint8 (H, W, 3) render of the pre-change model at the capture's pose.
+        capture_rgb: uint8 (H, W, 3) post-change captured image.
+        segmenter: `gscd.models.segmenter.Segmenter`; matcher: `gscd.models.features.Matcher`
+            (unused when ``params.prealign`` is False).
+    Returns: ChangeResult (move-out masks on the render, move-in masks on the capture).
+    """
+    p = params or Change2dParams()
+    render_rgb, capture_rgb = _check_rgb(render_rgb, "render"), _check_rgb(capture_rgb, "capture")
+    if render_rgb.shape != capture_rgb.shape:
+        raise ValueError(f"render {render_rgb.shape} and capture {capture_rgb.shape} must have the same size")
+    H, W = render_rgb.shape[:2]
+    if p.prealign:
+        warped, valid, Hm, n_inl = prealign_homography(capture_rgb, render_rgb, matcher, p.ransac_px,
+                                                       p.min_homography_inliers, p.max_keypoints)
+    else:
+        warped, valid, Hm, n_inl = capture_rgb, np.ones((H, W), bool), np.eye(3), 0
+    render_b, warped_b = blur(render_rgb, p.blur_frac), blur(warped, p.blur_frac)
+    emb_rb = segmenter.embed(render_b)
+    emb_cb = segmenter.embed(warped_b)
+    sim = similarity_map(segmenter.dense_embedding(emb_rb, H, W), segmenter.dense_embedding(emb_cb, H, W))
+    change, t = otsu_change_mask(sim, valid, p.similarity_ceiling)
+    boxes = contour_boxes(change, p.min_area_frac)
+    if p.box_expand:
+        boxes = expand_boxes(boxes, p.box_expand, H, W)
+
+    if p.segment_blurred:
+        seg_r, emb_r, seg_c = render_b, emb_rb, blur(capture_rgb, p.blur_frac)
+    else:
+        seg_r, emb_r, seg_c = render_rgb, None, capture_rgb
+    boxes_c = transform_boxes(boxes, np.linalg.inv(Hm), H, W) if p.map_boxes_to_capture else boxes
+    if len(boxes):
+        ok = (boxes_c[:, 2] > boxes_c[:, 0]) & (boxes_c[:, 3] > boxes_c[:, 1])
+        m_out, s_out = segmenter.segment(seg_r, boxes, embedding=emb_r)
+        m_in, s_in = np.zeros((len(boxes), H, W), bool), np.zeros(len(boxes), np.float32)
+        if ok.any():
+            m_in[ok], s_in[ok] = segmenter.segment(seg_c, boxes_c[ok])
+    else:
+        m_out = m_in = np.zeros((0, H, W), bool)
+        s_out = s_in = np.zeros(0, np.float32)
+    mo, so, bo = _confident_parts(m_out, s_out, p.score_threshold, p.min_area_frac, H, W)
+    mi, si, bi = _confident_parts(m_in, s_in, p.score_threshold, p.min_area_frac, H, W)
+    stats = {"homography_inliers": n_inl, "otsu_threshold": t, "n_boxes": len(boxes),
+             "n_move_out": len(mo), "n_move_in": len(mi),
+             "box_scores_render": s_out.tolist(), "box_scores_capture": s_in.tolist()}
+    return ChangeResult(sim, valid, change, Hm, boxes, mo, so, bo, mi, si, bi, stats)
