@@ -1,0 +1,240 @@
+"""Object 3D segmentation by multi-view mask fusion (paper IV.E, method step 7).
+
+Moved and removed objects: the object's template cloud (pre-change world frame) is projected
+into every pre-change view; the box of the projection, grown by 5 %, prompts the segmenter; a
+view's mask is fused only when the segmenter is confident and the object is barely occluded
+there. Inserted objects have no pre-change views: their grid is voted from the post-change
+move-in masks over the scene box.
+
+The segmenter enters as a callable so this module runs without a model:
+``segment_fn(view_index, boxes (K, 4) float xyxy) -> (masks (K, H, W) bool, scores (K,))``
+(a stage wraps ``seg.segment(images[v], boxes, embedding=embeddings[v])``).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Callable, Sequence
+
+import numpy as np
+
+from gscd.change.voxels import VoxelGrid, expand_box, mask_votes, pixel_index, vote_grid
+
+SegmentFn = Callable[[int, np.ndarray], tuple[np.ndarray, np.ndarray]]
+
+
+@dataclass
+class Segment3DParams:
+    box_grow: float = 0.05
+    """Prompt box growth: each dimension of the projected box grows by this fraction (half per edge)."""
+    min_score: float = 0.95
+    """Keep a view's mask only when the segmenter's predicted score exceeds this."""
+    min_in_image: float = 0.8
+    """Keep a view only when more than this fraction of the projected template points fall in the image."""
+    min_in_mask: float = 0.8
+    """... and more than this fraction of those in-image points fall inside the mask (occlusion check)."""
+    bbox_expand: float = 1.8
+    """The voxel grid spans the template's axis-aligned box scaled by this factor about its centre."""
+    resolution: int = 96
+    """Voxel nodes per axis. The authors used 300 on a GPU; 96 keeps node spacing near 1 % of the
+    grown box (~2 % of the object), finer than a pixel of a 320x240 view of a table-top object,
+    while a 96^3 vote over 100 views costs ~10 s on one CPU core instead of ~5 min."""
+    vote_threshold: float = 0.95
+    """A node is occupied when inside the mask in at least this fraction of the views that see it."""
+    min_views: int = 1
+    """A node must be seen by at least this many of the fused views to be occupied."""
+    dilation: int = 1
+    """Dilation passes (26-neighbourhood) applied to the fused grid."""
+    inserted_samples: int = 200_000
+    """Inserted objects: points sampled uniformly in the scene box for the first vote (code: 1e6)."""
+    inserted_vote: float = 0.99
+    """Inserted objects: a sample is kept when inside the move-in mask in this fraction of the views seeing it."""
+    inserted_min_views: int = 2
+    """Inserted objects: a sample (and a node) must be seen by at least this many post views."""
+    inserted_percentile: float = 80.0
+    """Inserted objects: keep the samples within this percentile of distance to their median."""
+    seed: int = 0
+    """Seed of the inserted-object point sampling."""
+
+
+@dataclass
+class ViewCheck:
+    """Per pre-change view, why its mask was or was not fused (V = number of views)."""
+
+    boxes: np.ndarray
+    """(V, 4) float64 grown prompt boxes xyxy (NaN where the template projects nowhere)."""
+    in_image: np.ndarray
+    """(V,) fraction of template points in front of the camera and inside the image."""
+    in_mask: np.ndarray
+    """(V,) fraction of those in-image points that fall inside the mask (0 where not prompted)."""
+    scores: np.ndarray
+    """(V,) segmenter score (NaN where not prompted)."""
+    keep: np.ndarray
+    """(V,) bool: the view passed all three checks."""
+
+
+@dataclass
+class Segment3DResult:
+    """One object's 3D segmentation."""
+
+    grid: VoxelGrid | None
+    """The occupancy grid, or None when no view passed the checks (see ``reason``)."""
+    views: np.ndarray
+    """(F,) int indices of the fused views (into the view list given)."""
+    masks: list[np.ndarray] = field(default_factory=list)
+    """The F fused (H, W) bool masks (in the same order as ``views``)."""
+    check: ViewCheck | None = None
+    """Per-view check figures (None for inserted objects)."""
+    reason: str = ""
+    """Why ``grid`` is None; empty otherwise."""
+
+
+def grow_box(box: np.ndarray, frac: float, W: int, H: int) -> np.ndarray:
+    """(..., 4) xyxy -> same, each dimension grown by ``frac`` (``frac / 2`` per edge, every edge
+    once; the public code grows the bottom edge twice), clipped to the W x H image."""
+    box = np.asarray(box, np.float64)
+    w = box[..., 2] - box[..., 0]
+    h = box[..., 3] - box[..., 1]
+    out = np.stack(
+        [box[..., 0] - frac * w / 2, box[..., 1] - frac * h / 2, box[..., 2] + frac * w / 2, box[..., 3] + frac * h / 2],
+        -1,
+    )
+    return np.clip(out, 0.0, [W, H, W, H])
+
+
+def project_template(points: np.ndarray, K: np.ndarray, w2c: np.ndarray, W: int, H: int):
+    """(M, 3) cloud -> (rows (M,), cols (M,), ok (M,) bool, box (4,) xyxy of the in-image pixels or None)."""
+    rows, cols, ok = pixel_index(points, K, w2c, W, H)
+    if not ok.any():
+        return rows, cols, ok, None
+    # The box bounds the pixels the points land in (pixel edges, +0.5 convention).
+    box = np.array([cols[ok].min(), rows[ok].min(), cols[ok].max() + 1.0, rows[ok].max() + 1.0])
+    return rows, cols, ok, box
+
+
+def segment_objects(
+    templates: Sequence[np.ndarray],
+    Ks: np.ndarray,
+    w2cs: np.ndarray,
+    sizes: np.ndarray,
+    segment_fn: SegmentFn,
+    params: Segment3DParams = Segment3DParams(),
+) -> list[Segment3DResult]:
+    """3D segmentation of moved/removed objects from pre-change views.
+
+    Args:
+        templates: K clouds (M_k, 3) in the pre-change world frame.
+        Ks: (V, 3, 3), w2cs: (V, 4, 4) pre-change cameras. sizes: (V, 2) int (W, H) per view.
+        segment_fn: box-prompted segmenter, called once per view with all objects' boxes there.
+    Returns:
+        K results, in the order of ``templates``.
+    """
+    V = len(Ks)
+    sizes = np.asarray(sizes, np.int64).reshape(V, 2)
+    assert np.shape(w2cs) == (V, 4, 4), np.shape(w2cs)
+    for k, t in enumerate(templates):
+        if np.ndim(t) != 2 or np.shape(t)[1] != 3 or len(t) == 0:
+            raise ValueError(f"segment_objects: template {k} must be a non-empty (M, 3) cloud, got {np.shape(t)}")
+    nK = len(templates)
+    boxes = np.full((nK, V, 4), np.nan)
+    in_image = np.zeros((nK, V))
+    in_mask = np.zeros((nK, V))
+    scores = np.full((nK, V), np.nan)
+    kept: list[list[tuple[int, np.ndarray]]] = [[] for _ in range(nK)]
+    for v in range(V):
+        W, H = (int(x) for x in sizes[v])
+        proj = [project_template(t, Ks[v], w2cs[v], W, H) for t in templates]
+        prompt = [k for k in range(nK) if proj[k][3] is not None]
+        for k in prompt:
+            in_image[k, v] = proj[k][2].mean()
+            boxes[k, v] = grow_box(proj[k][3], params.box_grow, W, H)
+        # Views where no object is visible enough are not worth a segmenter call.
+        prompt = [k for k in prompt if in_image[k, v] > params.min_in_image]
+        if not prompt:
+            continue
+        masks, sc = segment_fn(v, boxes[prompt, v])
+        masks, sc = np.asarray(masks).astype(bool), np.asarray(sc, np.float64).reshape(-1)
+        if masks.shape != (len(prompt), H, W) or sc.shape != (len(prompt),):
+            raise ValueError(
+                f"segment_fn(view {v}): expected masks ({len(prompt)}, {H}, {W}) and scores ({len(prompt)},), "
+                f"got {masks.shape} and {sc.shape}"
+            )
+        for j, k in enumerate(prompt):
+            rows, cols, ok, _ = proj[k]
+            scores[k, v] = sc[j]
+            in_mask[k, v] = masks[j][rows[ok], cols[ok]].mean()
+            if sc[j] > params.min_score and in_mask[k, v] > params.min_in_mask:
+                kept[k].append((v, masks[j]))
+    results = []
+    for k, t in enumerate(templates):
+        check = ViewCheck(boxes[k], in_image[k], in_mask[k], scores[k], np.zeros(V, bool))
+        views = np.array([v for v, _ in kept[k]], np.int64)
+        check.keep[views] = True
+        if len(views) == 0:
+            results.append(Segment3DResult(None, views, [], check, "no pre-change view passed the score/visibility/occlusion checks"))
+            continue
+        t = np.asarray(t, np.float64)
+        lo, hi = expand_box(t.min(0), t.max(0), params.bbox_expand)
+        lo, hi = _nondegenerate(lo, hi)
+        masks = [m for _, m in kept[k]]
+        grid = vote_grid(
+            lo, hi, params.resolution, masks, Ks[views], w2cs[views], params.vote_threshold, params.min_views, params.dilation
+        )
+        results.append(Segment3DResult(grid, views, masks, check))
+    return results
+
+
+def segment_inserted(
+    masks: Sequence[np.ndarray],
+    Ks: np.ndarray,
+    w2cs: np.ndarray,
+    scene_min: np.ndarray,
+    scene_max: np.ndarray,
+    params: Segment3DParams = Segment3DParams(),
+) -> Segment3DResult:
+    """3D segmentation of an inserted object from its post-change move-in masks (world frame).
+
+    1. Sample ``inserted_samples`` points uniformly in the scene box; keep those seen by at least
+       ``inserted_min_views`` views and inside the mask in >= ``inserted_vote`` of them.
+    2. Keep the kept points within the ``inserted_percentile`` of distance to their median (drops
+       stray carvings far from the object).
+    3. Vote a grid over their box grown ``bbox_expand`` as for moved objects.
+
+    Args:
+        masks: V (H_v, W_v) bool move-in masks of this object. Ks: (V, 3, 3). w2cs: (V, 4, 4).
+        scene_min, scene_max: (3,) the region the object can be in (e.g. the SfM points' box).
+    """
+    V = len(masks)
+    if V == 0:
+        return Segment3DResult(None, np.zeros(0, np.int64), [], None, "no move-in masks")
+    lo, hi = np.asarray(scene_min, np.float64), np.asarray(scene_max, np.float64)
+    if not np.all(hi > lo):
+        raise ValueError(f"segment_inserted: scene box max {hi} must exceed min {lo}")
+    masks = [np.asarray(m, bool) for m in masks]
+    rng = np.random.default_rng(params.seed)
+    pts = lo + rng.random((params.inserted_samples, 3)) * (hi - lo)
+    seen, inside = mask_votes(pts, masks, Ks, w2cs)
+    need = max(params.inserted_min_views, 1)
+    sel = (seen >= need) & (inside >= params.inserted_vote * seen - 1e-9)
+    if sel.sum() < 4:
+        return Segment3DResult(None, np.arange(V), masks, None, f"only {int(sel.sum())} sampled points agree with the move-in masks")
+    p = pts[sel]
+    d = np.linalg.norm(p - np.median(p, 0), axis=1)
+    p = p[d <= np.percentile(d, params.inserted_percentile)]
+    blo, bhi = _nondegenerate(*expand_box(p.min(0), p.max(0), params.bbox_expand))
+    min_views = max(params.min_views, params.inserted_min_views)
+    grid = vote_grid(blo, bhi, params.resolution, masks, Ks, w2cs, params.vote_threshold, min_views, params.dilation)
+    return Segment3DResult(grid, np.arange(V), masks, None)
+
+
+def gaussians_inside(grid: VoxelGrid, means: np.ndarray) -> np.ndarray:
+    """(N, 3) Gaussian means -> (G,) int64 indices of those inside the grid's occupancy (> 0.5)."""
+    means = np.asarray(means, np.float64)
+    assert means.ndim == 2 and means.shape[1] == 3, means.shape
+    return np.flatnonzero(grid.query(means)).astype(np.int64)
+
+
+def _nondegenerate(lo: np.ndarray, hi: np.ndarray, eps: float = 1e-6) -> tuple[np.ndarray, np.ndarray]:
+    # A flat template (e.g. a planar cloud) would give a zero-thickness box: pad it.
+    pad = np.maximum(eps, 0.05 * (hi - lo).max()) * ((hi - lo) < eps)
+    return lo - pad, hi + pad

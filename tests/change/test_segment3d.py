@@ -1,0 +1,124 @@
+import numpy as np
+import pytest
+import torch
+
+from cd2_geometry import box_mask, look_at_w2c, orbit_cameras
+from gscd.change.segment3d import (
+    Segment3DParams,
+    gaussians_inside,
+    grow_box,
+    segment_inserted,
+    segment_objects,
+)
+
+torch.set_num_threads(1)
+W, H = 96, 72
+CUBE = (np.array([-0.2, -0.2, -0.2]), np.array([0.2, 0.2, 0.2]))
+
+
+def _views():
+    Ks, w2cs = orbit_cameras(8, 3.0, heights=(-1.5, 0.0, 1.5), W=W, H=H, f=160.0)
+    eyes = 3.0 * np.concatenate([np.eye(3), -np.eye(3)])
+    faces = [look_at_w2c(e, (0, 0, 0), up=(0, 0, 1) if abs(e[2]) < 1 else (0, 1, 0)) for e in eyes]
+    w2cs = np.concatenate([w2cs, np.stack(faces)])
+    return np.repeat(Ks[:1], len(w2cs), 0), w2cs
+
+
+def _surface_cloud(lo, hi, n=2000, seed=0):
+    rng = np.random.default_rng(seed)
+    p = lo + rng.random((n, 3)) * (hi - lo)
+    axis = rng.integers(0, 3, n)
+    side = rng.integers(0, 2, n)
+    p[np.arange(n), axis] = np.where(side == 0, lo[axis], hi[axis])
+    return p
+
+
+def _iou(a, b):
+    return (a & b).sum() / (a | b).sum()
+
+
+def test_grow_box_grows_every_edge_once():
+    box = np.array([10.0, 20.0, 30.0, 60.0])  # 20 wide, 40 tall
+    np.testing.assert_allclose(grow_box(box, 0.05, 100, 100), [9.5, 19.0, 30.5, 61.0])
+    np.testing.assert_allclose(grow_box(np.array([0.0, 0.0, 100.0, 50.0]), 0.1, 100, 50), [0, 0, 100, 50])  # clipped
+
+
+def test_segment_objects_fuses_confident_unoccluded_views():
+    Ks, w2cs = _views()
+    V = len(Ks)
+    truth_masks = np.stack([box_mask(*CUBE, K, T, W, H) for K, T in zip(Ks, w2cs)])
+    low_score_view, occluded_view = 2, 5
+    calls = []
+
+    def segment_fn(v, boxes):
+        calls.append((v, boxes.copy()))
+        m = truth_masks[v].copy()
+        if v == occluded_view:
+            m[:, : W // 2 + 4] = False  # an occluder hides the left half (and a bit)
+        score = 0.9 if v == low_score_view else 0.99
+        return m[None], np.array([score])
+
+    # A cloud just under the surface: points exactly on it land on silhouette-boundary pixels
+    # whose centres fall outside the exact masks in face-on views.
+    cloud = _surface_cloud(0.97 * CUBE[0], 0.97 * CUBE[1])
+    (res,) = segment_objects([cloud], Ks, w2cs, np.tile([W, H], (V, 1)), segment_fn, Segment3DParams(resolution=48, dilation=0))
+    assert len(calls) == V
+    expect = [v for v in range(V) if v not in (low_score_view, occluded_view)]
+    assert res.views.tolist() == expect
+    assert res.check.keep.sum() == V - 2
+    assert res.check.in_mask[occluded_view] < 0.8 and res.check.in_mask[0] > 0.99
+    assert np.all(res.check.in_image == 1.0)
+    # The prompt box is the grown box of the projected cloud.
+    b = calls[0][1][0]
+    assert np.all(b[:2] >= 0) and np.all(b[2:] <= [W, H])
+    ys, xs = np.nonzero(truth_masks[0])
+    assert b[0] <= xs.min() + 1 and b[2] >= xs.max() and b[1] <= ys.min() + 1 and b[3] >= ys.max()
+    # Grid over the cloud's box grown 1.8x, recovering the cube.
+    g = res.grid
+    np.testing.assert_allclose(g.bbox_max - g.bbox_min, 1.8 * (cloud.max(0) - cloud.min(0)))
+    nodes = g.node_points()
+    truth = np.all((nodes >= CUBE[0]) & (nodes <= CUBE[1]), axis=-1)
+    assert _iou(g.occupancy, truth) > 0.9
+
+
+def test_segment_objects_reports_objects_with_no_usable_view():
+    Ks, w2cs = _views()
+    V = len(Ks)
+
+    def segment_fn(v, boxes):
+        return np.ones((1, H, W), bool), np.array([0.5])  # never confident
+
+    (res,) = segment_objects([_surface_cloud(*CUBE)], Ks, w2cs, np.tile([W, H], (V, 1)), segment_fn)
+    assert res.grid is None and "no pre-change view" in res.reason and len(res.views) == 0
+
+
+def test_segment_objects_checks_segmenter_output():
+    Ks, w2cs = _views()
+    with pytest.raises(ValueError, match="segment_fn"):
+        segment_objects([_surface_cloud(*CUBE)], Ks[:1], w2cs[:1], [[W, H]], lambda v, b: (np.zeros((1, 5, 5), bool), [1.0]))
+
+
+def test_segment_inserted_votes_move_in_masks():
+    Ks, w2cs = _views()
+    lo, hi = CUBE[0] + [0.5, 0.0, 0.0], CUBE[1] + [0.5, 0.0, 0.0]  # inserted cube off-centre
+    masks = [box_mask(lo, hi, K, T, W, H) for K, T in zip(Ks, w2cs)]
+    params = Segment3DParams(resolution=48, dilation=0, inserted_samples=100_000, seed=1)
+    res = segment_inserted(masks, Ks, w2cs, np.array([-1.0, -1, -1]), np.array([1.0, 1, 1]), params)
+    g = res.grid
+    nodes = g.node_points()
+    truth = np.all((nodes >= lo) & (nodes <= hi), axis=-1)
+    assert truth.sum() > 1000  # the grid's box covers the cube
+    assert _iou(g.occupancy, truth) > 0.85
+    centre = (lo + hi) / 2
+    assert np.linalg.norm((g.bbox_min + g.bbox_max) / 2 - centre) < 0.05
+
+
+def test_gaussians_inside():
+    Ks, w2cs = _views()
+    masks = np.stack([box_mask(*CUBE, K, T, W, H) for K, T in zip(Ks, w2cs)])
+    (res,) = segment_objects(
+        [_surface_cloud(*CUBE)], Ks, w2cs, np.tile([W, H], (len(Ks), 1)),
+        lambda v, b: (masks[v][None], np.array([0.99])), Segment3DParams(resolution=40, dilation=1),
+    )
+    means = np.array([[0.0, 0, 0], [0.15, -0.15, 0.1], [0.5, 0, 0], [0, 0, 0.33]])
+    assert gaussians_inside(res.grid, means).tolist() == [0, 1]
