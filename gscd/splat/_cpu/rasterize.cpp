@@ -1,0 +1,292 @@
+// Tile-based CPU Gaussian rasterizer with a hand-written backward (gsplat "classic" rules).
+//
+// Gaussian-major per 16x16 tile: each tile walks its depth-sorted Gaussian list and updates
+// only the pixels inside that Gaussian's screen box, skipping pixels that already stopped; the
+// tile ends early once every pixel has stopped. The backward walks the same list back to
+// front and recovers each pixel's transmittance by division (kept in double so that dividing
+// by (1 - alpha) down from T ~ 1e-4 stays accurate). Projection, SH and binning are done in
+// PyTorch by the caller (gscd/splat/projection.py), which also supplies the tile lists.
+#include <torch/extension.h>
+#include <ATen/Parallel.h>
+
+#include <algorithm>
+#include <cmath>
+#include <vector>
+
+namespace {
+
+constexpr float kAlphaThreshold = 1.0f / 255.0f;
+constexpr float kAlphaMax = 0.999f;
+constexpr double kTMin = 1e-4;
+
+struct Tile {
+  int x0, y0, w, h;  // pixel origin and size (clipped to the image)
+};
+
+inline Tile tile_rect(int64_t tile, int tiles_x, int ts, int W, int H) {
+  Tile t;
+  t.x0 = int(tile % tiles_x) * ts;
+  t.y0 = int(tile / tiles_x) * ts;
+  t.w = std::min(ts, W - t.x0);
+  t.h = std::min(ts, H - t.y0);
+  return t;
+}
+
+// Pixel index range [lo, hi] (inclusive) whose centres p + 0.5 lie within m +- r, widened by
+// one pixel against rounding, clipped to [a, b].
+inline void box_range(float m, float r, int a, int b, int& lo, int& hi) {
+  lo = std::max(a, int(std::ceil(m - r - 0.5f)) - 1);
+  hi = std::min(b, int(std::floor(m + r - 0.5f)) + 1);
+}
+
+template <int D>
+void forward_impl(const float* means2d, const float* conics, const float* colors, const float* opac,
+                  const int32_t* radii, const int64_t* offsets, const int64_t* ids, int64_t C,
+                  int64_t N, int W, int H, int ts, float* out, float* out_alpha, double* t_final,
+                  int32_t* last_ids) {
+  const int tiles_x = (W + ts - 1) / ts, tiles_y = (H + ts - 1) / ts;
+  const int64_t n_tiles = int64_t(tiles_x) * tiles_y;
+  at::parallel_for(0, C * n_tiles, 1, [&](int64_t begin, int64_t end) {
+    std::vector<double> T(ts * ts);
+    std::vector<float> acc(ts * ts * D);
+    std::vector<int32_t> last(ts * ts);
+    std::vector<char> done(ts * ts);
+    for (int64_t ct = begin; ct < end; ++ct) {
+      const int64_t c = ct / n_tiles;
+      const Tile t = tile_rect(ct % n_tiles, tiles_x, ts, W, H);
+      const int npix = t.w * t.h;
+      std::fill(T.begin(), T.end(), 1.0);
+      std::fill(acc.begin(), acc.end(), 0.0f);
+      std::fill(last.begin(), last.end(), 0);
+      std::fill(done.begin(), done.end(), 0);
+      int n_done = 0;
+      const int64_t start = offsets[ct], stop = offsets[ct + 1];
+      for (int64_t k = start; k < stop && n_done < npix; ++k) {
+        const int64_t cg = c * N + ids[k];
+        const float mx = means2d[cg * 2], my = means2d[cg * 2 + 1];
+        const float ca = conics[cg * 3], cb = conics[cg * 3 + 1], cc = conics[cg * 3 + 2];
+        const float op = opac[cg];
+        const float* col = colors + cg * D;
+        int px0, px1, py0, py1;
+        box_range(mx, float(radii[cg * 2]), t.x0, t.x0 + t.w - 1, px0, px1);
+        box_range(my, float(radii[cg * 2 + 1]), t.y0, t.y0 + t.h - 1, py0, py1);
+        for (int py = py0; py <= py1; ++py) {
+          const float dy = my - (py + 0.5f);
+          for (int px = px0; px <= px1; ++px) {
+            const int p = (py - t.y0) * t.w + (px - t.x0);
+            if (done[p]) continue;
+            const float dx = mx - (px + 0.5f);
+            const float sigma = 0.5f * (ca * dx * dx + cc * dy * dy) + cb * dx * dy;
+            const float alpha = std::min(kAlphaMax, op * std::exp(-sigma));
+            if (sigma < 0.f || alpha < kAlphaThreshold) continue;
+            const double next_T = T[p] * (1.0 - alpha);
+            if (next_T <= kTMin) {  // exclusive stop, as in gsplat
+              done[p] = 1;
+              ++n_done;
+              continue;
+            }
+            const float w = float(alpha * T[p]);
+            float* a = acc.data() + p * D;
+            for (int d = 0; d < D; ++d) a[d] += w * col[d];
+            T[p] = next_T;
+            last[p] = int32_t(k - start + 1);
+          }
+        }
+      }
+      for (int y = 0; y < t.h; ++y) {
+        for (int x = 0; x < t.w; ++x) {
+          const int p = y * t.w + x;
+          const int64_t pix = (c * H + t.y0 + y) * W + t.x0 + x;
+          for (int d = 0; d < D; ++d) out[pix * D + d] = acc[p * D + d];
+          out_alpha[pix] = float(1.0 - T[p]);
+          t_final[pix] = T[p];
+          last_ids[pix] = last[p];
+        }
+      }
+    }
+  });
+}
+
+template <int D>
+void backward_impl(const float* means2d, const float* conics, const float* colors,
+                   const float* opac, const int32_t* radii, const int64_t* offsets,
+                   const int64_t* ids, int64_t C, int64_t N, int W, int H, int ts,
+                   const double* t_final, const int32_t* last_ids, const float* v_out,
+                   const float* v_out_alpha, float* v_means2d, float* v_conics, float* v_colors,
+                   float* v_opac) {
+  const int tiles_x = (W + ts - 1) / ts, tiles_y = (H + ts - 1) / ts;
+  const int64_t n_tiles = int64_t(tiles_x) * tiles_y;
+  // One gradient buffer per worker thread (tiles share Gaussians); thread 0 writes in place.
+  const int n_threads = std::max(1, at::get_num_threads());
+  const int64_t stride = C * N * (6 + D);
+  std::vector<std::vector<float>> extra(n_threads - 1);
+  at::parallel_for(0, C * n_tiles, 1, [&](int64_t begin, int64_t end) {
+    const int tid = at::get_thread_num();
+    float *gm = v_means2d, *gc = v_conics, *gcol = v_colors, *go = v_opac;
+    if (tid > 0) {
+      auto& buf = extra[tid - 1];
+      if (buf.empty()) buf.assign(stride, 0.0f);
+      gm = buf.data();
+      gc = gm + C * N * 2;
+      go = gc + C * N * 3;
+      gcol = go + C * N;
+    }
+    std::vector<double> T(ts * ts), Tf(ts * ts), buf(ts * ts * D);
+    std::vector<float> vr(ts * ts * D), va(ts * ts);
+    std::vector<int32_t> last(ts * ts);
+    for (int64_t ct = begin; ct < end; ++ct) {
+      const int64_t c = ct / n_tiles;
+      const Tile t = tile_rect(ct % n_tiles, tiles_x, ts, W, H);
+      int32_t max_last = 0;
+      for (int y = 0; y < t.h; ++y) {
+        for (int x = 0; x < t.w; ++x) {
+          const int p = y * t.w + x;
+          const int64_t pix = (c * H + t.y0 + y) * W + t.x0 + x;
+          T[p] = Tf[p] = t_final[pix];
+          last[p] = last_ids[pix];
+          max_last = std::max(max_last, last[p]);
+          va[p] = v_out_alpha[pix];
+          for (int d = 0; d < D; ++d) {
+            vr[p * D + d] = v_out[pix * D + d];
+            buf[p * D + d] = 0.0;
+          }
+        }
+      }
+      const int64_t start = offsets[ct];
+      for (int64_t k = start + max_last - 1; k >= start; --k) {
+        const int32_t rank = int32_t(k - start);
+        const int64_t cg = c * N + ids[k];
+        const float mx = means2d[cg * 2], my = means2d[cg * 2 + 1];
+        const float ca = conics[cg * 3], cb = conics[cg * 3 + 1], cc = conics[cg * 3 + 2];
+        const float op = opac[cg];
+        const float* col = colors + cg * D;
+        int px0, px1, py0, py1;
+        box_range(mx, float(radii[cg * 2]), t.x0, t.x0 + t.w - 1, px0, px1);
+        box_range(my, float(radii[cg * 2 + 1]), t.y0, t.y0 + t.h - 1, py0, py1);
+        double g_mx = 0, g_my = 0, g_ca = 0, g_cb = 0, g_cc = 0, g_op = 0, g_col[D] = {};
+        for (int py = py0; py <= py1; ++py) {
+          const float dy = my - (py + 0.5f);
+          for (int px = px0; px <= px1; ++px) {
+            const int p = (py - t.y0) * t.w + (px - t.x0);
+            if (rank >= last[p]) continue;
+            const float dx = mx - (px + 0.5f);
+            const float sigma = 0.5f * (ca * dx * dx + cc * dy * dy) + cb * dx * dy;
+            const float vis = std::exp(-sigma);
+            const float raw = op * vis;
+            const float alpha = std::min(kAlphaMax, raw);
+            if (sigma < 0.f || alpha < kAlphaThreshold) continue;
+            const double ra = 1.0 / (1.0 - alpha);
+            T[p] *= ra;  // transmittance in front of this Gaussian
+            const double fac = alpha * T[p];
+            double v_alpha = 0.0;
+            for (int d = 0; d < D; ++d) {
+              g_col[d] += fac * vr[p * D + d];
+              v_alpha += (col[d] * T[p] - buf[p * D + d] * ra) * vr[p * D + d];
+              buf[p * D + d] += col[d] * fac;
+            }
+            v_alpha += Tf[p] * ra * va[p];
+            if (raw <= kAlphaMax) {  // the clamp has zero gradient
+              const double v_sigma = -raw * v_alpha;
+              g_ca += 0.5 * v_sigma * dx * dx;
+              g_cb += v_sigma * dx * dy;
+              g_cc += 0.5 * v_sigma * dy * dy;
+              g_mx += v_sigma * (ca * dx + cb * dy);
+              g_my += v_sigma * (cb * dx + cc * dy);
+              g_op += vis * v_alpha;
+            }
+          }
+        }
+        gm[cg * 2] += float(g_mx);
+        gm[cg * 2 + 1] += float(g_my);
+        gc[cg * 3] += float(g_ca);
+        gc[cg * 3 + 1] += float(g_cb);
+        gc[cg * 3 + 2] += float(g_cc);
+        go[cg] += float(g_op);
+        for (int d = 0; d < D; ++d) gcol[cg * D + d] += float(g_col[d]);
+      }
+    }
+  });
+  for (auto& buf : extra) {
+    if (buf.empty()) continue;
+    const float* gm = buf.data();
+    const float* gc = gm + C * N * 2;
+    const float* go = gc + C * N * 3;
+    const float* gcol = go + C * N;
+    for (int64_t i = 0; i < C * N * 2; ++i) v_means2d[i] += gm[i];
+    for (int64_t i = 0; i < C * N * 3; ++i) v_conics[i] += gc[i];
+    for (int64_t i = 0; i < C * N; ++i) v_opac[i] += go[i];
+    for (int64_t i = 0; i < C * N * D; ++i) v_colors[i] += gcol[i];
+  }
+}
+
+void check(const torch::Tensor& x, const char* name, torch::ScalarType dtype) {
+  TORCH_CHECK(x.device().is_cpu(), name, ": expected a CPU tensor");
+  TORCH_CHECK(x.scalar_type() == dtype, name, ": wrong dtype ", x.scalar_type());
+  TORCH_CHECK(x.is_contiguous(), name, ": expected a contiguous tensor");
+}
+
+#define DISPATCH_D(D, ...)                                                    \
+  switch (D) {                                                                \
+    case 1: { constexpr int kD = 1; __VA_ARGS__; break; }                     \
+    case 2: { constexpr int kD = 2; __VA_ARGS__; break; }                     \
+    case 3: { constexpr int kD = 3; __VA_ARGS__; break; }                     \
+    case 4: { constexpr int kD = 4; __VA_ARGS__; break; }                     \
+    default: TORCH_CHECK(false, "colors: 1 to 4 channels supported, got ", D); \
+  }
+
+std::vector<torch::Tensor> rasterize_fwd(torch::Tensor means2d, torch::Tensor conics,
+                                         torch::Tensor colors, torch::Tensor opac,
+                                         torch::Tensor radii, torch::Tensor offsets,
+                                         torch::Tensor ids, int64_t W, int64_t H, int64_t ts) {
+  check(means2d, "means2d", torch::kFloat32);
+  check(conics, "conics", torch::kFloat32);
+  check(colors, "colors", torch::kFloat32);
+  check(opac, "opacities", torch::kFloat32);
+  check(radii, "radii", torch::kInt32);
+  check(offsets, "tile_offsets", torch::kInt64);
+  check(ids, "flat_ids", torch::kInt64);
+  const int64_t C = colors.size(0), N = colors.size(1), D = colors.size(2);
+  auto out = torch::zeros({C, H, W, D}, colors.options());
+  auto out_alpha = torch::zeros({C, H, W, 1}, colors.options());
+  auto t_final = torch::ones({C, H, W}, colors.options().dtype(torch::kFloat64));
+  auto last = torch::zeros({C, H, W}, colors.options().dtype(torch::kInt32));
+  DISPATCH_D(D, forward_impl<kD>(means2d.data_ptr<float>(), conics.data_ptr<float>(),
+                                 colors.data_ptr<float>(), opac.data_ptr<float>(),
+                                 radii.data_ptr<int32_t>(), offsets.data_ptr<int64_t>(),
+                                 ids.data_ptr<int64_t>(), C, N, int(W), int(H), int(ts),
+                                 out.data_ptr<float>(), out_alpha.data_ptr<float>(),
+                                 t_final.data_ptr<double>(), last.data_ptr<int32_t>()));
+  return {out, out_alpha, t_final, last};
+}
+
+std::vector<torch::Tensor> rasterize_bwd(torch::Tensor means2d, torch::Tensor conics,
+                                         torch::Tensor colors, torch::Tensor opac,
+                                         torch::Tensor radii, torch::Tensor offsets,
+                                         torch::Tensor ids, int64_t W, int64_t H, int64_t ts,
+                                         torch::Tensor t_final, torch::Tensor last,
+                                         torch::Tensor v_out, torch::Tensor v_out_alpha) {
+  check(t_final, "t_final", torch::kFloat64);
+  check(last, "last_ids", torch::kInt32);
+  check(v_out, "grad colors", torch::kFloat32);
+  check(v_out_alpha, "grad alphas", torch::kFloat32);
+  const int64_t C = colors.size(0), N = colors.size(1), D = colors.size(2);
+  auto v_means2d = torch::zeros_like(means2d);
+  auto v_conics = torch::zeros_like(conics);
+  auto v_colors = torch::zeros_like(colors);
+  auto v_opac = torch::zeros_like(opac);
+  DISPATCH_D(D, backward_impl<kD>(
+      means2d.data_ptr<float>(), conics.data_ptr<float>(), colors.data_ptr<float>(),
+      opac.data_ptr<float>(), radii.data_ptr<int32_t>(), offsets.data_ptr<int64_t>(),
+      ids.data_ptr<int64_t>(), C, N, int(W), int(H), int(ts), t_final.data_ptr<double>(),
+      last.data_ptr<int32_t>(), v_out.data_ptr<float>(), v_out_alpha.data_ptr<float>(),
+      v_means2d.data_ptr<float>(), v_conics.data_ptr<float>(), v_colors.data_ptr<float>(),
+      v_opac.data_ptr<float>()));
+  return {v_means2d, v_conics, v_colors, v_opac};
+}
+
+}  // namespace
+
+PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
+  m.def("rasterize_fwd", &rasterize_fwd, "tile rasterizer forward");
+  m.def("rasterize_bwd", &rasterize_bwd, "tile rasterizer backward");
+}
