@@ -1,0 +1,246 @@
+"""Object-level change classification and initial pose changes (method steps 6 and 8, paper IV.D/F).
+
+For every (template, move-in group, view) the move-in features of that view are matched to the
+template's 3D features and a RANSAC-PnP (12 px) is run. Then:
+
+- moved: a template with a successful PnP (>= ``min_inliers`` inliers) in some view; the view
+  with most inliers gives the initial pose change ``dT`` (``X_new = dT @ X_old``, world frame);
+- removed: a template whose PnP fails in every view against every move-in group;
+- inserted: a move-in group with fewer than ``min_inliers`` inliers against every template (and
+  seen in more than ``inserted_min_view_fraction`` of the views).
+
+Pose change from PnP: the template's 3D points are pre-change world points X_old; PnP in post
+view n gives ``cam_from_old`` with ``x_cam = cam_from_old @ X_old``, and the camera sees the moved
+object at ``x_cam = w2c_n @ X_new``, so ``dT = inv(w2c_n) @ cam_from_old``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Literal, Protocol
+
+import numpy as np
+
+from gscd.cameras import invert_rigid
+from gscd.change.associate import Template
+from gscd.change.geometry import mutual_nn_match, robust_pnp
+
+
+class Matcher(Protocol):
+    def __call__(
+        self,
+        kpts0: np.ndarray,
+        desc0: np.ndarray,
+        size0: tuple[int, int],
+        kpts1: np.ndarray,
+        desc1: np.ndarray,
+        size1: tuple[int, int],
+    ) -> np.ndarray:
+        """Matches (M, 2) int64 indices (into set 0, into set 1) between keypoint sets
+        (N0, 2)/(N0, D) in an image of size0 (H, W) and (N1, 2)/(N1, D) in one of size1."""
+
+
+def descriptor_matcher(min_similarity: float = 0.8) -> Matcher:
+    """A weights-free `Matcher`: mutual nearest neighbours with cosine similarity > min_similarity.
+
+    The threshold matters: mutual nearest neighbours always exist, and a 12 px RANSAC-PnP finds
+    4+ "inliers" among ~100 random 2D-3D pairs, so unmatched objects would not be told apart.
+    """
+
+    def match(kpts0, desc0, size0, kpts1, desc1, size1):
+        return mutual_nn_match(desc0, desc1, min_similarity)
+
+    return match
+
+
+@dataclass
+class ClassifyParams:
+    """Parameters of classification and initial pose-change estimation."""
+
+    pnp_max_error_px: float = 12.0
+    """RANSAC-PnP inlier threshold in pixels."""
+    min_inliers: int = 4
+    """PnP with fewer inliers counts as failed (removed / inserted rules)."""
+    pnp_backend: Literal["pycolmap", "opencv"] = "pycolmap"
+    """RANSAC-PnP implementation: pycolmap's estimate_and_refine_absolute_pose, or OpenCV."""
+    inserted_min_view_fraction: float = 0.25
+    """A move-in group is reported as inserted only if seen in more than this fraction of the
+    detection views (the same visibility rule as for templates)."""
+    seed: int = 0
+    """RANSAC seed."""
+
+
+@dataclass
+class PairResult:
+    """PnP of one template against one move-in group in one view."""
+
+    template: int
+    group: int
+    view: int
+    num_matches: int
+    """Distinct move-in keypoints with a match."""
+    num_inliers: int
+    """Distinct move-in keypoints among the PnP inliers."""
+    cam_from_old: np.ndarray | None
+    """(4, 4) pose of the template's points in the post camera, None when PnP failed."""
+
+
+@dataclass
+class ChangedObject:
+    """One row of the object table."""
+
+    cls: str
+    """'moved', 'removed' or 'inserted'."""
+    dT: np.ndarray
+    """(4, 4) initial pose change, X_new = dT @ X_old (identity for removed / inserted)."""
+    inliers: int
+    """PnP inliers in the best view (0 for removed / inserted)."""
+    views: list[int]
+    """Detection views supporting the object: successful PnP views (moved), the template's views
+    (removed), the group's views (inserted)."""
+    template: int
+    """Template index, -1 for inserted."""
+    move_in_group: int
+    """Move-in group index, -1 for removed."""
+    best_view: int
+    """View giving dT, -1 when none."""
+
+
+def correspondences(
+    template: Template,
+    keypoints: np.ndarray,
+    descriptors: np.ndarray,
+    image_size: tuple[int, int],
+    matcher: Matcher,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """2D-3D correspondences between one move-in mask's features and a template.
+
+    keypoints (N, 2) and descriptors (N, D) of the move-in mask (capture pixels, +0.5
+    convention). The move-in features are matched to each template observation separately
+    (learned matchers compare two images) and the matches pooled. Returns (M, 2) pixels, (M, 3)
+    world points (pre-change positions) and (M,) the index of each pixel among the N keypoints
+    (one keypoint may match the same physical point in several template views).
+    """
+    p2, p3, idx = [], [], []
+    for o in template.observations:
+        if len(o.keypoints) == 0 or len(keypoints) == 0:
+            continue
+        m = np.asarray(matcher(o.keypoints, o.descriptors, image_size, keypoints, descriptors, image_size))
+        if len(m) == 0:
+            continue
+        p3.append(o.points3d[m[:, 0]])
+        p2.append(keypoints[m[:, 1]])
+        idx.append(m[:, 1])
+    if not p2:
+        return np.zeros((0, 2)), np.zeros((0, 3)), np.zeros(0, np.int64)
+    return np.concatenate(p2).astype(np.float64), np.concatenate(p3).astype(np.float64), np.concatenate(idx)
+
+
+def pnp_all_pairs(
+    templates: list[Template],
+    groups: list[Template],
+    K: np.ndarray,
+    image_size: tuple[int, int],
+    matcher: Matcher,
+    params: ClassifyParams,
+) -> list[PairResult]:
+    """PnP for every (template, group, view of the group). K: (Nd, 3, 3) per detection view.
+
+    Inliers are counted as distinct move-in keypoints, so a keypoint matched in several template
+    views counts once (duplicates would otherwise pass the 4-inlier rule with 2 real points).
+    """
+    out = []
+    for ti, t in enumerate(templates):
+        for gi, g in enumerate(groups):
+            for o in g.observations:
+                p2, p3, idx = correspondences(t, o.keypoints, o.descriptors, image_size, matcher)
+                res = robust_pnp(
+                    p2, p3, K[o.view], image_size, params.pnp_max_error_px, params.min_inliers,
+                    params.pnp_backend, params.seed,
+                )
+                n_inl = len(np.unique(idx[res.inliers]))
+                pose = res.cam_from_world if n_inl >= params.min_inliers else None
+                out.append(PairResult(ti, gi, o.view, len(np.unique(idx)), n_inl, pose))
+    return out
+
+
+def classify_changes(
+    templates: list[Template],
+    groups: list[Template],
+    K: np.ndarray,
+    w2c: np.ndarray,
+    image_size: tuple[int, int],
+    params: ClassifyParams,
+    matcher: Matcher | None = None,
+    n_views: int | None = None,
+) -> tuple[list[ChangedObject], list[PairResult]]:
+    """Classify templates and move-in groups into moved / removed / inserted objects.
+
+    K (Nd, 3, 3) and w2c (Nd, 4, 4) are the post detection cameras (indexed by the observations'
+    ``view``); image_size (H, W). matcher defaults to `descriptor_matcher()`. n_views (default Nd)
+    is the detection-view count for the inserted-visibility rule. Returns the objects (moved and
+    removed in template order, then inserted in group order) and every PnP tried.
+    """
+    K = np.asarray(K, np.float64).reshape(-1, 3, 3)
+    w2c = np.asarray(w2c, np.float64).reshape(-1, 4, 4)
+    if len(K) != len(w2c):
+        raise ValueError(f"classify_changes: {len(K)} intrinsics but {len(w2c)} poses")
+    n_views = len(w2c) if n_views is None else n_views
+    matcher = matcher or descriptor_matcher()
+    pairs = pnp_all_pairs(templates, groups, K, image_size, matcher, params)
+    ok = [p for p in pairs if p.cam_from_old is not None and p.num_inliers >= params.min_inliers]
+
+    objects = []
+    for ti, t in enumerate(templates):
+        mine = [p for p in ok if p.template == ti]
+        if not mine:
+            objects.append(ChangedObject("removed", np.eye(4), 0, t.views, ti, -1, -1))
+            continue
+        best = max(mine, key=lambda p: (p.num_inliers, -p.view))
+        dT = invert_rigid(w2c[best.view]) @ best.cam_from_old
+        views = sorted({p.view for p in mine if p.group == best.group})
+        objects.append(ChangedObject("moved", dT, best.num_inliers, views, ti, best.group, best.view))
+    explained = {p.group for p in ok}
+    for gi, g in enumerate(groups):
+        if gi not in explained and len(g.views) > params.inserted_min_view_fraction * n_views:
+            objects.append(ChangedObject("inserted", np.eye(4), 0, g.views, -1, gi, -1))
+    return objects, pairs
+
+
+def objects_table(objects: list[ChangedObject]):
+    """The object table (pyarrow, schema metadata ``gscd.schema = gscd.objects``).
+
+    Columns: id int64, class string, dT fixed_size_list<float64>[16] (row-major 4x4,
+    X_new = dT @ X_old), inliers int64, views list<int64>, template int64, move_in_group int64,
+    best_view int64.
+    """
+    import pyarrow as pa
+
+    n = len(objects)
+    dT = np.stack([o.dT for o in objects]).reshape(n * 16) if n else np.zeros(0)
+    cols = {
+        "id": pa.array(np.arange(n), pa.int64()),
+        "class": pa.array([o.cls for o in objects], pa.string()),
+        "dT": pa.FixedSizeListArray.from_arrays(pa.array(dT, pa.float64()), 16),
+        "inliers": pa.array([o.inliers for o in objects], pa.int64()),
+        "views": pa.array([list(map(int, o.views)) for o in objects], pa.list_(pa.int64())),
+        "template": pa.array([o.template for o in objects], pa.int64()),
+        "move_in_group": pa.array([o.move_in_group for o in objects], pa.int64()),
+        "best_view": pa.array([o.best_view for o in objects], pa.int64()),
+    }
+    return pa.table(cols, metadata={"gscd.schema": "gscd.objects", "gscd.schema_version": "1"})
+
+
+def read_objects(table) -> list[ChangedObject]:
+    """Inverse of `objects_table`. Raises ValueError naming a missing column."""
+    need = ["class", "dT", "inliers", "views", "template", "move_in_group", "best_view"]
+    missing = [c for c in need if c not in table.column_names]
+    if missing:
+        raise ValueError(f"objects table: missing column(s) {missing}; has {table.column_names}")
+    d = table.to_pydict()
+    return [
+        ChangedObject(d["class"][i], np.asarray(d["dT"][i], np.float64).reshape(4, 4), d["inliers"][i],
+                      list(d["views"][i]), d["template"][i], d["move_in_group"][i], d["best_view"][i])
+        for i in range(table.num_rows)
+    ]
+

@@ -1,0 +1,191 @@
+"""Classification rules and initial pose changes on constructed scenes with known answers."""
+
+import numpy as np
+import pytest
+
+from gscd.cameras import make_K, project
+from gscd.change.associate import (
+    AssociationParams,
+    MaskObservation,
+    Template,
+    associate_move_in,
+    associate_move_out,
+    move_in_observation,
+    move_out_observation,
+)
+from gscd.change.classify import ClassifyParams, classify_changes, objects_table, read_objects
+
+H, W = 480, 640
+K1 = make_K(500.0, 500.0, 320.0, 240.0)
+D = 32
+
+
+def rot(axis, deg):
+    axis = np.asarray(axis, float) / np.linalg.norm(axis)
+    a = np.deg2rad(deg)
+    Kx = np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]])
+    return np.eye(3) + np.sin(a) * Kx + (1 - np.cos(a)) * Kx @ Kx
+
+
+def rigid(R, t):
+    T = np.eye(4)
+    T[:3, :3], T[:3, 3] = R, t
+    return T
+
+
+def look_at(eye, target=(0, 0, 0), up=(0, 0, 1)):
+    eye, target = np.asarray(eye, float), np.asarray(target, float)
+    z = target - eye
+    z /= np.linalg.norm(z)
+    x = np.cross(z, up)
+    x /= np.linalg.norm(x)
+    y = np.cross(z, x)
+    R = np.stack([x, y, z])  # rows: camera axes in world
+    return rigid(R, -R @ eye)
+
+
+def cameras(n):
+    ang = np.linspace(0, np.pi / 2, n, endpoint=False) - np.pi / 4
+    return np.stack([look_at([2 * np.cos(a), 2 * np.sin(a), 1.0]) for a in ang])
+
+
+def unit(rng, n):
+    d = rng.normal(size=(n, D)).astype(np.float32)
+    return d / np.linalg.norm(d, axis=1, keepdims=True)
+
+
+def features_obs(view, X, desc, w2c, rng, n_outliers=0, pts3d=True, noise_px=0.3):
+    """A mask observation whose keypoints are the projections of X (+ random distractors)."""
+    uv, z = project(X, K1, w2c)
+    assert (z > 0).all()
+    uv = uv + rng.normal(0, noise_px, uv.shape)
+    d = desc + rng.normal(0, 0.02, desc.shape).astype(np.float32)
+    if n_outliers:
+        uv = np.concatenate([uv, rng.uniform([0, 0], [W, H], (n_outliers, 2))])
+        d = np.concatenate([d, unit(rng, n_outliers)])
+    return MaskObservation(view, 0, np.ones(4, np.float32), uv.astype(np.float32), d.astype(np.float32),
+                           cloud=X if pts3d else None, points3d=X if pts3d else None)
+
+
+DT_TRUE = rigid(rot([0.2, 0.1, 1.0], 30.0), [-0.2, 0.15, 0.02])
+
+
+def scene(n_views=4, seed=0):
+    rng = np.random.default_rng(seed)
+    w2c = cameras(n_views)
+    X1 = rng.uniform(-0.06, 0.06, (80, 3)) + [0.3, 0.0, 0.1]  # moved object, pre-change points
+    X2 = rng.uniform(-0.06, 0.06, (80, 3)) + [-0.3, 0.2, 0.1]  # removed object
+    X3 = rng.uniform(-0.06, 0.06, (80, 3)) + [0.0, -0.3, 0.1]  # inserted object (only after)
+    d1, d2, d3 = unit(rng, 80), unit(rng, 80), unit(rng, 80)
+    X1_new = X1 @ DT_TRUE[:3, :3].T + DT_TRUE[:3, 3]
+    views = range(n_views)
+    t_moved = Template([features_obs(v, X1, d1, w2c[v], rng) for v in views])
+    t_removed = Template([features_obs(v, X2, d2, w2c[v], rng) for v in views])
+    # Move-in observations: 30 % distractor features each.
+    # Exact keypoints for the moved object: dT must then come back to numerical precision.
+    g_moved = Template([features_obs(v, X1_new, d1, w2c[v], rng, 34, pts3d=False, noise_px=0.0) for v in views])
+    g_inserted = Template([features_obs(v, X3, d3, w2c[v], rng, 10, pts3d=False) for v in views])
+    g_spurious = Template([features_obs(0, X3 + [0, 0.5, 0], unit(rng, 80), w2c[0], rng, pts3d=False)])
+    return w2c, [t_moved, t_removed], [g_moved, g_inserted, g_spurious], X1
+
+
+def check_moved(obj, w2c, X1):
+    R_err = np.degrees(np.arccos(np.clip((np.trace(obj.dT[:3, :3].T @ DT_TRUE[:3, :3]) - 1) / 2, -1, 1)))
+    assert R_err < 0.01
+    assert np.linalg.norm(obj.dT[:3, 3] - DT_TRUE[:3, 3]) < 1e-4
+    # Convention X_new = dT @ X_old: the moved template points land on the move-in keypoints.
+    X_new = X1 @ obj.dT[:3, :3].T + obj.dT[:3, 3]
+    uv_true, _ = project(X1 @ DT_TRUE[:3, :3].T + DT_TRUE[:3, 3], K1, w2c[obj.best_view])
+    uv, _ = project(X_new, K1, w2c[obj.best_view])
+    assert np.abs(uv - uv_true).max() < 0.05
+
+
+@pytest.mark.parametrize("backend", ["pycolmap", "opencv"])
+def test_moved_removed_inserted(backend):
+    w2c, templates, groups, X1 = scene()
+    objects, pairs = classify_changes(templates, groups, np.stack([K1] * 4), w2c, (H, W),
+                                      ClassifyParams(pnp_backend=backend))
+    assert [(o.cls, o.template, o.move_in_group) for o in objects] == [
+        ("moved", 0, 0), ("removed", 1, -1), ("inserted", -1, 1)]  # spurious group 2: 1 of 4 views
+    moved = objects[0]
+    assert moved.views == [0, 1, 2, 3] and moved.inliers >= 75
+    check_moved(moved, w2c, X1)
+    assert len(pairs) == 2 * (4 + 4 + 1)
+    # Removed: no PnP of template 1 succeeded anywhere.
+    assert all(p.cam_from_old is None for p in pairs if p.template == 1)
+
+    table = objects_table(objects)
+    assert table.column_names[:3] == ["id", "class", "dT"] and table.num_rows == 3
+    back = read_objects(table)
+    np.testing.assert_allclose(back[0].dT, moved.dT)
+    assert [o.cls for o in back] == ["moved", "removed", "inserted"]
+
+
+def test_inserted_min_view_fraction_zero_reports_spurious():
+    w2c, templates, groups, _ = scene()
+    objects, _ = classify_changes(templates, groups, np.stack([K1] * 4), w2c, (H, W),
+                                  ClassifyParams(inserted_min_view_fraction=0.0))
+    assert [o.move_in_group for o in objects if o.cls == "inserted"] == [1, 2]
+
+
+def test_few_inliers_means_inserted_and_removed():
+    # Only 3 true correspondences per view: below min_inliers=4 everywhere.
+    w2c, templates, groups, _ = scene()
+    rng = np.random.default_rng(9)
+    for o in templates[0].observations:
+        o.descriptors = o.descriptors.copy()
+        o.descriptors[3:] = unit(rng, len(o.descriptors) - 3)
+    objects, _ = classify_changes(templates, groups, np.stack([K1] * 4), w2c, (H, W), ClassifyParams())
+    assert sorted((o.cls, o.template, o.move_in_group) for o in objects) == [
+        ("inserted", -1, 0), ("inserted", -1, 1), ("removed", 0, -1), ("removed", 1, -1)]
+
+
+def tilted_plane_depth(w2c, center, normal):
+    """Z-depth (H, W) of an infinite world plane through center with the given normal."""
+    n_c = w2c[:3, :3] @ normal
+    c_c = w2c[:3, :3] @ center + w2c[:3, 3]
+    u, v = np.meshgrid(np.arange(W) + 0.5, np.arange(H) + 0.5)
+    rays = np.stack([(u - K1[0, 2]) / K1[0, 0], (v - K1[1, 2]) / K1[1, 1], np.ones_like(u)], -1)
+    return (n_c @ c_c / (rays @ n_c)).astype(np.float32)
+
+
+def test_single_detection_view_end_to_end():
+    """Depth -> templates -> move-in groups -> classification with one post detection view."""
+    rng = np.random.default_rng(3)
+    w2c = cameras(1)
+    center, normal = np.array([0.3, 0.0, 0.1]), np.array([1.0, 0.3, 0.5])
+    depth = tilted_plane_depth(w2c[0], center, normal / np.linalg.norm(normal))
+    uv_c, _ = project(center[None], K1, w2c[0])
+    u0, v0 = np.floor(uv_c[0]).astype(int)
+    mask = np.zeros((H, W), np.uint8)
+    mask[v0 - 40:v0 + 40, u0 - 40:u0 + 40] = 1
+    kp_render = np.stack([rng.uniform(u0 - 38, u0 + 38, 100), rng.uniform(v0 - 38, v0 + 38, 100)], -1)
+    desc = unit(rng, 100)
+    fm = np.tile(np.eye(8, dtype=np.float32)[2][:, None, None], (1, 30, 40))
+    params = AssociationParams()
+    o_out = move_out_observation(0, 0, mask, depth, K1, w2c[0], fm, kp_render, desc, params)
+    kept, _ = associate_move_out([[o_out]], params)
+    assert len(kept) == 1 and kept[0].views == [0]
+
+    # The capture: the object moved by DT_TRUE; its features are where the moved 3D points project.
+    X_new = o_out.points3d @ DT_TRUE[:3, :3].T + DT_TRUE[:3, 3]
+    uv_new, _ = project(X_new, K1, w2c[0])
+    kp_capture = np.concatenate([uv_new + rng.normal(0, 0.3, uv_new.shape), rng.uniform([0, 0], [W, H], (30, 2))])
+    desc_capture = np.concatenate([o_out.descriptors, unit(rng, 30)])
+    mask_in = np.zeros((H, W), np.uint8)
+    lo, hi = np.floor(uv_new.min(0)).astype(int) - 2, np.ceil(uv_new.max(0)).astype(int) + 2
+    mask_in[lo[1]:hi[1], lo[0]:hi[0]] = 1
+    mask_ins = np.zeros((H, W), np.uint8)
+    mask_ins[10:60, 10:60] = 1  # an inserted object elsewhere, with its own features
+    kp_ins = rng.uniform(12, 58, (40, 2))
+    kp_all = np.concatenate([kp_capture, kp_ins])
+    desc_all = np.concatenate([desc_capture, unit(rng, 40)])
+    fm_in = np.tile(np.eye(8, dtype=np.float32)[2][:, None, None], (1, 30, 40))
+    fm_in[:, :4, :4] = np.eye(8, dtype=np.float32)[5][:, None, None]
+    obs_in = [move_in_observation(0, j, m, fm_in, kp_all, desc_all, params) for j, m in enumerate([mask_in, mask_ins])]
+    groups = associate_move_in([obs_in], params)
+    assert len(groups) == 2
+    objects, _ = classify_changes(kept, groups, K1[None], w2c, (H, W), ClassifyParams())
+    assert [(o.cls, o.template, o.move_in_group) for o in objects] == [("moved", 0, 0), ("inserted", -1, 1)]
+    R_err = np.degrees(np.arccos(np.clip((np.trace(objects[0].dT[:3, :3].T @ DT_TRUE[:3, :3]) - 1) / 2, -1, 1)))
+    assert R_err < 0.5 and np.linalg.norm(objects[0].dT[:3, 3] - DT_TRUE[:3, 3]) < 5e-3
