@@ -1,0 +1,146 @@
+"""Writing, reading and summarising the five artifact kinds (array, arrays, table, json, dir).
+
+Writers always write into a local build folder; readers read through the store's filesystem
+(zarr's FsspecStore for non-local stores). zarr/pyarrow are imported lazily.
+"""
+
+from __future__ import annotations
+
+import json
+import re
+from pathlib import Path
+from typing import Any
+
+from .hashing import to_jsonable
+
+_ARRAY_KEY_RE = re.compile(r"^[A-Za-z0-9_.-]+$")
+_ROW_CHUNK_BYTES = 4 << 20
+
+
+def artifact_relpath(name: str, kind: str) -> str:
+    """Path of output ``name`` inside an entry folder."""
+    return {"array": f"{name}.zarr", "arrays": f"{name}.zarr", "table": f"{name}.parquet",
+            "json": f"{name}.json", "dir": name}[kind]
+
+
+def _chunks(a) -> tuple[int, ...]:
+    # Frame-like arrays (N, H, W[, C]) get one chunk per frame, as the contract says; row-like
+    # arrays (N,) / (N, K) would make N tiny chunks, so they get ~4 MB row blocks instead.
+    if a.ndim == 0:
+        return ()
+    if a.ndim >= 3:
+        return (1, *a.shape[1:])
+    row_bytes = max(1, a.itemsize * (a.shape[1] if a.ndim == 2 else 1))
+    return (max(1, min(a.shape[0], _ROW_CHUNK_BYTES // row_bytes)), *a.shape[1:])
+
+
+def _write_zarr_array(group_or_store, name: str | None, a, where: str):
+    import numpy as np
+    import zarr
+    from zarr.codecs import ZstdCodec
+
+    a = np.asarray(a)
+    if a.dtype == object or a.dtype.kind in "OUSV":
+        raise TypeError(f"{where}: array dtype {a.dtype} cannot be stored; use a numeric/bool dtype")
+    kw = dict(shape=a.shape, dtype=a.dtype, chunks=_chunks(a) or None, compressors=[ZstdCodec(level=3)],
+              fill_value=0, write_data=True)
+    if name is None:
+        arr = zarr.create_array(group_or_store, **kw)
+    else:
+        arr = group_or_store.create_array(name, **kw)
+    if a.size:
+        arr[...] = a
+
+
+def write_output(kind: str, value: Any, entry_dir: Path, name: str, meta: dict[str, str]) -> None:
+    """Write one stage output into ``entry_dir`` (a local folder). ``meta``: gscd.* metadata."""
+    where = f"output {name!r} ({kind})"
+    path = entry_dir / artifact_relpath(name, kind)
+    if kind == "array":
+        import numpy as np
+        import zarr
+
+        if not isinstance(value, np.ndarray) and not hasattr(value, "__array__"):
+            raise TypeError(f"{where}: expected a numpy array, got {type(value).__name__}")
+        _write_zarr_array(zarr.storage.LocalStore(path), None, value, where)
+    elif kind == "arrays":
+        import zarr
+
+        if not isinstance(value, dict):
+            raise TypeError(f"{where}: expected dict[str, np.ndarray], got {type(value).__name__}")
+        g = zarr.open_group(zarr.storage.LocalStore(path), mode="w")
+        for k in sorted(value):
+            if not isinstance(k, str) or not _ARRAY_KEY_RE.match(k):
+                raise TypeError(f"{where}: array name {k!r} must match [A-Za-z0-9_.-]+")
+            _write_zarr_array(g, k, value[k], f"{where}[{k!r}]")
+    elif kind == "table":
+        import pyarrow as pa
+        import pyarrow.parquet as pq
+
+        if isinstance(value, dict):
+            value = pa.table(value)
+        if not isinstance(value, pa.Table):
+            raise TypeError(f"{where}: expected a pyarrow.Table or dict of columns, got {type(value).__name__}")
+        md = dict(value.schema.metadata or {})
+        md.update({k.encode(): v.encode() for k, v in meta.items()})
+        pq.write_table(value.replace_schema_metadata(md), path, compression="zstd")
+    elif kind == "json":
+        try:
+            text = json.dumps(to_jsonable(value), sort_keys=True, indent=1, allow_nan=True)
+        except TypeError as e:
+            raise TypeError(f"{where}: not JSON-serialisable: {e}") from None
+        path.write_text(text + "\n")
+    elif kind == "dir":
+        if value is not None:
+            raise TypeError(f"{where}: a dir output returns None after writing into ctx.out_dir({name!r})")
+        if not path.is_dir():
+            path.mkdir(parents=True)
+    else:  # pragma: no cover - kinds are validated at declaration
+        raise ValueError(kind)
+
+
+def read_output(store, key: str, name: str, kind: str) -> Any:
+    """What a downstream stage receives for ``key``'s output ``name``."""
+    rel = f"{store.entry_path(key)}/{artifact_relpath(name, kind)}"
+    if kind in ("array", "arrays"):
+        import zarr
+
+        zs = store.zarr_store(rel)
+        if kind == "array":
+            return zarr.open_array(zs, mode="r")
+        g = zarr.open_group(zs, mode="r")
+        return {k: g[k] for k in sorted(g.array_keys())}
+    if kind == "table":
+        import pyarrow.parquet as pq
+
+        with store.fs.open(rel, "rb") as f:
+            return pq.read_table(f)
+    if kind == "json":
+        with store.fs.open(rel, "r") as f:
+            return json.load(f)
+    if kind == "dir":
+        return store.local_dir(rel, key, name)
+    raise ValueError(kind)
+
+
+def summarize(store, key: str, name: str, kind: str) -> str:
+    """One line describing an artifact: shapes/dtypes, rows/columns, sizes."""
+    try:
+        v = read_output(store, key, name, kind)
+    except Exception as e:  # a summary never fails the command
+        return f"unreadable ({type(e).__name__}: {e})"
+    if kind == "array":
+        return f"array shape={tuple(v.shape)} dtype={v.dtype} chunks={tuple(v.chunks)}"
+    if kind == "arrays":
+        return "arrays " + ", ".join(f"{k}: {tuple(a.shape)} {a.dtype}" for k, a in v.items())
+    if kind == "table":
+        md = {k.decode(): val.decode()[:40] for k, val in (v.schema.metadata or {}).items() if k.startswith(b"gscd.")}
+        return f"table rows={v.num_rows} columns=[{', '.join(f'{f.name}:{f.type}' for f in v.schema)}] meta={md}"
+    if kind == "json":
+        text = json.dumps(v)
+        head = list(v)[:8] if isinstance(v, dict) else f"list[{len(v)}]" if isinstance(v, list) else type(v).__name__
+        return f"json {len(text)} bytes, keys={head}"
+    if kind == "dir":
+        files = [p for p in Path(v).rglob("*") if p.is_file()]
+        return f"dir {len(files)} files, {sum(p.stat().st_size for p in files)} bytes"
+    return kind

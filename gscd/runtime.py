@@ -1,0 +1,49 @@
+"""Runtime settings shared by stages: torch thread count and device choice.
+
+torch is never imported here unless a caller asks for a device; ``gscd --help`` stays fast.
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+
+
+def torch_threads() -> int:
+    """Torch intra-op thread count: env ``GSCD_TORCH_THREADS`` (default 1)."""
+    raw = os.environ.get("GSCD_TORCH_THREADS", "1")
+    try:
+        n = int(raw)
+    except ValueError:
+        raise ValueError(f"GSCD_TORCH_THREADS: expected a positive int, got {raw!r}") from None
+    if n < 1:
+        raise ValueError(f"GSCD_TORCH_THREADS: expected a positive int, got {n}")
+    return n
+
+
+def configure_threads(import_torch: bool = False) -> int | None:
+    """Set ``torch.set_num_threads(torch_threads())`` if torch is already imported (or
+    ``import_torch``). Returns the thread count set, or None when torch is not loaded."""
+    if "torch" not in sys.modules and not import_torch:
+        return None
+    import torch
+
+    n = torch_threads()
+    if torch.get_num_threads() != n:
+        torch.set_num_threads(n)
+    return n
+
+
+def choose_device(preference: str = "auto") -> str:
+    """'cuda' when ``preference`` is 'auto' and CUDA is available, else 'cpu'; 'cpu'/'cuda' as asked
+    (ValueError when 'cuda' is asked and not available)."""
+    if preference not in ("auto", "cpu", "cuda"):
+        raise ValueError(f"device: expected 'auto', 'cpu' or 'cuda', got {preference!r}")
+    if preference == "cpu":
+        return "cpu"
+    import torch
+
+    has_cuda = torch.cuda.is_available()
+    if preference == "cuda" and not has_cuda:
+        raise ValueError("device: 'cuda' requested but torch.cuda.is_available() is False")
+    return "cuda" if has_cuda else "cpu"
