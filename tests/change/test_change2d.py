@@ -1,0 +1,150 @@
+"""Known-answer tests of the 2D change-detection functions."""
+
+import cv2
+import numpy as np
+import pytest
+import torch
+
+from gscd.change import change2d as c2
+
+torch.set_num_threads(1)
+
+
+def test_blur_kernel_size_odd():
+    assert c2.blur_kernel_size(640) == 19  # int(19.2) = 19, odd already
+    assert c2.blur_kernel_size(320) == 9
+    assert c2.blur_kernel_size(400) == 13  # 12 -> 13
+    assert c2.blur_kernel_size(10) == 1
+
+
+def test_otsu_bimodal_recovers_changed_region():
+    rng = np.random.default_rng(0)
+    H, W = 120, 160
+    sim = rng.normal(0.9, 0.02, (H, W)).astype(np.float32)
+    truth = np.zeros((H, W), bool)
+    truth[30:70, 50:110] = True
+    sim[truth] = rng.normal(0.3, 0.05, truth.sum())
+    valid = np.ones((H, W), bool)
+    valid[:, :10] = False
+    sim[:, :10] = -1.0  # the warp's empty border must not shift the threshold
+    mask, t = c2.otsu_change_mask(sim, valid)
+    assert 0.45 < t < 0.8
+    assert (mask == (truth & valid)).all()
+    # A ceiling below the changed values keeps nothing.
+    mask2, t2 = c2.otsu_change_mask(sim, valid, ceiling=0.0)
+    assert t2 == 0.0 and not mask2.any()
+
+
+def test_similarity_map_cosine():
+    a = torch.zeros(4, 3, 5)
+    a[0] = 1
+    b = a.clone()
+    b[:, 1, 2] = torch.tensor([0.0, 2.0, 0, 0])  # orthogonal at one pixel
+    b[:, 2, 4] = torch.tensor([-3.0, 0, 0, 0])  # opposite at another
+    s = c2.similarity_map(a, b)
+    assert s.shape == (3, 5) and s.dtype == np.float32
+    assert s[0, 0] == pytest.approx(1) and s[1, 2] == pytest.approx(0) and s[2, 4] == pytest.approx(-1)
+
+
+def test_contour_boxes_and_components():
+    H, W = 100, 200
+    m = np.zeros((H, W), bool)
+    m[10:30, 20:60] = True  # 20 x 40 = 800 px
+    m[50:90, 100:190] = True  # 40 x 90 = 3600 px
+    m[0:3, 0:3] = True  # tiny: dropped
+    boxes = c2.contour_boxes(m, 0.01)
+    np.testing.assert_array_equal(boxes, [[100, 50, 190, 90], [20, 10, 60, 30]])
+    parts = c2.split_components(m, 0.01)
+    assert len(parts) == 2 and parts[0].sum() == 3600 and parts[1].sum() == 800
+    assert (parts[1] == np.pad(np.ones((20, 40), bool), ((10, 70), (20, 140)))).all()
+    assert c2.contour_boxes(np.zeros((H, W), bool)).shape == (0, 4)
+
+
+def test_expand_and_transform_boxes():
+    b = np.array([[10, 20, 30, 60]], np.float32)
+    np.testing.assert_allclose(c2.expand_boxes(b, 0.1, 100, 100), [[8, 16, 32, 64]])
+    np.testing.assert_allclose(c2.expand_boxes(b, 1.0, 70, 100), [[0, 0, 50, 70]])
+    T = np.array([[1, 0, 5.0], [0, 1, -3.0], [0, 0, 1]])
+    np.testing.assert_allclose(c2.transform_boxes(b, T, 100, 100), [[15, 17, 35, 57]])
+
+
+class _StubMatcher:
+    """Matches two images by SIFT (no learned weights) with the Matcher interface."""
+
+    def __init__(self):
+        self.sift = cv2.SIFT_create(2000)
+
+    def extract(self, image, max_keypoints=2048):
+        from gscd.models.features import Features
+
+        kp, desc = self.sift.detectAndCompute(cv2.cvtColor(image, cv2.COLOR_RGB2GRAY), None)
+        pts = np.array([k.pt for k in kp], np.float32).reshape(-1, 2) + 0.5
+        return Features(pts, desc.astype(np.float32), np.ones(len(pts), np.float32))
+
+    def match(self, f0, f1, s0, s1):
+        bf = cv2.BFMatcher(cv2.NORM_L2, crossCheck=True)
+        m = bf.match(f0.descriptors, f1.descriptors)
+        return np.array([[x.queryIdx, x.trainIdx] for x in m], np.int64), np.ones(len(m), np.float32)
+
+
+def _texture(H, W, seed=1):
+    rng = np.random.default_rng(seed)
+    img = cv2.resize((rng.random((H // 6, W // 6, 3)) * 255).astype(np.uint8), (W, H),
+                     interpolation=cv2.INTER_CUBIC)
+    for _ in range(60):
+        cv2.circle(img, tuple(int(v) for v in rng.integers(0, [W, H])), int(rng.integers(3, 12)),
+                   tuple(int(v) for v in rng.integers(0, 255, 3)), -1)
+    return img
+
+
+@pytest.mark.parametrize("matcher", ["sift", "xfeat_lighterglue"])
+def test_prealign_recovers_known_warp(matcher):
+    H, W = 240, 320
+    render = _texture(H, W)
+    # A known homography in the +0.5 convention: capture = render seen through H_cr^-1.
+    H_rc = np.array([[0.98, 0.02, 7.0], [-0.015, 1.01, -5.0], [2e-5, -1e-5, 1.0]])  # render -> capture
+    capture = cv2.warpPerspective(render, c2._UNSHIFT @ H_rc @ c2._SHIFT, (W, H))
+    if matcher == "sift":
+        m = _StubMatcher()
+    else:
+        from gscd.models.features import get_matcher
+
+        m = get_matcher(matcher)
+    warped, valid, Hm, n = c2.prealign_homography(capture, render, m, ransac_px=5)
+    assert n > 50
+    expect = np.linalg.inv(H_rc)
+    pts = np.array([[0.5, 0.5, 1], [W - 0.5, H - 0.5, 1], [W / 2, H / 2, 1], [10, H - 20, 1]])
+    got = pts @ Hm.T
+    want = pts @ expect.T
+    err = np.linalg.norm(got[:, :2] / got[:, 2:] - want[:, :2] / want[:, 2:], axis=1)
+    assert err.max() < 1.0
+    inner = valid.copy()
+    inner = cv2.erode(inner.astype(np.uint8), np.ones((5, 5))).astype(bool)
+    diff = np.abs(warped.astype(int) - render.astype(int)).mean(-1)[inner]
+    assert np.median(diff) < 12
+    assert 0.85 < valid.mean() < 1.0  # the shifted border is invalid
+
+
+def test_detect_changes_finds_moved_object():
+    """Real models: a red disc moves; move-out mask at its old spot, move-in at the new one."""
+    from gscd.models.features import get_matcher
+    from gscd.models.segmenter import get_segmenter
+
+    H, W = 240, 320
+    bg = _texture(H, W, seed=3)
+    bg = cv2.GaussianBlur(bg, (0, 0), 1.0)
+    yy, xx = np.mgrid[:H, :W] + 0.5
+    old = (xx - 90) ** 2 + (yy - 120) ** 2 < 35 ** 2
+    new = (xx - 230) ** 2 + (yy - 110) ** 2 < 35 ** 2
+    render, capture = bg.copy(), bg.copy()
+    render[old] = (220, 30, 30)
+    capture[new] = (220, 30, 30)
+    res = c2.detect_changes(render, capture, get_segmenter(), get_matcher(), c2.Change2dParams())
+    assert res.similarity.shape == (H, W) and res.change_mask.dtype == bool
+    iou = lambda a, b: (a & b).sum() / max((a | b).sum(), 1)
+    assert iou(res.change_mask, old | new) > 0.5
+    assert len(res.move_out_masks) >= 1 and len(res.move_in_masks) >= 1
+    assert max(iou(m, old) for m in res.move_out_masks) > 0.85
+    assert max(iou(m, new) for m in res.move_in_masks) > 0.85
+    union = res.move_out_masks.any(0) | res.move_in_masks.any(0)
+    assert iou(union, old | new) > 0.8
