@@ -27,6 +27,9 @@ class SiftConfig:
     """Most SIFT features kept per image."""
     first_octave: int = -1
     """First SIFT octave; -1 upsamples once, which matters for small (<= 640 px) images."""
+    peak_threshold: float = 0.004
+    """SIFT difference-of-Gaussian peak threshold; below COLMAP's 0.0067 so that 160-320 px
+    renders still give several hundred keypoints."""
     max_ratio: float = 0.8
     """Lowe's ratio test threshold for matching."""
     num_threads: int = 2
@@ -109,6 +112,7 @@ def extract(
     opts.use_gpu = False
     opts.sift.max_num_features = cfg.max_num_features
     opts.sift.first_octave = cfg.first_octave
+    opts.sift.peak_threshold = cfg.peak_threshold
     pycolmap.extract_features(
         database, image_dir, image_names=names, camera_mode=mode, reader_options=reader,
         extraction_options=opts, device=pycolmap.Device.cpu,

@@ -37,6 +37,10 @@ class SfmConfig:
     """An image with fewer SIFT keypoints is called textureless."""
     min_registered_ratio: float = 0.9
     """Fail when the largest model registers fewer than this fraction of the images."""
+    init_min_num_inliers: int = 50
+    """Verified matches the initial image pair needs (COLMAP's 100 is too many for small images)."""
+    abs_pose_min_num_inliers: int = 20
+    """2D-3D inliers a frame needs to register during mapping."""
     seed: int = 0
     """Random seed for pycolmap's RANSAC and mapper."""
 
@@ -114,6 +118,8 @@ def _mapper_options(cfg: SfmConfig, fix_intrinsics: bool):
     o.mapper.abs_pose_refine_focal_length = not fix_intrinsics
     o.mapper.abs_pose_refine_extra_params = False
     o.mapper.random_seed = cfg.seed
+    o.mapper.init_min_num_inliers = cfg.init_min_num_inliers
+    o.mapper.abs_pose_min_num_inliers = cfg.abs_pose_min_num_inliers
     o.triangulation.random_seed = cfg.seed
     return o
 
