@@ -266,3 +266,57 @@ def associate_move_in(observations: list[list[MaskObservation]], params: Associa
         null_cost = np.full(len(groups), 1.0 - params.min_similarity)
         _assign_view(groups, obs, cost, null_cost, params.min_similarity)
     return groups
+
+
+# ----------------------------------------------------------------------------- artifacts
+
+
+def templates_to_arrays(templates: list[Template], prefix: str = "t") -> dict[str, np.ndarray]:
+    """Flatten templates into an `arrays` artifact, keys ``{prefix}{k}.{field}``.
+
+    Fields: ``cloud`` (N, 3) float32 (move-out only), ``keypoints`` (M, 2) float32,
+    ``descriptors`` (M, D) float32, ``points3d`` (M, 3) float32 (move-out only), ``feature_views``
+    (M,) int32 (view of each feature), ``embeddings`` (n_obs, C) float32, ``views`` (n_obs,) int32
+    and ``mask_index`` (n_obs,) int32 (which mask of that view each observation is).
+    """
+    out: dict[str, np.ndarray] = {}
+    for k, t in enumerate(templates):
+        key = f"{prefix}{k}."
+        has_3d = any(o.points3d is not None for o in t.observations)
+        out[key + "keypoints"] = t.keypoints.astype(np.float32)
+        out[key + "descriptors"] = t.descriptors.astype(np.float32)
+        out[key + "feature_views"] = t.feature_views.astype(np.int32)
+        out[key + "embeddings"] = t.embeddings.astype(np.float32)
+        out[key + "views"] = np.array([o.view for o in t.observations], np.int32)
+        out[key + "mask_index"] = np.array([o.mask_index for o in t.observations], np.int32)
+        if has_3d:
+            out[key + "cloud"] = t.cloud.astype(np.float32)
+            out[key + "points3d"] = t.points3d.astype(np.float32)
+    return out
+
+
+def templates_from_arrays(arrays, prefix: str = "t") -> list[Template]:
+    """Inverse of `templates_to_arrays` (clouds are not split back per observation: the whole
+    cloud goes to the first observation). ``arrays`` maps key -> array-like (e.g. zarr arrays)."""
+    keys = set(arrays.keys())
+    n = 0
+    while f"{prefix}{n}.views" in keys:
+        n += 1
+    out = []
+    for k in range(n):
+        key = f"{prefix}{k}."
+        get = lambda f: np.asarray(arrays[key + f]) if key + f in keys else None  # noqa: E731
+        kp, desc, fv, embs = get("keypoints"), get("descriptors"), get("feature_views"), get("embeddings")
+        pts, cloud, views, midx = get("points3d"), get("cloud"), get("views"), get("mask_index")
+        if any(a is None for a in (kp, desc, fv, embs)):
+            raise ValueError(f"templates artifact: {key}* is missing one of keypoints/descriptors/feature_views/embeddings")
+        obs = []
+        for i, (v, j) in enumerate(zip(views.tolist(), midx.tolist())):
+            sel = fv == v
+            obs.append(MaskObservation(
+                v, j, embs[i], kp[sel], desc[sel],
+                cloud=(cloud.astype(np.float64) if i == 0 else np.zeros((0, 3))) if cloud is not None else None,
+                points3d=pts[sel].astype(np.float64) if pts is not None else None,
+            ))
+        out.append(Template(obs))
+    return out

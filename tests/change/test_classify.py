@@ -12,6 +12,8 @@ from gscd.change.associate import (
     associate_move_out,
     move_in_observation,
     move_out_observation,
+    templates_from_arrays,
+    templates_to_arrays,
 )
 from gscd.change.classify import ClassifyParams, classify_changes, objects_table, read_objects
 
@@ -119,6 +121,17 @@ def test_moved_removed_inserted(backend):
     back = read_objects(table)
     np.testing.assert_allclose(back[0].dT, moved.dT)
     assert [o.cls for o in back] == ["moved", "removed", "inserted"]
+
+
+def test_templates_survive_the_arrays_artifact():
+    w2c, templates, groups, X1 = scene()
+    ts = templates_from_arrays(templates_to_arrays(templates, "t"), "t")
+    gs = templates_from_arrays(templates_to_arrays(groups, "g"), "g")
+    assert [t.views for t in ts] == [t.views for t in templates] and len(gs) == 3
+    np.testing.assert_array_equal(gs[0].observations[2].keypoints, groups[0].observations[2].keypoints)
+    objects, _ = classify_changes(ts, gs, np.stack([K1] * 4), w2c, (H, W), ClassifyParams())
+    assert [o.cls for o in objects] == ["moved", "removed", "inserted"]
+    check_moved(objects[0], w2c, X1)
 
 
 def test_inserted_min_view_fraction_zero_reports_spurious():

@@ -1,0 +1,86 @@
+"""Stage `classify`: moved / removed / inserted objects and initial pose changes (steps 6, 8)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Literal
+
+import numpy as np
+
+from gscd.engine import Ctx, InputError, stage
+
+
+@dataclass
+class ClassifyStageParams:
+    pnp_max_error_px: float = 12.0
+    """RANSAC-PnP inlier threshold in pixels."""
+    min_inliers: int = 4
+    """PnP with fewer inliers counts as failed (removed / inserted rules)."""
+    pnp_backend: Literal["pycolmap", "opencv"] = "pycolmap"
+    """RANSAC-PnP implementation."""
+    inserted_min_view_fraction: float = 0.25
+    """A move-in group is reported as inserted only if seen in more than this fraction of views."""
+    matcher: Literal["xfeat_lighterglue", "aliked_lightglue"] = "xfeat_lighterglue"
+    """Must be the matcher `associate` extracted the features with."""
+    seed: int = 0
+    """RANSAC seed."""
+
+
+def learned_matcher(name: str):
+    """A `gscd.change.classify.Matcher` backed by `gscd.models.features` (LightGlue)."""
+    from gscd.models.features import Features, get_matcher
+
+    m = get_matcher(name)
+
+    def match(kpts0, desc0, size0, kpts1, desc1, size1):
+        f0 = Features(np.asarray(kpts0, np.float32), np.asarray(desc0, np.float32), np.ones(len(kpts0), np.float32))
+        f1 = Features(np.asarray(kpts1, np.float32), np.asarray(desc1, np.float32), np.ones(len(kpts1), np.float32))
+        return m.match(f0, f1, tuple(size0), tuple(size1))[0]
+
+    return match
+
+
+@stage(
+    name="classify",
+    version="1",
+    params=ClassifyStageParams,
+    inputs={"templates": "associate.templates", "move_in_groups": "associate.move_in_groups",
+            "post_cameras": "localize.cameras"},
+    outputs={"objects": "table", "pnp": "table", "stats": "json"},
+    env=("torch_threads",),
+)
+def classify(ctx: Ctx, params: ClassifyStageParams, templates, move_in_groups, post_cameras) -> dict:
+    import pyarrow as pa
+
+    from gscd.change.associate import templates_from_arrays
+    from gscd.change.classify import ClassifyParams, classify_changes, objects_table
+    from stages.associate import detection_cameras
+
+    if params.min_inliers < 4:
+        raise InputError(f"classify.min_inliers: {params.min_inliers}; PnP needs at least 4")
+    if params.pnp_max_error_px <= 0:
+        raise InputError(f"classify.pnp_max_error_px: {params.pnp_max_error_px} must be > 0")
+    from gscd.cameras import CameraSet
+
+    n = sum(s == "det" for s in CameraSet.from_table(post_cameras).split)
+    cams, _ = detection_cameras(post_cameras, n, "localize.cameras")
+    if len(set(zip(cams.width.tolist(), cams.height.tolist()))) != 1:
+        raise InputError("localize.cameras: detection views of different image sizes are not supported")
+    size = (int(cams.height[0]), int(cams.width[0]))
+    try:
+        ts = templates_from_arrays(templates, "t")
+        gs = templates_from_arrays(move_in_groups, "g")
+    except ValueError as e:
+        raise InputError(str(e)) from None
+    lib = ClassifyParams(params.pnp_max_error_px, params.min_inliers, params.pnp_backend,
+                         params.inserted_min_view_fraction, params.seed)
+    objects, pairs = classify_changes(ts, gs, cams.K, cams.w2c, size, lib, learned_matcher(params.matcher), n)
+    for o in objects:
+        ctx.log(f"{o.cls}: template {o.template}, move-in group {o.move_in_group}, {o.inliers} inliers, views {o.views}")
+    pnp = pa.table({
+        "template": [p.template for p in pairs], "move_in_group": [p.group for p in pairs],
+        "view": [p.view for p in pairs], "matches": [p.num_matches for p in pairs],
+        "inliers": [p.num_inliers for p in pairs], "success": [p.cam_from_old is not None for p in pairs],
+    })
+    counts = {c: sum(o.cls == c for o in objects) for c in ("moved", "removed", "inserted")}
+    return {"objects": objects_table(objects), "pnp": pnp, "stats": {"n_views": n, **counts}}
