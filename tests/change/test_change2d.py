@@ -125,26 +125,44 @@ def test_prealign_recovers_known_warp(matcher):
     assert 0.85 < valid.mean() < 1.0  # the shifted border is invalid
 
 
-def test_detect_changes_finds_moved_object():
-    """Real models: a red disc moves; move-out mask at its old spot, move-in at the new one."""
-    from gscd.models.features import get_matcher
-    from gscd.models.segmenter import get_segmenter
+class _Ctx:
+    def progress(self, it, total=None, desc=""):
+        return it
+
+    def log(self, msg):
+        pass
+
+
+def test_change2d_stage_finds_moved_object():
+    """Real models through the change2d stage: a red disc moves; a move-out mask at its old spot
+    (on the render), a move-in mask at the new one (on the capture), a consistent mask table."""
+    from gscd.cameras import CameraSet
+    from stages.change2d import Change2dStageParams, change2d
 
     H, W = 240, 320
-    bg = _texture(H, W, seed=3)
-    bg = cv2.GaussianBlur(bg, (0, 0), 1.0)
+    bg = cv2.GaussianBlur(_texture(H, W, seed=3), (0, 0), 1.0)
     yy, xx = np.mgrid[:H, :W] + 0.5
     old = (xx - 90) ** 2 + (yy - 120) ** 2 < 35 ** 2
     new = (xx - 230) ** 2 + (yy - 110) ** 2 < 35 ** 2
     render, capture = bg.copy(), bg.copy()
     render[old] = (220, 30, 30)
     capture[new] = (220, 30, 30)
-    res = c2.detect_changes(render, capture, get_segmenter(), get_matcher(), c2.Change2dParams())
-    assert res.similarity.shape == (H, W) and res.change_mask.dtype == bool
+    K = np.array([[300, 0, W / 2], [0, 300, H / 2], [0, 0, 1.0]])
+    cams = CameraSet(["rgb_new/a.png", "rgb_new/b.png"], [W, W], [H, H], [K, K], [np.eye(4)] * 2,
+                     [True, True], split=["eval", "det"])
+    post = np.stack([bg, capture])
+    out = change2d(_Ctx(), Change2dStageParams(), render[None], post, cams.to_table())
+    assert out["similarity"].shape == (1, H, W) and out["change_mask"].dtype == np.uint8
     iou = lambda a, b: (a & b).sum() / max((a | b).sum(), 1)
-    assert iou(res.change_mask, old | new) > 0.5
-    assert len(res.move_out_masks) >= 1 and len(res.move_in_masks) >= 1
-    assert max(iou(m, old) for m in res.move_out_masks) > 0.85
-    assert max(iou(m, new) for m in res.move_in_masks) > 0.85
-    union = res.move_out_masks.any(0) | res.move_in_masks.any(0)
-    assert iou(union, old | new) > 0.8
+    assert iou(out["change_mask"][0].astype(bool), old | new) > 0.5
+    t = out["masks"].to_pydict()
+    mo, mi = out["move_out"].astype(bool), out["move_in"].astype(bool)
+    assert len(t["index"]) == len(mo) + len(mi) and len(mo) >= 1 and len(mi) >= 1
+    assert set(t["frame"]) == {1} and all(s > 0.95 for s in t["score"])
+    assert max(iou(m, old) for m in mo) > 0.85
+    assert max(iou(m, new) for m in mi) > 0.85
+    assert iou(mo.any(0) | mi.any(0), old | new) > 0.8
+    for i, kind, x1, y1, x2, y2 in zip(t["index"], t["kind"], t["x1"], t["y1"], t["x2"], t["y2"]):
+        ys, xs = np.nonzero((mo if kind == "move_out" else mi)[i])
+        assert (x1, y1, x2, y2) == (xs.min(), ys.min(), xs.max() + 1, ys.max() + 1)
+    assert out["boxes"].num_rows == out["stats"]["views"][0]["n_boxes"] >= 1
