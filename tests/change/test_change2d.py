@@ -166,3 +166,30 @@ def test_change2d_stage_finds_moved_object():
         ys, xs = np.nonzero((mo if kind == "move_out" else mi)[i])
         assert (x1, y1, x2, y2) == (xs.min(), ys.min(), xs.max() + 1, ys.max() + 1)
     assert out["boxes"].num_rows == out["stats"]["views"][0]["n_boxes"] >= 1
+
+
+def test_render_post_depth_and_empty_pixels():
+    """One opaque Gaussian in front of a det camera: its colour and depth in the centre; pixels
+    with alpha ~ 0 get the image's maximum depth; only 'det' rows are rendered."""
+    from gscd.cameras import CameraSet
+    from gscd.splat.model import rgb_to_sh_dc
+    from stages.render_post import RenderPostParams, render_post
+
+    H, W = 48, 64
+    K = np.array([[60, 0, W / 2], [0, 60, H / 2], [0, 0, 1.0]])
+    w2c = np.eye(4)
+    model = {
+        "means": np.array([[0.0, 0.0, 2.0], [0.3, 0.0, 3.0]], np.float32),
+        "quats": np.array([[1.0, 0, 0, 0]] * 2, np.float32),
+        "log_scales": np.log(np.array([[0.2, 0.2, 0.01], [0.05, 0.05, 0.05]], np.float32)),
+        "logit_opacities": np.array([8.0, 8.0], np.float32),
+        "sh": rgb_to_sh_dc(torch.tensor([[0.8, 0.2, 0.1], [0.1, 0.9, 0.1]])).numpy()[:, None, :].astype(np.float32),
+    }
+    cams = CameraSet(["a", "b"], [W, W], [H, H], [K, K], [w2c, w2c], [True, True], split=["eval", "det"])
+    out = render_post(_Ctx(), RenderPostParams(backend="torch"), model, cams.to_table())
+    rgb, depth, alpha = out["rgb"], out["depth"], out["alpha"]
+    assert rgb.shape == (1, H, W, 3) and depth.shape == alpha.shape == (1, H, W)
+    np.testing.assert_allclose(rgb[0, H // 2, W // 2], [204, 51, 26], atol=3)
+    assert abs(depth[0, H // 2, W // 2] - 2.0) < 0.02 and alpha[0, H // 2, W // 2] > 0.99
+    empty = alpha[0] < 1e-4
+    assert empty[0, 0] and np.all(depth[0][empty] == depth[0][~empty].max())
