@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import re
 from dataclasses import dataclass
 from typing import Literal
 
@@ -48,37 +47,25 @@ class AssociateParams:
     """Seed of the embedding sampling."""
 
 
-def masks_per_view(value, n_views: int, what: str) -> list[np.ndarray]:
-    """change2d's masks -> per view a (K, H, W) bool stack.
+def masks_per_view(stack, table, kind: str, n_views: int) -> list[np.ndarray]:
+    """change2d's mask stack (Nm, H, W) + its ``masks`` table -> per view a (K, H, W) bool stack.
 
-    Accepts an `arrays` mapping keyed by view (any key ending in the view index, e.g. ``v3`` or
-    ``3``, value (K, H, W)), an `array` (Nd, K, H, W) with empty masks as padding, or an `array`
-    (Nd, H, W) label map (0 = none, k = mask k).
+    Row ``index`` of the table (with ``kind`` = 'move_out' / 'move_in') describes ``stack[index]``
+    and names its detection ``view``; masks keep the table's order within a view.
     """
-    if hasattr(value, "keys") and not hasattr(value, "shape"):
-        by_view: dict[int, np.ndarray] = {}
-        for key in value.keys():
-            m = re.search(r"(\d+)$", key)
-            if not m:
-                raise InputError(f"{what}: key {key!r} does not end in a view index")
-            by_view[int(m.group(1))] = np.asarray(value[key]).astype(bool)
-        if by_view and max(by_view) >= n_views:
-            raise InputError(f"{what}: view {max(by_view)} but only {n_views} detection views")
-        out = []
-        for v in range(n_views):
-            a = by_view.get(v)
-            out.append(a.reshape(-1, *a.shape[-2:]) if a is not None else None)
-        shape = next((a.shape[-2:] for a in out if a is not None), (0, 0))
-        return [a if a is not None else np.zeros((0, *shape), bool) for a in out]
-    a = np.asarray(value)
-    if len(a) != n_views:
-        raise InputError(f"{what}: {len(a)} frames but {n_views} detection views")
-    if a.ndim == 4:
-        return [s[s.reshape(len(s), -1).any(1)].astype(bool) for s in a]
-    if a.ndim == 3:
-        return [np.stack([lab == k for k in range(1, int(lab.max()) + 1)]) if lab.max() > 0
-                else np.zeros((0, *lab.shape), bool) for lab in a]
-    raise InputError(f"{what}: expected (Nd, K, H, W) masks or (Nd, H, W) labels, got shape {a.shape}")
+    need = {"index", "view", "kind"}
+    if not need <= set(table.column_names):
+        raise InputError(f"change2d.masks: missing column(s) {sorted(need - set(table.column_names))}")
+    d = table.to_pydict()
+    rows = [(v, i) for v, i, k in zip(d["view"], d["index"], d["kind"]) if k == kind]
+    if rows and (max(i for _, i in rows) >= len(stack) or max(v for v, _ in rows) >= n_views):
+        raise InputError(f"change2d.masks: {kind} rows point past the {len(stack)} masks / {n_views} views")
+    shape = tuple(stack.shape[1:])
+    out = []
+    for view in range(n_views):
+        idx = [i for v, i in rows if v == view]
+        out.append(np.stack([np.asarray(stack[i]) != 0 for i in idx]) if idx else np.zeros((0, *shape), bool))
+    return out
 
 
 def detection_cameras(cameras_table, n_views: int, what: str):
@@ -101,6 +88,7 @@ def detection_cameras(cameras_table, n_views: int, what: str):
     inputs={
         "move_out": "change2d.move_out",
         "move_in": "change2d.move_in",
+        "masks": "change2d.masks",
         "render_rgb": "render_post.rgb",
         "render_depth": "render_post.depth",
         "render_alpha": "render_post.alpha",
@@ -110,7 +98,7 @@ def detection_cameras(cameras_table, n_views: int, what: str):
     outputs={"templates": "arrays", "move_in_groups": "arrays", "observations": "table", "stats": "json"},
     env=("torch_threads",),
 )
-def associate(ctx: Ctx, params: AssociateParams, move_out, move_in, render_rgb, render_depth, render_alpha,
+def associate(ctx: Ctx, params: AssociateParams, move_out, move_in, masks, render_rgb, render_depth, render_alpha,
               post_images, post_cameras) -> dict:
     import pyarrow as pa
 
@@ -129,8 +117,8 @@ def associate(ctx: Ctx, params: AssociateParams, move_out, move_in, render_rgb, 
     cams, det = detection_cameras(post_cameras, n, "localize.cameras")
     if len(post_images) < max(det) + 1:
         raise InputError(f"ingest.post_images: {len(post_images)} images, camera table has {max(det) + 1}")
-    outs = masks_per_view(move_out, n, "change2d.move_out")
-    ins = masks_per_view(move_in, n, "change2d.move_in")
+    outs = masks_per_view(move_out, masks, "move_out", n)
+    ins = masks_per_view(move_in, masks, "move_in", n)
     lib = AssociationParams(params.cloud_distance, params.min_similarity, params.min_view_fraction,
                             params.cloud_percentile, params.mask_embedding, params.embedding_samples,
                             seed=params.seed)
@@ -147,7 +135,7 @@ def associate(ctx: Ctx, params: AssociateParams, move_out, move_in, render_rgb, 
     for v in ctx.progress(range(n), desc="associate: masks"):
         rgb, capture = np.asarray(render_rgb[v]), np.asarray(post_images[det[v]])
         depth, alpha = np.asarray(render_depth[v]), np.asarray(render_alpha[v])
-        if outs[v].shape[1:] != depth.shape or ins[v].shape[1:] not in (depth.shape, (0, 0)):
+        if outs[v].shape[1:] != depth.shape or ins[v].shape[1:] != depth.shape:
             raise InputError(f"change2d masks of view {v}: shape {outs[v].shape[1:]} differs from depth {depth.shape}")
         row = []
         if len(outs[v]):
