@@ -109,8 +109,23 @@ def sleeper(ctx: Ctx, params: SleepParams, x) -> dict:
     marker = os.environ.get("GSCD_TOY_STARTED")
     if marker:
         open(marker, "w").close()
-    time.sleep(params.seconds)
+    # The real sleep may come from env GSCD_TOY_SLEEP so a rerun can have the same key but be fast.
+    time.sleep(float(os.environ.get("GSCD_TOY_SLEEP", params.seconds)))
     return {"done": {"slept": params.seconds}}
+
+
+@dataclass
+class SynthParams:
+    n: int = 3
+    """Number of values written to the synthesised scene's values.txt."""
+
+
+@stage(name="synth", version="1", params=SynthParams, outputs={"scene": "dir"})
+def synth(ctx: Ctx, params: SynthParams) -> dict:
+    _count(ctx)
+    assert ctx.scene.path is None
+    (ctx.out_dir("scene") / "values.txt").write_text("\n".join(str(i + 1) for i in range(params.n)) + "\n")
+    return {}
 
 
 @exporter("double", "out")

@@ -1,0 +1,3 @@
+from gscd.cli import app
+
+app(prog_name="gscd")
