@@ -1,0 +1,162 @@
+"""Stage ``train``: the pre-change 3DGS model (method step 2), trained on the pre views or
+imported from a 3DGS PLY (``source``)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from gscd.engine import Ctx, InputError, env_fact, exporter, stage
+
+
+@dataclass
+class TrainParams:
+    iterations: int = 3000
+    """Optimisation steps, one training view each (reference recipe: 30000)."""
+    resolution_scale: float = 0.5
+    """Train and evaluate at this fraction of the input resolution (0.5: 320x240 -> 160x120)."""
+    sh_degree: int = 3
+    """Largest spherical-harmonic colour degree (0..3); bands are enabled progressively."""
+    max_gaussians: int = 60_000
+    """Cap on the Gaussian count during densification (0: none); bounds CPU time."""
+    n_random: int = 20_000
+    """Gaussians of the random initialisation, used when ``sfm.points`` is empty."""
+    holdout_every: int = 8
+    """Every k-th pre view (0, k, 2k, ...) is not trained on and gives the held-out PSNR (0: none)."""
+    background: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    """Background colour behind the Gaussians, RGB in [0, 1]."""
+    backend: str = "auto"
+    """Renderer backend: 'auto', 'cpu', 'torch' or 'gsplat'."""
+    log_every: int = 50
+    """A training-log row every this many steps."""
+    seed: int = 0
+    """Seed of the initialisation, the view order and the split samples."""
+    source: str = ""
+    """Import this model instead of training: a 3DGS PLY (INRIA layout, in the frame of
+    ``sfm.cameras``); absolute, or relative to the scene folder. Empty: train."""
+
+
+_TRAIN_FIELDS = ("iterations", "resolution_scale", "sh_degree", "max_gaussians", "n_random", "holdout_every",
+                 "background", "backend", "log_every", "seed")
+
+
+@env_fact("renderer")
+def renderer_backend() -> str:
+    """The renderer backend an 'auto' request resolves to on this machine (cpu / torch / gsplat)."""
+    from gscd.runtime import choose_device
+    from gscd.splat.render import resolve_backend
+
+    return resolve_backend("auto", choose_device("auto"))
+
+
+def _load_ply(path: Path) -> dict[str, np.ndarray]:
+    from gscd.splat.ply import read_ply
+
+    return read_ply(path)
+
+
+# Model importers by file suffix; a nerfstudio checkpoint loader (issue 9) registers ".ckpt" here.
+MODEL_IMPORTERS = {".ply": _load_ply}
+
+
+def import_model(source: str, scene_path: Path | None) -> dict[str, np.ndarray]:
+    """`model` arrays from a model file (``MODEL_IMPORTERS`` by suffix). Raises InputError."""
+    path = Path(source).expanduser()
+    if not path.is_absolute() and scene_path is not None:
+        path = Path(scene_path) / path
+    if not path.is_file():
+        raise InputError(f"train.source: model file {str(path)!r} not found")
+    loader = MODEL_IMPORTERS.get(path.suffix.lower())
+    if loader is None:
+        raise InputError(f"train.source: {path.name!r} has an unknown model format; expected one of "
+                         f"{sorted(MODEL_IMPORTERS)}")
+    try:
+        return loader(path)
+    except ValueError as e:
+        raise InputError(f"train.source: {e}") from None
+
+
+def _init_points(points) -> tuple[np.ndarray | None, np.ndarray | None]:
+    """sfm.points table (x y z r g b ...) -> (xyz (M,3), rgb (M,3) uint8) or (None, None) when empty."""
+    missing = [c for c in ("x", "y", "z", "r", "g", "b") if c not in points.column_names]
+    if missing:
+        raise InputError(f"sfm.points: missing column(s) {missing}; expected x y z r g b")
+    if points.num_rows < 2:
+        return None, None
+    xyz = np.stack([points.column(c).to_numpy().astype(np.float64) for c in "xyz"], 1)
+    rgb = np.stack([points.column(c).to_numpy() for c in "rgb"], 1).astype(np.float64)
+    if rgb.max() > 1.0:  # 0..255 colours (COLMAP)
+        rgb = rgb / 255.0
+    return xyz, np.clip(rgb, 0.0, 1.0)
+
+
+@stage(
+    name="train",
+    version="1",
+    params=TrainParams,
+    inputs={"cameras": "sfm.cameras", "points": "sfm.points", "images": "ingest.pre_images"},
+    outputs={"model": "arrays", "log": "table", "metrics": "json"},
+    env=("torch_threads", "renderer"),
+)
+def train(ctx: Ctx, params: TrainParams, cameras, points, images) -> dict:
+    import pyarrow as pa
+
+    from gscd.cameras import CameraSet
+    from gscd.runtime import configure_threads
+    from gscd.splat.model import Gaussians
+    from gscd.splat.train import TrainConfig, evaluate, prepare_views, split_holdout, train_gaussians
+
+    configure_threads(import_torch=True)
+    try:
+        cams = CameraSet.from_table(cameras)
+        config = TrainConfig(**{k: getattr(params, k) for k in _TRAIN_FIELDS})
+    except ValueError as e:
+        raise InputError(f"train: {e}") from None
+    if len(images) != len(cams):
+        raise InputError(f"ingest.pre_images: {len(images)} frames but sfm.cameras has {len(cams)} rows")
+
+    if params.source:
+        scene_path = getattr(ctx.scene, "path", None)
+        arrays = import_model(params.source, scene_path)
+        model = Gaussians.from_arrays(arrays)
+        ctx.log(f"imported {len(model)} Gaussians (SH degree {model.sh_degree}) from {params.source}")
+        imgs, viewmats, Ks, w, h = prepare_views(images, cams, config.resolution_scale)
+        _, held = split_holdout(len(cams), config.holdout_every)
+        held = held if len(held) else np.arange(len(cams))
+        ev = evaluate(model, imgs[held], viewmats[held], Ks[held], w, h, config.background, config.backend)
+        metrics = {"source": str(params.source), "holdout_psnr": ev["psnr"], "holdout_ssim": ev["ssim"],
+                   "holdout_psnr_views": ev["psnr_views"], "n_gaussians": len(model), "width": w, "height": h}
+        return {"model": model.to_arrays(), "log": pa.table({"step": pa.array([], pa.int64())}), "metrics": metrics}
+
+    xyz, rgb = _init_points(points)
+    if xyz is None:
+        ctx.log(f"sfm.points is empty: random initialisation with {params.n_random} Gaussians")
+
+    def on_log(row: dict) -> None:
+        if row["step"] % (params.log_every * 10) == 0 or row["step"] == params.iterations - 1:
+            ctx.log(f"step {row['step']}: loss {row['loss']:.4f}, PSNR {row['psnr']:.2f} dB, "
+                    f"{row['n_gaussians']} Gaussians")
+
+    try:
+        model, log, metrics = train_gaussians(images, cams, xyz, rgb, config, progress=ctx.progress, on_log=on_log)
+    except ValueError as e:
+        raise InputError(f"train: {e}") from None
+    ctx.log(f"held-out PSNR {metrics['holdout_psnr']:.2f} dB on {metrics['n_holdout_views']} views, "
+            f"{metrics['n_gaussians']} Gaussians, {metrics['train_seconds']:.0f} s" if metrics["holdout_psnr"]
+            is not None else f"trained {metrics['n_gaussians']} Gaussians (no held-out views)")
+    table = pa.table({k: [row[k] for row in log] for k in log[0]}, metadata={"gscd.schema": "gscd.train_log"})
+    return {"model": model.to_arrays(), "log": table, "metrics": metrics}
+
+
+@exporter("train", "model")
+def export_model_ply(value, out_path: Path) -> list[Path]:
+    """Write the `model` arrays as a 3DGS PLY (INRIA layout) at ``out_path``."""
+    from gscd.splat.ply import write_ply
+
+    out_path = Path(out_path)
+    if out_path.suffix.lower() != ".ply":
+        raise InputError(f"export train.model: expected a .ply output path, got {out_path.name!r}")
+    return [write_ply(out_path, {k: np.asarray(value[k]) for k in value})]
+

@@ -1,0 +1,87 @@
+"""3DGS training on a toy scene with known truth: views rendered from a ground-truth Gaussian
+model, training from perturbed points; loss must fall and held-out PSNR must rise."""
+
+import numpy as np
+import pytest
+import torch
+
+from gscd.cameras import CameraSet, make_K
+from gscd.splat.model import Gaussians, render
+from gscd.splat.train import TrainConfig, prepare_views, split_holdout, train_gaussians
+
+
+def _look_at(eye, target=(0.0, 0.0, 0.0), up=(0.0, 0.0, 1.0)):
+    eye = np.asarray(eye, float)
+    f = np.asarray(target) - eye
+    f /= np.linalg.norm(f)
+    r = np.cross(f, up)
+    r /= np.linalg.norm(r)
+    R = np.stack([r, np.cross(f, r), f])  # OpenCV: x right, y down, z forward
+    T = np.eye(4)
+    T[:3, :3], T[:3, 3] = R, -R @ eye
+    return T
+
+
+def toy_scene(n=300, views=12, W=48, H=36, seed=0, backend="auto"):
+    rng = np.random.default_rng(seed)
+    xyz = rng.uniform(-1, 1, (n, 3)) * [1.0, 1.0, 0.3]
+    colors = rng.random((n, 3))
+    gt = Gaussians.from_points(xyz, colors, sh_degree=0, init_opacity=0.8, seed=1)
+    angles = np.linspace(0, 2 * np.pi, views, endpoint=False)
+    w2c = np.stack([_look_at([3 * np.cos(a), 3 * np.sin(a), 1.5]) for a in angles])
+    K = make_K(45.0, 45.0, W / 2, H / 2)
+    cams = CameraSet(names=[f"rgb/{i:05d}.png" for i in range(views)], width=[W] * views, height=[H] * views,
+                     K=[K] * views, w2c=w2c, has_pose=[True] * views)
+    with torch.no_grad():
+        rgb, _, _ = render(gt, torch.tensor(w2c, dtype=torch.float32),
+                           torch.tensor(K, dtype=torch.float32)[None].repeat(views, 1, 1), W, H, backend=backend)
+    images = (rgb.clamp(0, 1).numpy() * 255).round().astype(np.uint8)
+    return images, cams, xyz, colors, rng
+
+
+def test_holdout_split_and_resize():
+    train, held = split_holdout(10, 4)
+    assert held.tolist() == [0, 4, 8] and train.tolist() == [1, 2, 3, 5, 6, 7, 9]
+    assert split_holdout(3, 0)[1].size == 0
+    images = np.zeros((2, 36, 48, 3), np.uint8)
+    cams = CameraSet(names=["a", "b"], width=[48, 48], height=[36, 36], K=[make_K(40, 41, 24, 18)] * 2,
+                     w2c=[np.eye(4)] * 2, has_pose=[True, True])
+    imgs, viewmats, Ks, w, h = prepare_views(images, cams, 0.5)
+    assert (w, h) == (24, 18) and imgs.shape == (2, 18, 24, 3)
+    torch.testing.assert_close(Ks[0], torch.tensor([[20.0, 0, 12], [0, 20.5, 9], [0, 0, 1]]))
+    with pytest.raises(ValueError, match="no pose"):
+        cams.has_pose[1] = False
+        prepare_views(images, cams, 1.0)
+    with pytest.raises(ValueError, match="holdout_every"):
+        TrainConfig(holdout_every=1)
+
+
+def test_training_reduces_loss_and_raises_heldout_psnr():
+    images, cams, xyz, gt_colors, rng = toy_scene()
+    init = xyz + rng.normal(0, 0.05, xyz.shape)  # perturbed positions and colours, opacity 0.1 (truth 0.8)
+    init_rgb = np.clip(gt_colors + rng.normal(0, 0.15, gt_colors.shape), 0, 1)
+    cfg = TrainConfig(iterations=100, resolution_scale=1.0, sh_degree=1, holdout_every=4, log_every=10,
+                      refine_stop=0, seed=0)
+    model, log, metrics = train_gaussians(images, cams, init, init_rgb, cfg)
+    assert metrics["n_holdout_views"] == 3 and metrics["n_train_views"] == 9
+    assert metrics["holdout_views"] == ["rgb/00000.png", "rgb/00004.png", "rgb/00008.png"]
+    first = np.mean([r["loss"] for r in log[:2]])
+    last = np.mean([r["loss"] for r in log[-2:]])
+    assert last < 0.4 * first, (first, last)
+    assert metrics["holdout_psnr"] > metrics["holdout_psnr_init"] + 8.0, metrics
+    assert metrics["holdout_psnr"] > 25.0, metrics
+    assert len(model) == metrics["n_gaussians"] == len(xyz) and model.sh.shape[1:] == (4, 3)
+    assert log[-1]["step"] == 99 and log[-1]["sh_degree"] == 1
+
+
+def test_training_is_deterministic_and_random_init_works():
+    images, cams, _, _, _ = toy_scene(views=8)
+    cfg = TrainConfig(iterations=8, resolution_scale=0.5, sh_degree=0, holdout_every=4, n_random=200,
+                      refine_start=2, refine_every=3, refine_stop=8, reset_every=1000, seed=3)
+    a, log_a, m_a = train_gaussians(images, cams, None, None, cfg)
+    b, log_b, _ = train_gaussians(images, cams, None, None, cfg)
+    assert m_a["init"] == "random" and m_a["n_initial"] == 200 and (m_a["width"], m_a["height"]) == (24, 18)
+    for k, v in a.to_arrays().items():
+        assert v.tobytes() == b.to_arrays()[k].tobytes(), k
+    assert [r["loss"] for r in log_a] == [r["loss"] for r in log_b]
+    assert m_a["cloned"] + m_a["split"] > 0  # densification ran (steps 3 and 6)
