@@ -59,7 +59,8 @@ def run_dask(engine: Engine, config: dict, run: set[str], lookup: set[str], sche
     if scheduler:
         client = Client(scheduler)
     else:
-        cluster = LocalCluster(n_workers=1, threads_per_worker=max(1, jobs), processes=False, host="127.0.0.1",
+        # processes=False: in-process workers on the inproc transport (no sockets at all).
+        cluster = LocalCluster(n_workers=1, threads_per_worker=max(1, jobs), processes=False,
                                dashboard_address=None, resources=resources or None)
         client = Client(cluster)
     try:

@@ -70,7 +70,8 @@ class ClipParams:
     """'clip' or 'fail' (raises a RuntimeError: a stage failure)."""
 
 
-@stage(name="clip", version="1", params=ClipParams, inputs={"x": "double.out"}, outputs={"out": "array", "stats": "arrays"})
+@stage(name="clip", version="1", params=ClipParams, inputs={"x": "double.out"}, outputs={"out": "array", "stats": "arrays"},
+       resources={"TOYRES": 1})  # a dask worker resource: the LocalCluster must advertise it
 def clip(ctx: Ctx, params: ClipParams, x) -> dict:
     _count(ctx)
     if params.mode == "fail":
