@@ -1,0 +1,210 @@
+"""Global pose refinement by analysis-by-synthesis (paper IV.G, method step 9).
+
+The Gaussians inside each object's 3D mask are moved by the object's pose change; every Gaussian
+parameter is frozen; a 6-DoF update per object and per post-change camera is optimised so the
+renders match the captured post images, outside the objects' old-location (move-out) masks,
+whose content the pre-change model never saw. ``refine_cameras`` is the camera-only variant the
+authors run on the evaluation views before projecting masks.
+
+Parametrisation (gscd.splat.transforms twists ``xi = (v, w)``):
+- object k: ``dT_k = C_k exp(xi_k) C_k^-1 dT0_k`` with ``C_k`` the translation to the object's
+  moved centroid, so rotation updates turn the object about itself instead of the world origin;
+- camera c: ``w2c_c = exp(xi_c) w2c0_c`` (a perturbation in the camera's own frame).
+One epoch is one Adam step per view (in a seeded random order); the epoch's loss is the mean
+of its per-view losses, and the parameters of the best epoch are returned.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Sequence
+
+import numpy as np
+import torch
+
+from gscd.splat.losses import photometric_loss
+from gscd.splat.model import Gaussians, render
+from gscd.splat.transforms import apply_rigid, se3_exp
+
+
+@dataclass
+class RefineParams:
+    lr: float = 1e-3
+    """Adam learning rate of the twists (the authors' ``pose_refine_lr``)."""
+    epochs: int = 50
+    """Largest number of epochs (``pose_refine_epochs``)."""
+    patience: int = 20
+    """Stop after this many epochs without a lower epoch loss (``pose_refine_patience``)."""
+    ssim_lambda: float = 0.2
+    """Loss = (1 - l) L1 + l (1 - SSIM)."""
+    refine_objects: bool = True
+    """Optimise the objects' pose changes."""
+    refine_cameras: bool = True
+    """Optimise the cameras."""
+    backend: str = "auto"
+    """Renderer backend (gscd.splat.render.rasterize)."""
+    sh_degree: int | None = None
+    """SH bands to render with (None: all the model holds)."""
+    seed: int = 0
+    """Seed of the per-epoch view order."""
+
+
+@dataclass
+class RefineResult:
+    dTs: np.ndarray
+    """(K, 4, 4) float64 refined pose changes (X_new = dT X_old)."""
+    w2cs: np.ndarray
+    """(C, 4, 4) float64 refined world-to-camera poses."""
+    loss_curve: np.ndarray
+    """(E,) float64 mean loss of each epoch run (before that epoch's steps were applied)."""
+    best_epoch: int
+    """Index into ``loss_curve`` of the epoch whose parameters are returned."""
+    final_loss: float
+    """Loss of the returned parameters, evaluated after optimisation."""
+
+
+def move_gaussians(g: Gaussians, object_masks: Sequence[torch.Tensor], dTs: torch.Tensor) -> Gaussians:
+    """The model with the Gaussians of object k (``object_masks[k]`` (N,) bool) moved by ``dTs[k]`` (4, 4)."""
+    means, quats = g.means, g.quats
+    for mask, T in zip(object_masks, dTs):
+        means, quats = apply_rigid(means, quats, T.to(means.dtype), mask)
+    return Gaussians(means, quats, g.log_scales, g.logit_opacities, g.sh)
+
+
+def _as_images(images) -> torch.Tensor:
+    im = torch.as_tensor(np.asarray(images))
+    if im.ndim != 4 or im.shape[-1] != 3:
+        raise ValueError(f"images: expected (C, H, W, 3), got {tuple(im.shape)}")
+    return im.float() / 255.0 if im.dtype == torch.uint8 else im.float()
+
+
+def refine_poses(
+    g: Gaussians,
+    object_masks: Sequence[np.ndarray],
+    dTs: np.ndarray,
+    w2cs: np.ndarray,
+    Ks: np.ndarray,
+    images: np.ndarray,
+    loss_masks: np.ndarray | None = None,
+    params: RefineParams = RefineParams(),
+    progress=None,
+) -> RefineResult:
+    """Jointly refine K object pose changes and C camera poses against C post-change images.
+
+    Args:
+        g: the frozen pre-change model (N Gaussians).
+        object_masks: K (N,) bool: the Gaussians inside each object's 3D mask (pre-change frame).
+        dTs: (K, 4, 4) initial pose changes. w2cs: (C, 4, 4), Ks: (C, 3, 3) post cameras.
+        images: (C, H, W, 3) uint8 or float in [0, 1].
+        loss_masks: (C, H, W) bool, True where a pixel counts (outside the old-location masks);
+            None = every pixel.
+        progress: optional wrapper ``progress(iterable, total=..., desc=...)`` (e.g. ``ctx.progress``).
+    """
+    N = len(g)
+    K_obj = len(object_masks)
+    dT0 = torch.as_tensor(np.asarray(dTs, np.float64).reshape(K_obj, 4, 4))
+    w2c0 = torch.as_tensor(np.asarray(w2cs, np.float64))
+    C = w2c0.shape[0]
+    if w2c0.shape != (C, 4, 4) or np.shape(Ks) != (C, 3, 3):
+        raise ValueError(f"refine_poses: w2cs {tuple(w2c0.shape)} and Ks {np.shape(Ks)} must be (C,4,4) and (C,3,3)")
+    imgs = _as_images(images)
+    if imgs.shape[0] != C:
+        raise ValueError(f"refine_poses: {imgs.shape[0]} images for {C} cameras")
+    H, W = imgs.shape[1:3]
+    masks_t = []
+    for k, m in enumerate(object_masks):
+        m = np.asarray(m)
+        if m.shape != (N,) or m.dtype != bool:
+            raise ValueError(f"refine_poses: object_masks[{k}] must be ({N},) bool, got {m.shape} {m.dtype}")
+        masks_t.append(torch.from_numpy(m))
+    lm = None
+    if loss_masks is not None:
+        lm = torch.as_tensor(np.asarray(loss_masks))
+        if lm.shape != (C, H, W):
+            raise ValueError(f"refine_poses: loss_masks must be ({C}, {H}, {W}), got {tuple(lm.shape)}")
+        lm = lm.bool()
+    Ks_t = torch.as_tensor(np.asarray(Ks), dtype=torch.float32)
+
+    g = g.detach()
+    # Object centroids at their initial moved place: the pivot of each object's rotation update.
+    pivots = []
+    for m, T in zip(masks_t, dT0):
+        c = g.means[m].double().mean(0) if m.any() else torch.zeros(3, dtype=torch.float64)
+        pivots.append(T[:3, :3] @ c + T[:3, 3])
+    pivots = torch.stack(pivots) if pivots else torch.zeros(0, 3, dtype=torch.float64)
+
+    xi_obj = torch.zeros(K_obj, 6, dtype=torch.float64, requires_grad=True)
+    xi_cam = torch.zeros(C, 6, dtype=torch.float64, requires_grad=True)
+    train = [p for p, on in ((xi_obj, params.refine_objects and K_obj > 0), (xi_cam, params.refine_cameras)) if on]
+
+    def current_poses():
+        dT = dT0.clone()
+        if K_obj:
+            Tc = torch.eye(4, dtype=torch.float64).repeat(K_obj, 1, 1)
+            Tc[:, :3, 3] = pivots
+            Tci = torch.eye(4, dtype=torch.float64).repeat(K_obj, 1, 1)
+            Tci[:, :3, 3] = -pivots
+            dT = Tc @ se3_exp(xi_obj) @ Tci @ dT0
+        return dT, se3_exp(xi_cam) @ w2c0
+
+    def view_loss(dT, w2c, views):
+        moved = move_gaussians(g, masks_t, dT.float())
+        out, _, _ = render(moved, w2c[views].float(), Ks_t[views], W, H, sh_degree=params.sh_degree,
+                           backend=params.backend)
+        mask = None if lm is None else lm[views]
+        loss, _ = photometric_loss(out[..., :3].clamp(0, 1), imgs[views], params.ssim_lambda, mask)
+        return loss
+
+    curve: list[float] = []
+    best = (float("inf"), -1, xi_obj.detach().clone(), xi_cam.detach().clone())
+    if train:
+        opt = torch.optim.Adam(train, lr=params.lr)
+        rng = np.random.default_rng(params.seed)
+        epochs = range(params.epochs)
+        if progress is not None:
+            epochs = progress(epochs, total=params.epochs, desc="pose refinement")
+        for epoch in epochs:
+            snapshot = (xi_obj.detach().clone(), xi_cam.detach().clone())
+            losses = []
+            for v in rng.permutation(C):
+                opt.zero_grad()
+                dT, w2c = current_poses()
+                loss = view_loss(dT, w2c, [int(v)])
+                loss.backward()
+                opt.step()
+                losses.append(float(loss.detach()))
+            curve.append(float(np.mean(losses)))
+            # The epoch's losses were measured with the parameters it started from.
+            if curve[-1] < best[0]:
+                best = (curve[-1], epoch, *snapshot)
+            elif epoch - best[1] >= params.patience:
+                break
+        # The parameters after the last epoch may beat every earlier start: compare once more.
+        with torch.no_grad():
+            dT, w2c = current_poses()
+            last = float(view_loss(dT, w2c, list(range(C))))
+        if last < best[0]:
+            best = (last, len(curve), xi_obj.detach().clone(), xi_cam.detach().clone())
+    with torch.no_grad():
+        xi_obj.copy_(best[2])
+        xi_cam.copy_(best[3])
+        dT, w2c = current_poses()
+        final = float(view_loss(dT, w2c, list(range(C))))
+    return RefineResult(dT.numpy().copy(), w2c.numpy().copy(), np.asarray(curve), int(best[1]), final)
+
+
+def refine_cameras(
+    g: Gaussians,
+    w2cs: np.ndarray,
+    Ks: np.ndarray,
+    images: np.ndarray,
+    loss_masks: np.ndarray | None = None,
+    params: RefineParams = RefineParams(),
+    progress=None,
+) -> RefineResult:
+    """Camera-only refinement (e.g. the evaluation views against the moved model ``g``).
+
+    Shapes as in `refine_poses`; the result's ``dTs`` is (0, 4, 4).
+    """
+    p = RefineParams(**{**params.__dict__, "refine_objects": False, "refine_cameras": True})
+    return refine_poses(g, [], np.zeros((0, 4, 4)), w2cs, Ks, images, loss_masks, p, progress)

@@ -1,0 +1,107 @@
+import numpy as np
+import pytest
+import torch
+
+from cd2_geometry import look_at_w2c
+from gscd.cameras import make_K
+from gscd.change.metrics import pose_error
+from gscd.change.refine import RefineParams, move_gaussians, refine_cameras, refine_poses
+from gscd.splat.model import Gaussians, render, rgb_to_sh_dc
+from gscd.splat.transforms import se3_exp
+
+torch.set_num_threads(1)
+W, H = 64, 48
+BACKEND = "torch"
+
+
+def _scene(seed=0):
+    """A textured wall of Gaussians behind a small multi-coloured object cluster at the origin."""
+    rng = np.random.default_rng(seed)
+    gx, gy = np.meshgrid(np.linspace(-1.2, 1.2, 10), np.linspace(-0.9, 0.9, 8))
+    wall = np.stack([gx.ravel(), gy.ravel(), np.full(gx.size, 1.0)], 1)
+    obj = rng.normal(0.0, 0.08, (16, 3))
+    means = np.concatenate([wall, obj])
+    n_wall = len(wall)
+    N = len(means)
+    scales = np.concatenate([np.full((n_wall, 3), 0.09), np.full((len(obj), 3), 0.045)])
+    rgb = rng.uniform(0.05, 0.95, (N, 3))
+    g = Gaussians(
+        means=torch.tensor(means, dtype=torch.float32),
+        quats=torch.tensor(np.tile([1.0, 0, 0, 0], (N, 1)), dtype=torch.float32),
+        log_scales=torch.tensor(np.log(scales), dtype=torch.float32),
+        logit_opacities=torch.full((N,), 3.0),
+        sh=rgb_to_sh_dc(torch.tensor(rgb, dtype=torch.float32))[:, None, :],
+    )
+    mask = np.zeros(N, bool)
+    mask[n_wall:] = True
+    eyes = [(-0.6, -0.4, -3.0), (0.6, -0.4, -3.0), (-0.5, 0.5, -3.0), (0.5, 0.5, -3.0)]
+    w2cs = np.stack([look_at_w2c(e, (0, 0, 0), up=(0, -1, 0)) for e in eyes])
+    Ks = np.repeat(make_K(70.0, 70.0, W / 2, H / 2)[None], len(eyes), 0)
+    return g, mask, w2cs, Ks
+
+
+def _render(g, w2cs, Ks):
+    with torch.no_grad():
+        out, _, _ = render(g, torch.tensor(w2cs, dtype=torch.float32), torch.tensor(Ks, dtype=torch.float32), W, H,
+                           backend=BACKEND)
+    return out[..., :3].clamp(0, 1).numpy()
+
+
+def _dT_true():
+    xi = torch.tensor([0.03, -0.02, 0.015, 0.02, -0.04, 0.03], dtype=torch.float64)  # ~3 deg, ~4 cm
+    return se3_exp(xi).numpy()
+
+
+def test_move_gaussians_moves_only_the_object():
+    g, mask, _, _ = _scene()
+    dT = torch.tensor(_dT_true())
+    moved = move_gaussians(g, [torch.from_numpy(mask)], dT[None])
+    assert torch.equal(moved.means[~torch.from_numpy(mask)], g.means[~torch.from_numpy(mask)])
+    expect = g.means[mask].double() @ dT[:3, :3].T + dT[:3, 3]
+    assert torch.allclose(moved.means[mask].double(), expect, atol=1e-5)
+
+
+@pytest.mark.slow  # ~10 s CPU, 25 s wall on the shared machine
+def test_refine_recovers_a_known_object_pose_change():
+    g, mask, w2cs, Ks = _scene()
+    dT = _dT_true()
+    truth = move_gaussians(g, [torch.from_numpy(mask)], torch.tensor(dT)[None])
+    images = _render(truth, w2cs, Ks)
+    centre = (g.means[mask].double().mean(0)).numpy()
+    start = pose_error(np.eye(4), dT, centre)
+    params = RefineParams(lr=2e-3, epochs=50, patience=20, refine_cameras=False, backend=BACKEND)
+    res = refine_poses(g, [mask], np.eye(4)[None], w2cs, Ks, images, None, params)
+    err = pose_error(res.dTs[0], dT, centre)
+    assert start.rotation_deg > 2.5 and start.center_displacement > 0.03
+    assert err.rotation_deg < 0.5 and err.center_displacement < 0.005, (err, res.loss_curve)
+    assert res.loss_curve[-1] < 0.5 * res.loss_curve[0]
+    assert res.final_loss <= res.loss_curve.min() + 1e-6
+    np.testing.assert_allclose(res.w2cs, w2cs)  # cameras were frozen
+
+
+def test_refine_cameras_recovers_a_perturbed_camera_and_respects_loss_masks():
+    g, mask, w2cs, Ks = _scene(1)
+    images = _render(g, w2cs, Ks)
+    xi = torch.tensor([[0.012, -0.008, 0.006, 0.006, -0.004, 0.003]], dtype=torch.float64)  # ~0.45 deg
+    start = se3_exp(xi).numpy()[0] @ w2cs[0]
+    # Mask out a corner: the camera must still be recovered from the rest.
+    lm = np.ones((1, H, W), bool)
+    lm[0, :16, :16] = False
+    params = RefineParams(lr=2e-3, epochs=50, backend=BACKEND)
+    res = refine_cameras(g, start[None], Ks[:1], images[:1], lm, params)
+    e0 = pose_error(start, w2cs[0])
+    e1 = pose_error(res.w2cs[0], w2cs[0])
+    # One pixel here is ~0.8 deg (f = 70 px): the residual must be well under a quarter pixel.
+    assert e0.rotation_deg > 0.4 and e1.rotation_deg < 0.2 and e1.translation < 0.003, (e0, e1)
+    assert res.dTs.shape == (0, 4, 4)
+
+
+def test_refine_checks_inputs():
+    g, mask, w2cs, Ks = _scene()
+    images = np.zeros((4, H, W, 3), np.uint8)
+    with pytest.raises(ValueError, match="object_masks"):
+        refine_poses(g, [mask[:5]], np.eye(4)[None], w2cs, Ks, images)
+    with pytest.raises(ValueError, match="loss_masks"):
+        refine_poses(g, [mask], np.eye(4)[None], w2cs, Ks, images, np.ones((4, 3, 3), bool))
+    with pytest.raises(ValueError, match="images"):
+        refine_poses(g, [mask], np.eye(4)[None], w2cs, Ks, images[:2])
