@@ -152,7 +152,7 @@ def localize_images(
             w2c = rigid_to_matrix(res["cam_from_world"])
             mask = np.asarray(res["inlier_mask"], bool)
             Xc = p3[mask] @ w2c[:3, :3].T + w2c[:3, 3]
-            uv = np.stack([camera.img_from_cam(x) for x in Xc]) if len(Xc) else np.zeros((0, 2))
+            uv = np.asarray(camera.img_from_cam(Xc)) if len(Xc) else np.zeros((0, 2))
             err = float(np.linalg.norm(uv - p2[mask], axis=1).mean()) if len(uv) else float("nan")
             n_in = int(res["num_inliers"])
             out.append(PostPose(post_cams.names[i], w2c if n_in >= cfg.min_inliers else None, n_in, len(p2), err))
