@@ -133,6 +133,7 @@ class _Ctx:
         pass
 
 
+@pytest.mark.slow  # 13 s on a quiet machine, 40 s under load (4 MobileSAM embeddings)
 def test_change2d_stage_finds_moved_object():
     """Real models through the change2d stage: a red disc moves; a move-out mask at its old spot
     (on the render), a move-in mask at the new one (on the capture), a consistent mask table."""
