@@ -121,6 +121,10 @@ def load_scene(path, require_undistorted: bool = True) -> Scene:
     root = Path(path)
     if not root.is_dir():
         raise ValueError(f"{root}: scene folder does not exist")
+    if (root / "poses_bounds.npy").exists() and not (root / "transforms.json").exists():
+        from gscd.scene.llff import load_llff  # NeRF-CD / LLFF layout (issue 9)
+
+        return load_llff(root, require_undistorted)
     config = read_json(root / "configs.json") if (root / "configs.json").exists() else {}
     gt = read_json(root / "gt" / "objects.json") if (root / "gt" / "objects.json").exists() else {}
     points, intrinsics_known = None, True
