@@ -11,6 +11,7 @@
 
 #include <algorithm>
 #include <cmath>
+#include <cstring>
 #include <vector>
 
 namespace {
@@ -30,6 +31,21 @@ inline Tile tile_rect(int64_t tile, int tiles_x, int ts, int W, int H) {
   t.w = std::min(ts, W - t.x0);
   t.h = std::min(ts, H - t.y0);
   return t;
+}
+
+// exp(x) for x <= 0 to ~2e-7 relative error: round-to-nearest range reduction and a degree-6
+// Taylor polynomial of 2^f on [-0.5, 0.5], inlined (libm's expf call dominated the inner loop).
+inline float fast_exp(float x) {
+  if (x < -87.0f) return 0.0f;
+  const float t = x * 1.44269504088896341f;
+  const float n = std::nearbyint(t);
+  const float f = (t - n) * 0.693147180559945309f;
+  const float p = 1.0f + f * (1.0f + f * (0.5f + f * (1.66666667e-1f + f * (4.16666667e-2f +
+                  f * (8.33333333e-3f + f * 1.38888889e-3f)))));
+  int32_t bits = (int32_t(n) + 127) << 23;
+  float scale;
+  std::memcpy(&scale, &bits, sizeof(scale));
+  return p * scale;
 }
 
 // Pixel index range [lo, hi] (inclusive) whose centres p + 0.5 lie within m +- r, widened by
@@ -67,6 +83,9 @@ void forward_impl(const float* means2d, const float* conics, const float* colors
         const float ca = conics[cg * 3], cb = conics[cg * 3 + 1], cc = conics[cg * 3 + 2];
         const float op = opac[cg];
         const float* col = colors + cg * D;
+        // Beyond this sigma the alpha is surely below the threshold: skip the exp. The margin
+        // keeps the decision identical to evaluating alpha.
+        const float sigma_skip = std::log(std::max(op, 1e-30f) * 255.0f) + 1e-3f;
         int px0, px1, py0, py1;
         box_range(mx, float(radii[cg * 2]), t.x0, t.x0 + t.w - 1, px0, px1);
         box_range(my, float(radii[cg * 2 + 1]), t.y0, t.y0 + t.h - 1, py0, py1);
@@ -77,7 +96,8 @@ void forward_impl(const float* means2d, const float* conics, const float* colors
             if (done[p]) continue;
             const float dx = mx - (px + 0.5f);
             const float sigma = 0.5f * (ca * dx * dx + cc * dy * dy) + cb * dx * dy;
-            const float alpha = std::min(kAlphaMax, op * std::exp(-sigma));
+            if (sigma > sigma_skip) continue;
+            const float alpha = std::min(kAlphaMax, op * fast_exp(-sigma));
             if (sigma < 0.f || alpha < kAlphaThreshold) continue;
             const double next_T = T[p] * (1.0 - alpha);
             if (next_T <= kTMin) {  // exclusive stop, as in gsplat
@@ -160,6 +180,7 @@ void backward_impl(const float* means2d, const float* conics, const float* color
         const float ca = conics[cg * 3], cb = conics[cg * 3 + 1], cc = conics[cg * 3 + 2];
         const float op = opac[cg];
         const float* col = colors + cg * D;
+        const float sigma_skip = std::log(std::max(op, 1e-30f) * 255.0f) + 1e-3f;
         int px0, px1, py0, py1;
         box_range(mx, float(radii[cg * 2]), t.x0, t.x0 + t.w - 1, px0, px1);
         box_range(my, float(radii[cg * 2 + 1]), t.y0, t.y0 + t.h - 1, py0, py1);
@@ -171,7 +192,8 @@ void backward_impl(const float* means2d, const float* conics, const float* color
             if (rank >= last[p]) continue;
             const float dx = mx - (px + 0.5f);
             const float sigma = 0.5f * (ca * dx * dx + cc * dy * dy) + cb * dx * dy;
-            const float vis = std::exp(-sigma);
+            if (sigma > sigma_skip) continue;
+            const float vis = fast_exp(-sigma);
             const float raw = op * vis;
             const float alpha = std::min(kAlphaMax, raw);
             if (sigma < 0.f || alpha < kAlphaThreshold) continue;
