@@ -37,8 +37,8 @@ class Segment3DParams:
     """The voxel grid spans the template's axis-aligned box scaled by this factor about its centre."""
     resolution: int = 96
     """Voxel nodes per axis. The authors used 300 on a GPU; 96 keeps node spacing near 1 % of the
-    grown box (~2 % of the object), finer than a pixel of a 320x240 view of a table-top object,
-    while a 96^3 vote over 100 views costs ~10 s on one CPU core instead of ~5 min."""
+    grown box (~2 % of the object), about a pixel of a 320x240 view of a table-top object; the
+    vote's cost grows with the cube of this (see benchmarks/ or the helper's report for timings)."""
     vote_threshold: float = 0.95
     """A node is occupied when inside the mask in at least this fraction of the views that see it."""
     min_views: int = 1

@@ -174,8 +174,27 @@ def vote_grid(
         raise ValueError("vote_grid: no views to vote with (masks is empty)")
     res = _resolution3(resolution)
     nodes = grid_nodes(np.asarray(bbox_min, float), np.asarray(bbox_max, float), res).reshape(-1, 3)
-    seen, inside = mask_votes(nodes, masks, Ks, w2cs)
-    occ = (seen >= max(min_views, 1)) & (inside >= vote_threshold * seen - 1e-9)
+    V = len(masks)
+    Ks, w2cs = np.asarray(Ks, np.float64), np.asarray(w2cs, np.float64)
+    assert Ks.shape == (V, 3, 3) and w2cs.shape == (V, 4, 4), (V, Ks.shape, w2cs.shape)
+    # A node that already failed more than (1 - threshold) V views can never pass
+    # (inside >= threshold * seen needs fails <= (1 - threshold) * seen <= (1 - threshold) V):
+    # stop projecting it. Most of the grown box empties after a few views (~5x faster).
+    max_fail = (1.0 - vote_threshold) * V + 1e-9
+    seen = np.zeros(len(nodes), np.int32)
+    inside = np.zeros(len(nodes), np.int32)
+    active = np.arange(len(nodes))
+    for v in range(V):
+        m = np.asarray(masks[v])
+        assert m.ndim == 2 and m.dtype == bool, (v, m.shape, m.dtype)
+        rows, cols, ok = pixel_index(nodes[active], Ks[v], w2cs[v], m.shape[1], m.shape[0])
+        seen[active] += ok
+        inside[active] += ok & m[rows, cols]
+        active = active[(seen[active] - inside[active]) <= max_fail]
+        if len(active) == 0:
+            break
+    occ = np.zeros(len(nodes), bool)
+    occ[active] = (seen[active] >= max(min_views, 1)) & (inside[active] >= vote_threshold * seen[active] - 1e-9)
     occ = dilate(occ.reshape(res), dilation)
     return VoxelGrid(occ, bbox_min, bbox_max)
 
