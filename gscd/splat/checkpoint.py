@@ -50,10 +50,11 @@ def load_checkpoint(path, allow_pickle: bool = False) -> dict:
     try:
         ckpt = torch.load(path, map_location="cpu", weights_only=not allow_pickle)
     except Exception as e:  # torch raises UnpicklingError / RuntimeError / EOFError by cause
-        if not allow_pickle and "weights_only" in str(e):
+        if not allow_pickle and "Unsupported global" in str(e):
+            why = next((ln.strip() for ln in str(e).splitlines() if "Unsupported global" in ln), "")[:160]
             raise ValueError(
                 f"{path}: the checkpoint holds objects beyond tensors and plain containers, which "
-                f"torch.load(weights_only=True) refuses ({str(e).splitlines()[0][:200]}); if you trust the "
+                f"torch.load(weights_only=True) refuses ({why}); if you trust the "
                 "file, opt in with allow_pickle=True (stage param train.source_allow_pickle=true), "
                 "which runs the pickled code") from None
         raise ValueError(f"{path}: cannot be read as a torch checkpoint ({type(e).__name__}: {e})") from None
