@@ -47,12 +47,13 @@ def rasterize_torch(
     C, N, D = colors.shape
     assert means2d.shape == (C, N, 2) and conics.shape == (C, N, 3) and opacities.shape == (C, N)
     ts = TILE_SIZE
+    dev = means2d.device
     n_tiles = bins.tiles_x * bins.tiles_y
     offsets = bins.tile_offsets
     # Pixel centres of one tile, (ts*ts, 2), then every tile's origin.
-    iy, ix = torch.meshgrid(torch.arange(ts), torch.arange(ts), indexing="ij")
+    iy, ix = torch.meshgrid(torch.arange(ts, device=dev), torch.arange(ts, device=dev), indexing="ij")
     local = torch.stack([ix.reshape(-1), iy.reshape(-1)], -1).to(means2d.dtype) + 0.5
-    tile_ids = torch.arange(n_tiles)
+    tile_ids = torch.arange(n_tiles, device=dev)
     origin = torch.stack([tile_ids % bins.tiles_x, tile_ids // bins.tiles_x], -1).to(means2d.dtype) * ts
 
     cams_out, cams_alpha = [], []
@@ -66,7 +67,7 @@ def rasterize_torch(
                 tile_rgb.append(colors.new_zeros(B, ts * ts, D))
                 tile_a.append(colors.new_zeros(B, ts * ts))
                 continue
-            slot = torch.arange(longest)
+            slot = torch.arange(longest, device=dev)
             first = off[start:stop, None]
             valid = slot[None] < (off[start + 1:stop + 1, None] - first)  # (B,M)
             gids = bins.flat_ids[torch.clamp(first + slot[None], max=max(len(bins.flat_ids) - 1, 0))]

@@ -203,6 +203,7 @@ def bin_gaussians(
     ``isect_tiles``: [floor((m - r)/ts), ceil((m + r)/ts)) clamped to the grid.
     """
     C, N = depths.shape
+    dev = depths.device
     tiles_x = (width + tile_size - 1) // tile_size
     tiles_y = (height + tile_size - 1) // tile_size
     m = means2d.detach()
@@ -218,11 +219,11 @@ def bin_gaussians(
     n_tiles = tiles_x * tiles_y
     total = int(counts.sum())
     if total == 0:
-        return TileBins(torch.zeros(C * n_tiles + 1, dtype=torch.int64),
-                        torch.zeros(0, dtype=torch.int64), tiles_x, tiles_y)
-    src = torch.repeat_interleave(torch.arange(C * N), counts)  # flat (cam, gaussian) per pair
+        return TileBins(torch.zeros(C * n_tiles + 1, dtype=torch.int64, device=dev),
+                        torch.zeros(0, dtype=torch.int64, device=dev), tiles_x, tiles_y)
+    src = torch.repeat_interleave(torch.arange(C * N, device=dev), counts)  # flat (cam, gaussian) per pair
     starts = torch.cumsum(counts, 0) - counts
-    local = torch.arange(total) - starts[src]
+    local = torch.arange(total, device=dev) - starts[src]
     nx_f = nx.reshape(-1)[src]
     tx = x0.reshape(-1)[src] + local % nx_f
     ty = y0.reshape(-1)[src] + local // nx_f
@@ -231,12 +232,12 @@ def bin_gaussians(
     # Depth rank within each camera (stable), then one int64 key (camera, tile, rank).
     order = torch.argsort(depths.detach(), dim=1, stable=True)
     rank = torch.empty_like(order)
-    rank.scatter_(1, order, torch.arange(N).expand(C, N).contiguous())
+    rank.scatter_(1, order, torch.arange(N, device=dev).expand(C, N).contiguous())
     tile_id = cam * n_tiles + ty * tiles_x + tx
     key = tile_id * N + rank[cam, gid]
     perm = torch.argsort(key)
     flat_ids = gid[perm]
     tile_counts = torch.bincount(tile_id, minlength=C * n_tiles)
-    offsets = torch.zeros(C * n_tiles + 1, dtype=torch.int64)
+    offsets = torch.zeros(C * n_tiles + 1, dtype=torch.int64, device=dev)
     offsets[1:] = torch.cumsum(tile_counts, 0)
     return TileBins(offsets, flat_ids.contiguous(), tiles_x, tiles_y)
