@@ -99,6 +99,41 @@ def write_output(kind: str, value: Any, entry_dir: Path, name: str, meta: dict[s
         raise ValueError(kind)
 
 
+class ArrayView:
+    """Read-only, lazily loaded view of a stored Zarr array that behaves like a sequence of frames.
+
+    ``len(a)``, ``a[i]`` / ``a[i:j]`` (numpy results), ``np.asarray(a)``, iteration over axis 0,
+    ``.shape``, ``.dtype``, ``.ndim``, ``.chunks``; ``.zarr`` is the underlying ``zarr.Array``.
+    """
+
+    def __init__(self, arr):
+        self.zarr = arr
+
+    shape = property(lambda self: tuple(self.zarr.shape))
+    dtype = property(lambda self: self.zarr.dtype)
+    ndim = property(lambda self: len(self.zarr.shape))
+    chunks = property(lambda self: tuple(self.zarr.chunks))
+
+    def __len__(self) -> int:
+        return self.zarr.shape[0] if self.zarr.shape else 0
+
+    def __getitem__(self, idx):
+        return self.zarr[idx]
+
+    def __iter__(self):
+        for i in range(len(self)):
+            yield self.zarr[i]
+
+    def __array__(self, dtype=None, copy=None):
+        import numpy as np
+
+        a = self.zarr[...]
+        return np.asarray(a, dtype=dtype) if dtype is not None else np.asarray(a)
+
+    def __repr__(self) -> str:
+        return f"ArrayView(shape={self.shape}, dtype={self.dtype})"
+
+
 def read_output(store, key: str, name: str, kind: str) -> Any:
     """What a downstream stage receives for ``key``'s output ``name``."""
     rel = f"{store.entry_path(key)}/{artifact_relpath(name, kind)}"
@@ -107,9 +142,9 @@ def read_output(store, key: str, name: str, kind: str) -> Any:
 
         zs = store.zarr_store(rel)
         if kind == "array":
-            return zarr.open_array(zs, mode="r")
+            return ArrayView(zarr.open_array(zs, mode="r"))
         g = zarr.open_group(zs, mode="r")
-        return {k: g[k] for k in sorted(g.array_keys())}
+        return {k: ArrayView(g[k]) for k in sorted(g.array_keys())}
     if kind == "table":
         import pyarrow.parquet as pq
 
