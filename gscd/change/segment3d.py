@@ -37,8 +37,9 @@ class Segment3DParams:
     """The voxel grid spans the template's axis-aligned box scaled by this factor about its centre."""
     resolution: int = 96
     """Voxel nodes per axis. The authors used 300 on a GPU; 96 keeps node spacing near 1 % of the
-    grown box (~2 % of the object), about a pixel of a 320x240 view of a table-top object; the
-    vote's cost grows with the cube of this (see benchmarks/ or the helper's report for timings)."""
+    grown box (~2 % of the object), about a pixel of a 320x240 view of a table-top object.
+    Measured vote cost over 100 views, one core: 64^3 2.9 s CPU, 96^3 12 s, 128^3 30 s; use 64
+    when the time budget matters more than ~1 px of mask boundary."""
     vote_threshold: float = 0.95
     """A node is occupied when inside the mask in at least this fraction of the views that see it."""
     min_views: int = 1
