@@ -303,8 +303,9 @@ def plan_from_json(doc: dict) -> list[PlanEntry]:
                       mat(s["pick"]), mat(s["place"]), mat(s["dT"])) for s in doc["steps"]]
 
 
-def plan_table(plan: Sequence[PlanEntry]):
-    """The plan as a pyarrow table (schema metadata ``gscd.schema = gscd.reset_plan``).
+def plan_table(plan: Sequence[PlanEntry], normalization: dict | None = None, scene: str = ""):
+    """The plan as a pyarrow table (schema metadata ``gscd.schema = gscd.reset_plan``, plus
+    ``gscd.normalization`` (JSON) and ``gscd.scene`` so `plan_from_table` loses nothing).
 
     Columns: id int64, class, action string; box_center, box_size fixed_size_list<f64>[3],
     box_rotation [9]; target_center [3] / target_rotation [9] (null unless moved); pick, place,
@@ -329,7 +330,29 @@ def plan_table(plan: Sequence[PlanEntry]):
         "place": fixed([e.place for e in plan], 16),
         "dT": fixed([e.dT for e in plan], 16),
     }
-    return pa.table(cols, metadata={"gscd.schema": PLAN_FORMAT, "gscd.schema_version": str(PLAN_VERSION)})
+    meta = {"gscd.schema": PLAN_FORMAT, "gscd.schema_version": str(PLAN_VERSION),
+            "gscd.normalization": json.dumps(normalization or {}), "gscd.scene": scene}
+    return pa.table(cols, metadata=meta)
+
+
+def plan_from_table(table) -> tuple[list[PlanEntry], dict, str]:
+    """Inverse of `plan_table`: (entries, normalization, scene). Raises ValueError on a bad table."""
+    meta = table.schema.metadata or {}
+    if meta.get(b"gscd.schema") != PLAN_FORMAT.encode():
+        raise ValueError(f"reset plan table: schema metadata gscd.schema is {meta.get(b'gscd.schema')!r}; expected {PLAN_FORMAT!r}")
+    d = table.to_pydict()
+
+    def arr(v, shape):
+        return None if v is None else np.asarray(v, np.float64).reshape(shape)
+
+    plan = []
+    for i in range(table.num_rows):
+        box = Box(arr(d["box_center"][i], 3), arr(d["box_size"][i], 3), arr(d["box_rotation"][i], (3, 3)))
+        target = None if d["target_center"][i] is None else Box(arr(d["target_center"][i], 3), box.size.copy(),
+                                                                  arr(d["target_rotation"][i], (3, 3)))
+        plan.append(PlanEntry(d["id"][i], d["class"][i], d["action"][i], box, target, arr(d["pick"][i], (4, 4)),
+                              arr(d["place"][i], (4, 4)), arr(d["dT"][i], (4, 4))))
+    return plan, json.loads(meta.get(b"gscd.normalization", b"{}")), meta.get(b"gscd.scene", b"").decode()
 
 
 def write_plan_json(doc: dict, path) -> Path:

@@ -133,3 +133,35 @@ def test_bad_inputs_name_the_field():
         build_reset_plan([ObjectChange(0, "moved", objs[0].points)], norm)
     with pytest.raises(ValueError, match="points"):
         build_reset_plan([ObjectChange(0, "removed", np.zeros((0, 3)))], norm)
+
+
+@pytest.fixture(scope="module")
+def synth_gt(tmp_path_factory):
+    from gscd.scene.synth import synthesize
+
+    out = synthesize(tmp_path_factory.mktemp("synth") / "scene", seed=0, scenario="multi_move", views_pre=2,
+                     views_post=2, size=(32, 24))
+    return out
+
+
+def test_synthetic_scene_ground_truth(synth_gt):
+    """GT objects of a synthesised scene: the plan built from normalised inputs carries each moved
+    object's GT post-change points onto its GT pre-change points (mean error <= 5 mm)."""
+    meta = json.loads((synth_gt / "gt/objects.json").read_text())
+    norm = {"scale": 2.3, "center": [0.1, -0.2, 0.75]}
+    N = norm_matrix(norm)
+    objs, truth = [], {}
+    for o in meta["objects"]:
+        if o["change"] != "moved":
+            continue
+        local = np.load(synth_gt / o["points"])
+        T_pre, T_post = np.asarray(o["T_pre"]), np.asarray(o["T_post"])
+        pre, post = _apply(T_pre, local), _apply(T_post, local)
+        dT_norm = N @ np.asarray(o["dT"]) @ np.linalg.inv(N)
+        objs.append(ObjectChange(o["id"], "moved", _apply(N, pre), dT_norm))
+        truth[o["id"]] = (pre, post)
+    assert len(objs) >= 2
+    for e in build_reset_plan(objs, norm):
+        pre, post = truth[e.id]
+        err = np.linalg.norm(_apply(e.pick_to_place, post) - pre, axis=1)
+        assert err.mean() <= 5e-3, (e.id, err.mean())

@@ -140,7 +140,7 @@ def test_update_freezes_pretrained_and_fills_the_revealed_region():
     dup_idx = reveal_candidates(pre.means.numpy(), [t["cube"]], radius=0.3, exclude=obj)
     assert len(dup_idx) > 0 and not obj[dup_idx].any()
     new = duplicate(pre, dup_idx)
-    params = UpdateParams(iterations=120, refine_every=30, backend=BACKEND, seed=0)
+    params = UpdateParams(iterations=60, refine_every=20, backend="cpu", seed=0)
     res = optimise_new(edited, new, targets[train_v], t["w2cs"][train_v], t["Ks"][train_v], W, H, scene_scale=1.0, params=params)
     # Frozen: the pre-trained (edited) Gaussians are unchanged bit for bit; the new ones moved.
     for k, v in frozen_before.items():
@@ -157,9 +157,8 @@ def test_update_freezes_pretrained_and_fills_the_revealed_region():
     s = summarise(rows)
     gain_in = s["updated"]["move_in"]["psnr"] - s["pre"]["move_in"]["psnr"]
     gain_out = s["updated"]["move_out"]["psnr"] - s["pre"]["move_out"]["psnr"]
-    print(s, gain_in, gain_out)
     assert gain_in >= 3.0 and gain_out >= 3.0
     # Without duplicates the hole stays: the fill-in is the duplicates' doing.
     bare = evaluate_regions({"moved_only": edited}, targets[eval_v], t["w2cs"][eval_v], t["Ks"][eval_v], W, H,
                             {"move_out": regions["move_out"]}, backend=BACKEND)
-    assert s["updated"]["move_out"]["psnr"] > summarise(bare)["moved_only"]["move_out"]["psnr"] + 1.0
+    assert s["updated"]["move_out"]["psnr"] > summarise(bare)["moved_only"]["move_out"]["psnr"] + 5.0
