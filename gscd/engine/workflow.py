@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import importlib
 import os
+import sys
 import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -154,6 +155,49 @@ def _import_stage(name: str, module: str, wf: Path) -> StageSpec:
     return spec
 
 
+def _authors_config_params(scene: SceneInfo, specs: dict[str, StageSpec]) -> dict[str, dict[str, Any]]:
+    """Params from the 3DGS-CD authors' ``configs.json`` beside the scene's ``transforms.json``.
+
+    They sit between the workflow's params and the scene TOML's ``[params]`` / ``--set`` in
+    precedence. Keys that map nowhere, or onto a stage or param this workflow lacks, are reported
+    on stderr rather than dropped silently.
+    """
+    if scene.path is None or not (scene.path / "configs.json").is_file():
+        return {}
+    import dataclasses
+    import json
+
+    from gscd.scene.configs_json import describe_unknown, params_from_configs
+
+    path = scene.path / "configs.json"
+    try:
+        cfg = json.loads(path.read_text())
+    except (OSError, ValueError) as e:
+        raise InputError(f"{path}: malformed JSON ({e})") from None
+    if not isinstance(cfg, dict):
+        raise InputError(f"{path}: expected a JSON object of hyper-parameters")
+    try:
+        overrides, unknown = params_from_configs(cfg)
+    except ValueError as e:
+        raise InputError(f"{path}: {e}") from None
+    out: dict[str, dict[str, Any]] = {}
+    skipped = []
+    for stage_name, values in overrides.items():
+        spec = specs.get(stage_name)
+        fields = {f.name for f in dataclasses.fields(spec.params)} if spec is not None else set()
+        for k, v in values.items():
+            if k in fields:
+                out.setdefault(stage_name, {})[k] = v
+            else:
+                skipped.append(f"{stage_name}.{k}")
+    if unknown:
+        for line in describe_unknown(unknown, cfg).splitlines():
+            sys.stderr.write(f"warning: {path}: {line}\n")
+    if skipped:
+        sys.stderr.write(f"warning: {path}: targets not in this workflow, not applied: {', '.join(skipped)}\n")
+    return out
+
+
 def load_pipeline(workflow: Path | str | None, scene: SceneInfo, sets: list[str] | None = None) -> Pipeline:
     wf = Path(workflow) if workflow else default_workflow()
     doc = _read_toml(wf, "workflow")
@@ -195,10 +239,12 @@ def load_pipeline(workflow: Path | str | None, scene: SceneInfo, sets: list[str]
             if fact not in ENV_FACTS:
                 raise InputError(f"stage {name!r}: unknown environment fact {fact!r}; registered: {', '.join(sorted(ENV_FACTS))}")
 
+    authors_params = _authors_config_params(scene, specs)
     nodes: dict[str, Node] = {}
     for name in names:
         spec = specs[name]
         merged: dict[str, Any] = dict(tables.get(name, {}).get("params", {}))
+        merged.update(authors_params.get(name, {}))
         if name == SYNTH_STAGE and scene.synth is not None:
             merged.update(scene.synth)
         merged.update(scene_params.get(name, {}))

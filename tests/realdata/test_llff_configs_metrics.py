@@ -124,3 +124,22 @@ def test_pooled_metrics_match_hand_counts_and_differ_from_per_image_mean():
     assert m.per_image_mean["f1"] == pytest.approx(per_image_f1)
     print(f"pooled F1 {m.pooled.f1:.4f} vs per-image mean F1 {per_image_f1:.4f}")
     assert m.pooled.f1 - per_image_f1 > 0.2
+
+
+def test_configs_json_params_enter_the_key_and_set_wins(tmp_path, capsys):
+    """The engine applies configs.json to the stages' params (so they enter the cache key), reports
+    keys it cannot apply, and `--set` still takes precedence."""
+    from gscd.engine.workflow import load_pipeline, resolve_scene
+
+    scene = tmp_path / "bench"
+    write_3dgscd_scene(scene, AUTHORS_CONFIG)
+    wf = tmp_path / "wf.toml"
+    # Params are resolved by load_pipeline alone: no stage needs to run.
+    wf.write_text('[workflow]\nstages = ["ingest", "sfm", "train", "localize", "render_post", "change2d"]\n')
+    pipe = load_pipeline(wf, resolve_scene(str(scene)))
+    assert pipe.nodes["change2d"].params.score_threshold == pytest.approx(0.9)
+    assert pipe.nodes["change2d"].params.min_area_frac == pytest.approx(0.02)
+    err = capsys.readouterr().err
+    assert "my_new_key" in err and "not applied" in err  # segment3d etc. are not in this workflow
+    pipe = load_pipeline(wf, resolve_scene(str(scene)), sets=["change2d.score_threshold=0.5"])
+    assert pipe.nodes["change2d"].params.score_threshold == pytest.approx(0.5)
