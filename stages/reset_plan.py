@@ -1,12 +1,12 @@
 """Stage ``reset_plan``: the robot workspace-reset plan (paper VI.B) in the scene's input frame.
 
-Inputs and the layouts read (written against the library result types while `segment3d` /
-`refine` were being wired; the readers below are the one place to adjust):
+Inputs and the layouts read (`refine.poses` was written against the library result type while
+that stage was being wired; the readers below are the one place to adjust):
 
 - `classify.objects`: table ``id``, ``class``, ``dT`` (16 floats, row-major) — `gscd.change.classify.objects_table`.
-- `segment3d.grids`: arrays, per object id ``occupancy_<id>`` (Nx, Ny, Nz) bool/uint8 and
-  ``bbox_<id>`` (2, 3) float [node (0,0,0); node (N-1)], i.e. a `gscd.change.voxels.VoxelGrid`;
-  an object whose 3D segmentation failed has no keys and is left out of the plan (logged).
+- `segment3d.grids`: arrays ``o<id>.grid`` (Nx, Ny, Nz) uint8 and ``o<id>.box`` (2, 3) per
+  object with a 3D mask (read by `stages.segment3d.read_grids`); an object whose 3D
+  segmentation failed has no keys and is left out of the plan (logged).
 - `refine.poses` (optional): table ``id``, ``dT`` (16 floats) of the refined pose changes;
   absent -> the initial `classify` pose changes.
 - `sfm.normalization`: ``{"scale", "center", "norm_from_input"}``.
@@ -59,27 +59,17 @@ def apply_refined(objects: list[dict], poses, what: str = "refine.poses") -> lis
     return [dict(o, dT=refined.get(o["id"], o["dT"])) for o in objects]
 
 
-def read_grids(arrays, what: str = "segment3d.grids") -> dict:
-    """-> {object id: VoxelGrid} for the objects that have a 3D mask."""
-    from gscd.change.voxels import VoxelGrid
+def read_object_grids(grids, objects: list[dict], what: str = "segment3d.grids") -> dict:
+    """`segment3d.grids` (``o<id>.grid`` / ``o<id>.box``) -> {object id: VoxelGrid}."""
+    from stages.segment3d import read_grids
 
-    grids = {}
-    for key in arrays:
-        if not key.startswith("occupancy_"):
-            continue
-        suffix = key[len("occupancy_"):]
-        if not suffix.isdigit():
-            raise InputError(f"{what}: key {key!r}; expected occupancy_<object id>")
-        if f"bbox_{suffix}" not in arrays:
-            raise InputError(f"{what}: {key!r} has no matching 'bbox_{suffix}' (2, 3) array")
-        box = np.asarray(arrays[f"bbox_{suffix}"], np.float64)
-        if box.shape != (2, 3):
-            raise InputError(f"{what}: bbox_{suffix} has shape {box.shape}; expected (2, 3) [min; max]")
-        try:
-            grids[int(suffix)] = VoxelGrid(np.asarray(arrays[key]).astype(bool), box[0], box[1])
-        except ValueError as e:
-            raise InputError(f"{what}: object {suffix}: {e}") from None
-    return grids
+    for o in objects:
+        if f"o{o['id']}.grid" in grids and f"o{o['id']}.box" not in grids:
+            raise InputError(f"{what}: o{o['id']}.grid has no matching 'o{o['id']}.box' (2, 3) array")
+    try:
+        return read_grids(grids, [o["id"] for o in objects])
+    except ValueError as e:
+        raise InputError(f"{what}: {e}") from None
 
 
 @dataclass
@@ -119,7 +109,7 @@ def reset_plan(ctx: Ctx, params: ResetPlanStageParams, objects, grids, poses, no
     from gscd.apps.reset_plan import ResetPlanParams, build_reset_plan, plan_table
 
     objs = apply_refined(read_objects(objects), poses)
-    changes = plan_objects(objs, read_grids(grids), ctx.log)
+    changes = plan_objects(objs, read_object_grids(grids, objs), ctx.log)
     try:
         plan = build_reset_plan(changes, normalization,
                                 ResetPlanParams(params.grasp_rpy_deg, params.up, params.grasp_yaw_deg))

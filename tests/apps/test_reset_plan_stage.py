@@ -33,8 +33,8 @@ def _inputs():
     objects = pa.table({"id": [0, 1, 2], "class": ["moved", "removed", "inserted"],
                         "dT": pa.array([dT_norm.ravel().tolist(), np.eye(4).ravel().tolist(), np.eye(4).ravel().tolist()],
                                        pa.list_(pa.float64(), 16))})
-    grids = {"occupancy_0": occ, "bbox_0": np.array([[0.0, 0.0, 0.0], [0.1, 0.1, 0.1]]),
-             "occupancy_2": occ, "bbox_2": np.array([[0.3, 0.3, 0.0], [0.4, 0.4, 0.1]])}
+    grids = {"o0.grid": occ, "o0.box": np.array([[0.0, 0.0, 0.0], [0.1, 0.1, 0.1]]),
+             "o2.grid": occ, "o2.box": np.array([[0.3, 0.3, 0.0], [0.4, 0.4, 0.1]])}
     return norm, N, dT_in, objects, grids
 
 
@@ -52,7 +52,7 @@ def test_stage_plan_and_json_export(tmp_path):
     np.testing.assert_allclose(plan[0].pick_to_place, np.linalg.inv(dT_in), atol=1e-10)
     # The object's nodes at the new location, in the input frame, go back to the old ones.
     Ni = np.linalg.inv(N)
-    grid_pts = np.argwhere(grids["occupancy_0"]) * 0.1 / 5
+    grid_pts = np.argwhere(grids["o0.grid"]) * 0.1 / 5
     old_in = grid_pts @ Ni[:3, :3].T + Ni[:3, 3]
     new_in = old_in @ dT_in[:3, :3].T + dT_in[:3, 3]
     back = new_in @ plan[0].pick_to_place[:3, :3].T + plan[0].pick_to_place[:3, 3]
@@ -71,8 +71,8 @@ def test_stage_uses_refined_poses_and_checks_inputs():
     out = reset_plan(_ctx(), ResetPlanStageParams(), objects, grids, poses, norm)
     dT = np.reshape(out["plan"].column("dT")[0].as_py(), (4, 4))
     np.testing.assert_allclose(dT[:3, 3], [0.05, 0, 0], atol=1e-12)  # 0.1 normalised units = 5 cm
-    with pytest.raises(InputError, match="bbox_0"):
-        reset_plan(_ctx(), ResetPlanStageParams(), objects, {"occupancy_0": grids["occupancy_0"]}, None, norm)
+    with pytest.raises(InputError, match="o0.box"):
+        reset_plan(_ctx(), ResetPlanStageParams(), objects, {"o0.grid": grids["o0.grid"]}, None, norm)
     with pytest.raises(InputError, match="classify.objects"):
         reset_plan(_ctx(), ResetPlanStageParams(), objects.drop_columns(["dT"]), grids, None, norm)
     with pytest.raises(InputError, match="normalization"):
