@@ -170,8 +170,8 @@ def prepare_views(images, cameras: CameraSet, scale: float) -> tuple[torch.Tenso
     # With pixel centres at +0.5 a resize scales continuous coordinates: u' = u * w / W.
     K[:, 0, :] *= w / W
     K[:, 1, :] *= h / H
-    return (torch.from_numpy(out), torch.as_tensor(cameras.w2c, dtype=torch.float32),
-            torch.as_tensor(K, dtype=torch.float32), w, h)
+    return (torch.from_numpy(out), torch.tensor(np.array(cameras.w2c), dtype=torch.float32),
+            torch.tensor(K, dtype=torch.float32), w, h)
 
 
 def initial_gaussians(init_points, init_colors, cameras: CameraSet, config: TrainConfig) -> Gaussians:

@@ -85,3 +85,42 @@ def test_training_is_deterministic_and_random_init_works():
         assert v.tobytes() == b.to_arrays()[k].tobytes(), k
     assert [r["loss"] for r in log_a] == [r["loss"] for r in log_b]
     assert m_a["cloned"] + m_a["split"] > 0  # densification ran (steps 3 and 6)
+
+
+def test_train_stage_trains_imports_and_exports(tmp_path):
+    """The stage function on table inputs (as the engine passes them), the PLY `source` import,
+    the exporter, and the `renderer` env fact."""
+    import pyarrow as pa
+
+    from gscd.engine import Ctx, InputError, SceneRef
+    from gscd.engine.spec import ENV_FACTS, EXPORTERS
+    from gscd.splat.ply import read_ply
+    from stages.train import TrainParams, train
+
+    images, cams, xyz, colors, _ = toy_scene(views=8)
+    points = pa.table({"x": xyz[:, 0], "y": xyz[:, 1], "z": xyz[:, 2], "r": (colors[:, 0] * 255).astype(np.uint8),
+                       "g": (colors[:, 1] * 255).astype(np.uint8), "b": (colors[:, 2] * 255).astype(np.uint8),
+                       "track_length": np.full(len(xyz), 3), "error": np.zeros(len(xyz))})
+    ctx = Ctx("train", SceneRef("toy", tmp_path), {}, tmp_path / "build", set(), quiet=True)
+    params = TrainParams(iterations=12, resolution_scale=0.5, sh_degree=1, holdout_every=4, log_every=4)
+    out = train(ctx, params, cams.to_table(), points, images)
+    assert out["log"].column("step").to_pylist() == [0, 4, 8, 11]
+    assert out["metrics"]["n_holdout_views"] == 2 and out["metrics"]["holdout_psnr"] > 5
+    assert out["model"]["sh"].shape == (len(xyz), 4, 3) and out["metrics"]["init"] == "points"
+    assert ENV_FACTS["renderer"]() in ("cpu", "torch", "gsplat")
+
+    ply = EXPORTERS[("train", "model")](out["model"], tmp_path / "model.ply")[0]
+    back = read_ply(ply)
+    for k, v in out["model"].items():
+        assert back[k].tobytes() == v.tobytes(), k
+
+    imported = train(ctx, TrainParams(source="model.ply", resolution_scale=0.5, holdout_every=4),
+                     cams.to_table(), points, images)  # relative to the scene folder
+    for k, v in out["model"].items():
+        assert imported["model"][k].tobytes() == v.tobytes(), k
+    assert imported["metrics"]["holdout_psnr"] == pytest.approx(out["metrics"]["holdout_psnr"], abs=1e-6)
+    with pytest.raises(InputError, match="not found"):
+        train(ctx, TrainParams(source="nope.ply"), cams.to_table(), points, images)
+    with pytest.raises(InputError, match="unknown model format"):
+        (tmp_path / "m.xyz").write_text("x")
+        train(ctx, TrainParams(source="m.xyz"), cams.to_table(), points, images)
