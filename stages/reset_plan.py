@@ -1,13 +1,12 @@
 """Stage ``reset_plan``: the robot workspace-reset plan (paper VI.B) in the scene's input frame.
 
-Inputs and the layouts read (`refine.poses` was written against the library result type while
-that stage was being wired; the readers below are the one place to adjust):
+Inputs:
 
 - `classify.objects`: table ``id``, ``class``, ``dT`` (16 floats, row-major) — `gscd.change.classify.objects_table`.
 - `segment3d.grids`: arrays ``o<id>.grid`` (Nx, Ny, Nz) uint8 and ``o<id>.box`` (2, 3) per
   object with a 3D mask (read by `stages.segment3d.read_grids`); an object whose 3D
   segmentation failed has no keys and is left out of the plan (logged).
-- `refine.poses` (optional): table ``id``, ``dT`` (16 floats) of the refined pose changes;
+- `refine.objects` (optional): table ``id``, ``dT`` (16 floats) of the refined pose changes;
   absent -> the initial `classify` pose changes.
 - `sfm.normalization`: ``{"scale", "center", "norm_from_input"}``.
 
@@ -42,7 +41,7 @@ def read_objects(table, what: str = "classify.objects") -> list[dict]:
     return out
 
 
-def apply_refined(objects: list[dict], poses, what: str = "refine.poses") -> list[dict]:
+def apply_refined(objects: list[dict], poses, what: str = "refine.objects") -> list[dict]:
     """Replace each object's dT by its refined one where ``poses`` (table id, dT) has a row."""
     if poses is None:
         return objects
@@ -101,7 +100,7 @@ def plan_objects(objects: list[dict], grids: dict, log=lambda msg: None) -> list
     name="reset_plan",
     version="1",
     params=ResetPlanStageParams,
-    inputs={"objects": "classify.objects", "grids": "segment3d.grids", "poses": "?refine.poses",
+    inputs={"objects": "classify.objects", "grids": "segment3d.grids", "poses": "?refine.objects",
             "normalization": "sfm.normalization"},
     outputs={"plan": "table"},
 )
