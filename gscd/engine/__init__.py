@@ -6,9 +6,9 @@ zarr, pyarrow, dask and torch load only when a run needs them.
 """
 
 from .ctx import Ctx
-from .spec import REGISTRY, InputError, SceneRef, StageSpec, env_fact, exporter, stage
+from .spec import REGISTRY, FilePath, InputError, SceneRef, StageSpec, env_fact, exporter, stage
 
-__all__ = ["stage", "Ctx", "InputError", "env_fact", "SceneRef", "StageSpec", "exporter", "REGISTRY", "run_dag"]
+__all__ = ["stage", "Ctx", "InputError", "FilePath", "env_fact", "SceneRef", "StageSpec", "exporter", "REGISTRY", "run_dag"]
 
 
 def run_dag(scene: str, workflow=None, cache: str | None = None, sets=None, until=None, only=None, force=(),

@@ -15,7 +15,7 @@ from typing import Callable
 from . import artifacts
 from .ctx import Ctx
 from .hashing import KEY_SCHEMA, canonical_json, digest_file, digest_files, digest_json
-from .spec import ENV_FACTS, InputError
+from .spec import ENV_FACTS, FilePath, InputError, resolve_file_param
 from .store import Store
 from .workflow import SYNTH_STAGE, Pipeline
 
@@ -67,6 +67,10 @@ def explain_change(old: dict | None, new: dict) -> str:
     for k in sorted(set(oe) | set(ne)):
         if oe.get(k) != ne.get(k):
             why.append(f"env {k}: {oe.get(k)} -> {ne.get(k)}")
+    of, nf = old.get("files", {}), new.get("files", {})
+    for k in sorted(set(of) | set(nf)):
+        if of.get(k) != nf.get(k) and op.get(k) == np_.get(k):
+            why.append(f"file {k} content changed")
     if old.get("code") != new.get("code"):
         why.append("code changed")
     if old.get("schema") != new.get("schema"):
@@ -114,6 +118,13 @@ class Engine:
                 inputs[arg] = m["outputs"][src.output]["digest"]
         doc = {"schema": KEY_SCHEMA, "stage": name, "version": node.spec.version, "params": node.params_json,
                "inputs": inputs, "env": {f: self.env_value(f) for f in node.spec.env}}
+        files = {}
+        for p in node.spec.param_info:
+            if p.type is FilePath:
+                f = resolve_file_param(node.params_json.get(p.name) or "", self.pl.scene.path)
+                files[p.name] = self.store.file_index.digest(f) if f is not None else None
+        if files:
+            doc["files"] = files
         if name == SYNTH_STAGE and "scene" not in node.inputs:
             doc["scene"] = self.pl.scene.name
         if self.strict_code:

@@ -21,6 +21,24 @@ OUTPUT_KINDS = ("array", "arrays", "table", "json", "dir")
 _NAME_RE = re.compile(r"^[A-Za-z_][A-Za-z0-9_]*$")
 
 
+class FilePath(str):
+    """Param type for a path to an input file (a model to import, weights, ...).
+
+    The file's *content* digest enters the stage's cache key (not just the path string), so an
+    edited file reruns the stage. A relative path resolves against the scene folder first, then
+    the working directory; the empty string means "no file".
+    """
+
+
+def resolve_file_param(value: str, scene_path: Path | None) -> Path | None:
+    """The existing file a `FilePath` param names, or None (empty or not found)."""
+    if not value:
+        return None
+    p = Path(value).expanduser()
+    cands = [p] if p.is_absolute() else ([Path(scene_path) / p] if scene_path else []) + [p]
+    return next((c for c in cands if c.is_file()), None)
+
+
 class InputError(Exception):
     """Bad user input (scene, params, workflow, CLI): one line, exit code 2, nothing cached."""
 
@@ -181,9 +199,9 @@ def coerce(value: Any, tp: Any, where: str) -> Any:
         if isinstance(value, bool) or not isinstance(value, (int, float)):
             raise InputError(f"{where}: expected a float, got {value!r}")
         return float(value)
-    if tp is str:
+    if tp is str or tp is FilePath:
         if isinstance(value, str):
-            return value
+            return str(value)
         raise InputError(f"{where}: expected a string, got {value!r}")
     raise InputError(f"{where}: unsupported param type {_type_name(tp)}")
 

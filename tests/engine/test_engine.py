@@ -164,3 +164,22 @@ def test_bad_input_raises_and_writes_nothing(scene, tmp_path):
         with pytest.raises(InputError, match=msg.replace(".", r"\.")):
             run(scene, cache, **kw)
     assert not cache.exists() or Store(str(cache)).keys() == []
+
+
+def test_file_param_content_enters_key(scene, counter, tmp_path):
+    """A FilePath param is keyed by the file's content: editing the file reruns, touching it does not."""
+    cache = tmp_path / "cache"
+    extra = tmp_path / "extra.txt"
+    extra.write_text("a\nb\n")
+    first = run(scene, cache, sets=[f"src.extra={extra}"])
+    assert statuses(first)["src"] == "ran"
+    import os
+
+    os.utime(extra, ns=(1, 1))  # new mtime, same bytes: still a hit
+    assert statuses(run(scene, cache, sets=[f"src.extra={extra}"]))["src"] == "hit"
+    extra.write_text("a\nb\nc\n")
+    res = run(scene, cache, sets=[f"src.extra={extra}"])
+    assert statuses(res)["src"] == "ran" and "file extra content changed" in res[0].reason
+    # relative paths resolve against the scene folder
+    (scene / "rel.txt").write_text("x\n")
+    assert statuses(run(scene, cache, sets=["src.extra=rel.txt"]))["src"] == "ran"

@@ -12,7 +12,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from gscd.engine import Ctx, InputError, env_fact, exporter, stage
+from gscd.engine import Ctx, FilePath, InputError, env_fact, exporter, stage
 
 
 def _count(ctx: Ctx) -> None:
@@ -33,6 +33,19 @@ class SrcParams:
     """Added to every value read from the scene's values.txt."""
     tags: list[str] = field(default_factory=lambda: ["x"])
     """Free-form tags stored in the meta output."""
+    extra: FilePath = ""
+    """Optional text file whose line count is stored in the meta output (its content enters the key)."""
+
+
+def _line_count(extra: str, scene_path) -> int | None:
+    from gscd.engine.spec import resolve_file_param
+
+    if not extra:
+        return None
+    f = resolve_file_param(extra, scene_path)
+    if f is None:
+        raise InputError(f"src.extra: file {extra!r} not found")
+    return len(f.read_text().splitlines())
 
 
 @stage(name="src", version="1", params=SrcParams, inputs={"scene": "scene"},
@@ -47,6 +60,7 @@ def src(ctx: Ctx, params: SrcParams, scene) -> dict:
     (ctx.out_dir("files") / "copy.txt").write_text(f.read_text())
     ctx.log(f"read {len(vals)} values")
     return {"arr": frames, "tab": {"x": vals, "y": vals * 2, "z": vals * 0}, "meta": {"n": len(vals), "tags": params.tags,
+            "extra_lines": _line_count(params.extra, scene.path),
             "fact": ctx.env["toy_fact"]}}
 
 
