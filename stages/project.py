@@ -1,0 +1,134 @@
+"""Stage `project`: occlusion-aware change masks at every evaluation view (method step 10, paper IV.H).
+
+Move-out masks: the occupied voxels of moved and removed objects at their old location, checked
+against the pre-change model's depth. Move-in masks: moved objects' voxels moved by the refined
+pose change, checked against the moved model's depth (removed objects dropped, moved objects'
+Gaussians moved). Inserted objects are not in any model, so a depth check would drop them
+everywhere: their move-in mask is the voxel projection, minus pixels where the moved model
+has a surface in front of the object's nearest voxel.
+
+The single output ``masks`` is a folder in the 3DGS-CD output layout: per evaluation frame
+number N (the number in its file name) ``masks_new/mask_%05d.png`` (move-out) and
+``masks_new/mask_new_%05d.png`` (move-in), uint8 0/255, so that
+``gscd artifact export SCENE:project OUT`` gives exactly that folder.
+"""
+
+from __future__ import annotations
+
+import re
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from gscd.engine import Ctx, InputError, stage
+
+
+@dataclass
+class ProjectStageParams:
+    check_dilation: int = 1
+    """Extra 26-neighbourhood dilation passes of the 3D mask used by the occlusion check."""
+    occlusion_check: bool = True
+    """Apply the depth check; False writes the voxel-projection masks."""
+    footprint_scale: float = 1.0
+    """Each projected node covers a square of this many projected voxel spacings."""
+    inserted_depth_margin: float = 0.02
+    """Inserted objects: a pixel is occluded when the moved model's depth is nearer than the
+    object's nearest projected voxel by more than this (normalised units)."""
+    backend: str = "auto"
+    """Renderer backend of the depth maps."""
+
+
+def frame_number(name: str) -> int:
+    """Frame id N of a camera name: the last number in its file stem (``rgb_new/frame_00003.png`` -> 3)."""
+    m = re.findall(r"\d+", Path(name).stem)
+    if not m:
+        raise InputError(f"camera name {name!r}: no frame number in the file name (expected e.g. frame_00001.png)")
+    return int(m[-1])
+
+
+def read_masks(folder: Path, numbers) -> tuple[np.ndarray, np.ndarray]:
+    """`project.masks` folder -> move-out (V, H, W) bool, move-in (V, H, W) bool for frame ``numbers``."""
+    import cv2
+
+    outs, ins = [], []
+    for n in numbers:
+        for name, dst in ((f"mask_{n:05d}.png", outs), (f"mask_new_{n:05d}.png", ins)):
+            p = Path(folder) / "masks_new" / name
+            img = cv2.imread(str(p), cv2.IMREAD_GRAYSCALE)
+            if img is None:
+                raise InputError(f"{p}: missing or unreadable mask (expected a 0/255 PNG)")
+            dst.append(img > 0)
+    return np.stack(outs), np.stack(ins)
+
+
+def inserted_mask(grid, K, w2c, W, H, depth, params: ProjectStageParams) -> np.ndarray:
+    """(H, W) bool: an inserted object's voxel projection where nothing of the moved model is in front."""
+    from gscd.change.project import initial_mask
+    from gscd.change.voxels import pixel_index
+
+    init = initial_mask(grid, None, K, w2c, W, H, params.footprint_scale)
+    if not params.occlusion_check or not init.any():
+        return init
+    pts = grid.occupied_points()
+    rows, cols, ok = pixel_index(pts, K, w2c, W, H)
+    z = pts @ w2c[2, :3] + w2c[2, 3]
+    near = np.full((H, W), np.inf)
+    np.minimum.at(near, (rows[ok], cols[ok]), z[ok])
+    # Pixels of the footprint dilation have no node of their own: take the nearest voxel depth overall.
+    near = np.where(np.isfinite(near), near, z[ok].min() if ok.any() else np.inf)
+    return init & ~(depth < near - params.inserted_depth_margin)
+
+
+@stage(
+    name="project",
+    version="1",
+    params=ProjectStageParams,
+    inputs={"model": "train.model", "grids": "segment3d.grids", "gaussians": "segment3d.gaussians",
+            "objects": "refine.objects", "cameras": "refine.cameras"},
+    outputs={"masks": "dir"},
+    env=("torch_threads", "renderer"),
+)
+def project(ctx: Ctx, params: ProjectStageParams, model, grids, gaussians, objects, cameras) -> dict:
+    import cv2
+
+    from gscd.cameras import CameraSet
+    from gscd.change.project import ProjectParams, project_masks
+    from stages.refine import moved_model
+    from stages.render_post import RenderPostParams, render_views
+    from stages.segment3d import read_grids
+
+    d = objects.to_pydict()
+    ids = [int(i) for i in d["id"]]
+    cls = dict(zip(ids, d["class"]))
+    dT = {i: np.asarray(t, np.float64).reshape(4, 4) for i, t in zip(ids, d["dT"])}
+    gr = read_grids(grids, ids)
+    cams = CameraSet.from_table(cameras)
+    ev = [k for k, s in enumerate(cams.split) if s == "eval"]
+    if not ev:
+        raise InputError("refine.cameras: no post-change camera has split 'eval' (evaluation view)")
+    ecams = cams.subset(ev)
+    numbers = [frame_number(n) for n in ecams.names]
+    if len(set(numbers)) != len(numbers):
+        raise InputError(f"refine.cameras: evaluation frame numbers {numbers} are not unique")
+    rp = RenderPostParams(backend=params.backend)
+    _, depth_pre, _ = render_views(model, ecams, rp)
+    gm, _, _ = moved_model(model, cls, {i: dT[i] for i in ids if cls[i] == "moved"}, gaussians)
+    arrays = {k: getattr(gm, k).numpy() for k in ("means", "quats", "log_scales", "logit_opacities", "sh")}
+    _, depth_moved, _ = render_views(arrays, ecams, rp)
+    lib = ProjectParams(params.check_dilation, params.occlusion_check, params.footprint_scale)
+    out_ids = [i for i in ids if cls[i] in ("moved", "removed") and i in gr]
+    in_ids = [i for i in ids if cls[i] == "moved" and i in gr]
+    new_ids = [i for i in ids if cls[i] == "inserted" and i in gr]
+    folder = ctx.out_dir("masks") / "masks_new"
+    folder.mkdir(parents=True, exist_ok=True)
+    for v in range(len(ecams)):
+        W, H, K, w2c = int(ecams.width[v]), int(ecams.height[v]), ecams.K[v], ecams.w2c[v]
+        mo = project_masks([gr[i] for i in out_ids], [None] * len(out_ids), K, w2c, W, H, depth_pre[v], lib).mask
+        mi = project_masks([gr[i] for i in in_ids], [dT[i] for i in in_ids], K, w2c, W, H, depth_moved[v], lib).mask
+        for i in new_ids:
+            mi |= inserted_mask(gr[i], K, w2c, W, H, depth_moved[v], params)
+        cv2.imwrite(str(folder / f"mask_{numbers[v]:05d}.png"), mo.astype(np.uint8) * 255)
+        cv2.imwrite(str(folder / f"mask_new_{numbers[v]:05d}.png"), mi.astype(np.uint8) * 255)
+        ctx.log(f"{ecams.names[v]}: move-out {int(mo.sum())} px, move-in {int(mi.sum())} px")
+    return {"masks": None}

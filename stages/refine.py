@@ -1,0 +1,185 @@
+"""Stage `refine`: global pose refinement of the objects and post cameras (method step 9, paper IV.G).
+
+The Gaussians inside each moved object's 3D mask are moved by its initial pose change, removed
+objects' Gaussians are dropped, every Gaussian parameter is frozen, and a 6-DoF update per moved
+object and per detection camera is optimised through the renderer (gscd.change.refine). The
+loss ignores the objects' old-location regions (the pre-change model never saw what they hid)
+and inserted objects (the model does not hold them): both are the voxel grids projected into
+each view. Then the evaluation cameras alone are refined against the moved model, as the
+authors' protocol does.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from gscd.engine import Ctx, InputError, stage
+
+
+@dataclass
+class RefineStageParams:
+    lr: float = 1e-3
+    """Adam learning rate of the twists."""
+    epochs: int = 50
+    """Largest number of epochs of the joint refinement."""
+    patience: int = 20
+    """Stop after this many epochs without a lower epoch loss."""
+    ssim_lambda: float = 0.2
+    """Loss = (1 - l) L1 + l (1 - SSIM)."""
+    eval_epochs: int = 50
+    """Largest number of epochs of the evaluation-camera refinement (0: keep localize's poses)."""
+    refine_objects: bool = True
+    """Optimise the moved objects' pose changes (False: keep classify's)."""
+    refine_cameras: bool = True
+    """Optimise the detection cameras jointly with the objects."""
+    ignore_dilation_px: int = 2
+    """Grow the ignored (old-location / inserted) image regions by this many pixels."""
+    backend: str = "auto"
+    """Renderer backend (gscd.splat.render.rasterize)."""
+    seed: int = 0
+    """Seed of the per-epoch view order."""
+
+
+def moved_model(model, objects_cls: dict, dTs: dict, gaussians):
+    """The pre-change model with moved objects' Gaussians moved and removed objects' dropped.
+
+    Args: model: `train.model` arrays; objects_cls: {id: class}; dTs: {id: (4, 4)} for moved
+        objects; gaussians: `segment3d.gaussians` ({"o<id>": (G,) int64}).
+    Returns: (gscd.splat.model.Gaussians, keep (N,) bool, {id: (N_kept,) bool} moved-object masks).
+    """
+    import torch
+
+    from gscd.change.refine import move_gaussians
+    from gscd.splat.model import Gaussians
+
+    g = Gaussians.from_arrays(model)
+    N = len(g)
+    keep = np.ones(N, bool)
+    for i, c in objects_cls.items():
+        if c == "removed" and f"o{i}" in gaussians:
+            keep[np.asarray(gaussians[f"o{i}"], np.int64)] = False
+    masks = {}
+    for i, c in objects_cls.items():
+        if c == "moved" and f"o{i}" in gaussians:
+            m = np.zeros(N, bool)
+            m[np.asarray(gaussians[f"o{i}"], np.int64)] = True
+            masks[i] = m[keep]
+    sel = torch.from_numpy(np.flatnonzero(keep))
+    g = Gaussians(g.means[sel], g.quats[sel], g.log_scales[sel], g.logit_opacities[sel], g.sh[sel])
+    if masks and dTs:
+        ids = [i for i in masks if i in dTs]
+        g = move_gaussians(g, [torch.from_numpy(masks[i]) for i in ids],
+                           torch.as_tensor(np.stack([dTs[i] for i in ids]), dtype=torch.float32))
+    return g, keep, masks
+
+
+def ignore_masks(grids: dict, objects_cls: dict, cams, dilation_px: int) -> np.ndarray:
+    """(C, H, W) bool: the old-location regions of moved/removed objects and the regions of
+    inserted objects, projected from their voxel grids (no occlusion check), at cameras ``cams``."""
+    from scipy.ndimage import binary_dilation
+
+    from gscd.change.project import initial_mask
+
+    H, W = int(cams.height[0]), int(cams.width[0])
+    out = np.zeros((len(cams), H, W), bool)
+    for c in range(len(cams)):
+        for i, grid in grids.items():
+            if objects_cls.get(i) in ("moved", "removed", "inserted"):
+                out[c] |= initial_mask(grid, None, cams.K[c], cams.w2c[c], W, H)
+        if dilation_px > 0 and out[c].any():
+            out[c] = binary_dilation(out[c], iterations=dilation_px)
+    return out
+
+
+@stage(
+    name="refine",
+    version="1",
+    params=RefineStageParams,
+    inputs={
+        "model": "train.model", "grids": "segment3d.grids", "gaussians": "segment3d.gaussians",
+        "objects": "classify.objects", "post_cameras": "localize.cameras", "post_images": "ingest.post_images",
+    },
+    outputs={"objects": "table", "cameras": "table", "loss": "table", "stats": "json"},
+    env=("torch_threads", "renderer"),
+)
+def refine(ctx: Ctx, params: RefineStageParams, model, grids, gaussians, objects, post_cameras, post_images) -> dict:
+    import pyarrow as pa
+
+    from gscd.cameras import CameraSet
+    from gscd.change.classify import read_objects
+    from gscd.change.refine import RefineParams, refine_cameras, refine_poses
+    from gscd.runtime import configure_threads
+    from stages.segment3d import read_grids
+
+    configure_threads(import_torch=True)
+    if params.lr <= 0 or params.epochs < 0 or params.eval_epochs < 0 or params.patience < 1:
+        raise InputError(f"refine: lr {params.lr} must be > 0, epochs {params.epochs}/{params.eval_epochs} >= 0, "
+                         f"patience {params.patience} >= 1")
+    try:
+        objs = read_objects(objects)
+    except ValueError as e:
+        raise InputError(f"classify.objects: {e}") from None
+    ids = [int(i) for i in objects.column("id").to_pylist()]
+    cls = dict(zip(ids, [o.cls for o in objs]))
+    dT0 = {i: o.dT for i, o in zip(ids, objs)}
+    cams = CameraSet.from_table(post_cameras)
+    if len(post_images) != len(cams):
+        raise InputError(f"ingest.post_images has {len(post_images)} frames, localize.cameras {len(cams)} rows")
+    if not cams.has_pose.all():
+        raise InputError(f"localize.cameras: post views {[n for n, ok in zip(cams.names, cams.has_pose) if not ok]} have no pose")
+    if len(set(zip(cams.width.tolist(), cams.height.tolist()))) != 1:
+        raise InputError("localize.cameras: post views of different image sizes are not supported")
+    gr = read_grids(grids, ids)
+    det = [k for k, s in enumerate(cams.split) if s == "det"]
+    ev = [k for k, s in enumerate(cams.split) if s == "eval"]
+    lib = RefineParams(lr=params.lr, epochs=params.epochs, patience=params.patience, ssim_lambda=params.ssim_lambda,
+                       refine_objects=params.refine_objects, refine_cameras=params.refine_cameras,
+                       backend=params.backend, seed=params.seed)
+
+    # Joint refinement at the detection views: the model with removed objects dropped and moved
+    # objects' Gaussians selected (not yet moved: refine_poses applies the pose changes itself).
+    g, keep, masks = moved_model(model, cls, {}, gaussians)
+    moved = [i for i in ids if cls[i] == "moved" and i in masks and masks[i].any()]
+    dcams = cams.subset(det)
+    images = np.stack([np.asarray(post_images[k]) for k in det])
+    res = refine_poses(g, [masks[i] for i in moved], np.stack([dT0[i] for i in moved]) if moved else np.zeros((0, 4, 4)),
+                       dcams.w2c, dcams.K, images, ~ignore_masks(gr, cls, dcams, params.ignore_dilation_px), lib,
+                       progress=ctx.progress)
+    dT = dict(dT0)
+    dT.update({i: res.dTs[j] for j, i in enumerate(moved)})
+    w2c = cams.w2c.copy()
+    w2c[det] = res.w2cs
+    ctx.log(f"joint refinement: {len(res.loss_curve)} epochs, best {res.best_epoch}, final loss {res.final_loss:.4f}")
+    curve = [("joint", e, float(v)) for e, v in enumerate(res.loss_curve)]
+
+    # Evaluation cameras alone, against the moved model.
+    ev_final = None
+    if ev and params.eval_epochs > 0:
+        gm, _, _ = moved_model(model, cls, {i: dT[i] for i in moved}, gaussians)
+        ecams = cams.subset(ev)
+        images = np.stack([np.asarray(post_images[k]) for k in ev])
+        pe = RefineParams(**{**lib.__dict__, "epochs": params.eval_epochs})
+        # Old locations (revealed background) and inserted objects are unknown to the moved model.
+        ign = ignore_masks(gr, cls, ecams, params.ignore_dilation_px)
+        er = refine_cameras(gm, ecams.w2c, ecams.K, images, ~ign, pe, progress=ctx.progress)
+        w2c[ev] = er.w2cs
+        ev_final = er.final_loss
+        curve += [("eval", e, float(v)) for e, v in enumerate(er.loss_curve)]
+        ctx.log(f"evaluation cameras: {len(er.loss_curve)} epochs, final loss {er.final_loss:.4f}")
+
+    out_cams = CameraSet(cams.names, cams.width, cams.height, cams.K, w2c, cams.has_pose, cams.split, cams.distortion)
+    n = len(ids)
+    flat = lambda d: pa.FixedSizeListArray.from_arrays(  # noqa: E731
+        pa.array(np.stack([d[i] for i in ids]).reshape(n * 16) if n else np.zeros(0), pa.float64()), 16)
+    table = pa.table({"id": pa.array(ids, pa.int64()), "class": pa.array([cls[i] for i in ids], pa.string()),
+                      "dT": flat(dT), "dT_initial": flat(dT0),
+                      "refined": pa.array([i in moved for i in ids], pa.bool_())},
+                     metadata={"gscd.schema": "gscd.refined_objects", "gscd.schema_version": "1"})
+    loss = pa.table({"phase": [c[0] for c in curve], "epoch": pa.array([c[1] for c in curve], pa.int64()),
+                     "loss": pa.array([c[2] for c in curve], pa.float64())})
+    stats = {"joint_epochs": len(res.loss_curve), "joint_best_epoch": res.best_epoch, "joint_final_loss": res.final_loss,
+             "eval_final_loss": ev_final, "n_gaussians": int(keep.sum()), "refined_objects": moved}
+    return {"objects": table, "cameras": out_cams.to_table(), "loss": loss, "stats": stats}
+
