@@ -64,14 +64,24 @@ class DensifyConfig:
             raise ValueError(f"densify: prune_opacity must be in [0, 0.5), got {self.prune_opacity}")
 
     def scaled(self, iterations: int, reference: int = 30_000) -> "DensifyConfig":
-        """This schedule with its step fields scaled from ``reference`` steps to ``iterations``
-        (refine_every kept at >= 10 steps so the gradient statistics average several views)."""
+        """This schedule fitted to a run of ``iterations`` steps instead of ``reference``.
+
+        ``refine_start`` and ``refine_stop`` scale with the run. ``refine_every`` is a statistics
+        window (each Gaussian's gradient is averaged over that many views), so it stays at its
+        value unless that leaves fewer than 5 refinements, then shrinks (>= 10 steps).
+        ``reset_every`` scales but never below 1000 steps: opacities need a fixed number of Adam
+        steps to recover from a reset (short runs get no reset at all).
+        """
         f = iterations / reference
+        start, stop = int(round(self.refine_start * f)), int(round(self.refine_stop * f))
+        every = self.refine_every
+        if (stop - start) / every < 5:
+            every = max(10, (stop - start) // 5)
         return DensifyConfig(
-            refine_start=int(round(self.refine_start * f)),
-            refine_stop=int(round(self.refine_stop * f)),
-            refine_every=max(10, int(round(self.refine_every * f))),
-            reset_every=max(1, int(round(self.reset_every * f))),
+            refine_start=start,
+            refine_stop=stop,
+            refine_every=every,
+            reset_every=max(1000, int(round(self.reset_every * f))),
             grow_grad2d=self.grow_grad2d,
             grow_scale3d=self.grow_scale3d,
             prune_opacity=self.prune_opacity,

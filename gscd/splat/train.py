@@ -69,9 +69,9 @@ class TrainConfig:
     refine_stop: int | None = None
     """Densification and opacity resets stop at this step (reference 15000; None: scaled)."""
     refine_every: int | None = None
-    """Steps between densifications (reference 100; None: scaled, at least 10)."""
+    """Steps between densifications (reference 100; None: 100, fewer when that leaves < 5 rounds)."""
     reset_every: int | None = None
-    """Steps between opacity resets (reference 3000; None: scaled)."""
+    """Steps between opacity resets (reference 3000; None: scaled, at least 1000)."""
     grow_grad2d: float = 2e-4
     """Mean NDC gradient norm above which a Gaussian is cloned or split."""
     grow_scale3d: float = 0.01

@@ -158,5 +158,8 @@ def test_max_gaussians_keeps_highest_gradients():
 
 def test_scaled_schedule():
     cfg = DensifyConfig().scaled(3000)
-    assert (cfg.refine_start, cfg.refine_stop, cfg.refine_every, cfg.reset_every) == (50, 1500, 10, 300)
+    assert (cfg.refine_start, cfg.refine_stop, cfg.refine_every, cfg.reset_every) == (50, 1500, 100, 1000)
+    cfg = DensifyConfig().scaled(600)
+    assert (cfg.refine_start, cfg.refine_stop, cfg.refine_every, cfg.reset_every) == (10, 300, 58, 1000)
+    assert DensifyConfig().scaled(30_000) == DensifyConfig()
     assert SH_C0 == pytest.approx(0.5 / math.sqrt(math.pi))
