@@ -1,0 +1,98 @@
+"""Known-answer tests of the helpers of stages segment3d / refine / project / evaluate (fast)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pyarrow as pa
+import pytest
+
+from gscd.cameras import CameraSet, make_K
+from gscd.change.voxels import VoxelGrid
+
+
+def cube_grid(center, half=0.1, res=12) -> VoxelGrid:
+    c = np.asarray(center, float)
+    return VoxelGrid(np.ones((res, res, res), bool), c - half, c + half)
+
+
+def test_frame_number_and_mask_roundtrip(tmp_path):
+    import cv2
+
+    from stages.project import frame_number, read_masks
+
+    assert frame_number("rgb_new/frame_00007.png") == 7
+    (tmp_path / "masks_new").mkdir()
+    a = np.zeros((4, 5), np.uint8)
+    a[1, 2] = 255
+    cv2.imwrite(str(tmp_path / "masks_new/mask_00007.png"), a)
+    cv2.imwrite(str(tmp_path / "masks_new/mask_new_00007.png"), 255 - a)
+    out, new = read_masks(tmp_path, [7])
+    assert out.shape == (1, 4, 5) and out.sum() == 1 and out[0, 1, 2] and new.sum() == 19
+
+
+def test_inserted_mask_drops_occluded_pixels():
+    from stages.project import ProjectStageParams, inserted_mask
+
+    K = make_K(100.0, 100.0, 32.0, 32.0)
+    w2c = np.eye(4)
+    g = cube_grid([0, 0, 2.0])  # an inserted cube 2 units in front of the camera
+    far = np.full((64, 64), 5.0, np.float32)
+    free = inserted_mask(g, K, w2c, 64, 64, far, ProjectStageParams())
+    assert free.sum() > 50
+    # An occluder at depth 1 over the left half hides exactly those pixels.
+    depth = far.copy()
+    depth[:, :32] = 1.0
+    hidden = inserted_mask(g, K, w2c, 64, 64, depth, ProjectStageParams())
+    assert not hidden[:, :32].any() and (hidden[:, 32:] == free[:, 32:]).all()
+
+
+def test_ignore_masks_cover_old_location():
+    from stages.refine import ignore_masks
+
+    K = make_K(100.0, 100.0, 32.0, 32.0)
+    cams = CameraSet(["a.png"], [64], [64], K[None], np.eye(4)[None], [True], ["det"])
+    m = ignore_masks({0: cube_grid([0, 0, 2.0]), 1: cube_grid([5, 0, 2.0])}, {0: "moved", 1: "removed"}, cams, 0)
+    assert m.shape == (1, 64, 64)
+    # Cube 0 spans +-0.1 at z in [1.9, 2.1]: about +-5.3 px around the centre pixel (32, 32).
+    assert m[0, 32, 32] and m[0, 28:37, 28:37].all() and not m[0, :20].any()
+
+
+def test_associate_gt_by_overlap(tmp_path):
+    from stages.evaluate import associate_gt
+
+    rng = np.random.default_rng(0)
+    pts = rng.uniform(-0.05, 0.05, (200, 3))
+    np.save(tmp_path / "p1.npy", pts)
+    np.save(tmp_path / "p2.npy", pts)
+    T1, T2 = np.eye(4), np.eye(4)
+    T1[:3, 3] = [1, 0, 0]
+    T2[:3, 3] = [0, 1, 0]
+    gt = [{"id": 1, "change": "removed", "T_pre": T1.tolist(), "points": "p1.npy"},
+          {"id": 2, "change": "inserted", "T_pre": None, "T_post": T2.tolist(), "points": "p2.npy"}]
+    # Normalisation X_norm = 2 (X - c), c = (0, 0, 1).
+    N = np.diag([2.0, 2.0, 2.0, 1.0])
+    N[:3, 3] = -2.0 * np.array([0, 0, 1.0])
+    grids = {7: cube_grid(N[:3, :3] @ [0, 1, 0] + N[:3, 3], 0.15), 3: cube_grid(N[:3, :3] @ [1, 0, 0] + N[:3, 3], 0.15)}
+    match, ov = associate_gt([(3, "removed"), (7, "inserted")], grids, gt, tmp_path, N, 0.2)
+    assert match == {3: 0, 7: 1}
+    assert ov[0, 0] == pytest.approx(1.0) and ov[1, 1] == pytest.approx(1.0) and ov[0, 1] == 0 and ov[1, 0] == 0
+
+
+def test_overlay_colours():
+    from stages.evaluate import overlay
+
+    img = np.zeros((2, 2, 3), np.uint8)
+    pred = np.array([[1, 1], [0, 0]], bool)
+    gt = np.array([[1, 0], [1, 0]], bool)
+    o = overlay(img, pred, gt, 1.0)
+    assert o[0, 0].tolist() == [0, 255, 0] and o[0, 1].tolist() == [255, 0, 0]
+    assert o[1, 0].tolist() == [0, 0, 255] and o[1, 1].tolist() == [0, 0, 0]
+
+
+def test_scene_box_is_robust():
+    from stages.segment3d import scene_box
+
+    xyz = np.random.default_rng(0).uniform(0, 1, (1000, 3))
+    xyz[0] = 100.0  # an outlier does not blow up the box
+    lo, hi = scene_box(pa.table({"x": xyz[:, 0], "y": xyz[:, 1], "z": xyz[:, 2]}), 1.0)
+    assert np.all(lo < 0.05) and np.all(hi > 0.95) and np.all(hi < 1.2)
