@@ -8,8 +8,10 @@
   first use with torch's cpp_extension and cached per machine;
 - ``torch``: a pure-PyTorch reference (``_torch_ref``), the oracle and the fallback.
 
-``cpu`` and ``torch`` share the PyTorch projection/binning (``projection``), so gradients
-reach means, quats, scales, opacities, colours/SH and viewmats through autograd.
+``torch`` uses the PyTorch projection/binning (``projection``) and autograd; ``cpu`` uses
+their compiled twins with hand-written backwards (``_cpu.project_cpu``/``bin_cpu``, same
+maths), falling back to the PyTorch projection only when ``Ks`` requires grad. Gradients
+reach means, quats, scales, opacities, colours/SH and viewmats on both.
 """
 
 from __future__ import annotations
@@ -161,8 +163,16 @@ def rasterize(
                                 render_mode=render_mode, sh_degree=sh_degree)
 
     C, N = viewmats.shape[0], means.shape[0]
-    p = proj.project_gaussians(means, quats, scales, opacities, viewmats, Ks, width, height,
-                               near_plane=near_plane, far_plane=far_plane)
+    # The compiled projection/binning has no gradient for Ks: use the PyTorch one if asked.
+    fused = name == "cpu" and not Ks.requires_grad
+    if fused:
+        from ._cpu import bin_cpu, project_cpu
+
+        p = project_cpu(means, quats, scales, opacities, viewmats, Ks, width, height,
+                        near_plane=near_plane, far_plane=far_plane)
+    else:
+        p = proj.project_gaussians(means, quats, scales, opacities, viewmats, Ks, width, height,
+                                   near_plane=near_plane, far_plane=far_plane)
     if sh_degree is None:
         feats = colors[None].expand(C, N, colors.shape[1])
     else:
@@ -177,7 +187,7 @@ def rasterize(
         feats = torch.cat([feats, p.depths[..., None]], dim=-1)
     feats = feats.contiguous()
     opac = opacities[None].expand(C, N).contiguous()
-    bins = proj.bin_gaussians(p.means2d, p.radii, p.depths, width, height)
+    bins = (bin_cpu if fused else proj.bin_gaussians)(p.means2d, p.radii, p.depths, width, height)
     if p.means2d.requires_grad:
         p.means2d.retain_grad()
 

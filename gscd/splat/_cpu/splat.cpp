@@ -1,11 +1,13 @@
-// Tile-based CPU Gaussian rasterizer with a hand-written backward (gsplat "classic" rules).
+// Tile-based CPU Gaussian rasterizer with a hand-written backward (gsplat "classic" rules),
+// plus the fused projection and tile binning of project.h.
 //
 // Gaussian-major per 16x16 tile: each tile walks its depth-sorted Gaussian list and updates
 // only the pixels inside that Gaussian's screen box, skipping pixels that already stopped; the
 // tile ends early once every pixel has stopped. The backward walks the same list back to
 // front and recovers each pixel's transmittance by division (kept in double so that dividing
 // by (1 - alpha) down from T ~ 1e-4 stays accurate). Projection, SH and binning are done in
-// PyTorch by the caller (gscd/splat/projection.py), which also supplies the tile lists.
+// project.h (the caller may instead supply PyTorch-made tile lists). Within a Gaussian's box
+// only each row's span of the sigma_skip ellipse is visited (solved per row).
 #include <torch/extension.h>
 #include <ATen/Parallel.h>
 
@@ -13,6 +15,8 @@
 #include <cmath>
 #include <cstring>
 #include <vector>
+
+#include "project.h"
 
 namespace {
 
@@ -55,6 +59,19 @@ inline void box_range(float m, float r, int a, int b, int& lo, int& hi) {
   hi = std::min(b, int(std::floor(m + r - 0.5f)) + 1);
 }
 
+
+// Pixel columns [lo, hi] of row offset dy whose sigma can be <= s (s has a margin, so the
+// exact per-pixel test decides), widened by one pixel; lo > hi when the row misses.
+inline void row_span(float mx, float dy, float ca, float cb, float cc, float s, int& lo, int& hi) {
+  const double disc = (double(cb) * cb - double(ca) * cc) * dy * dy + 2.0 * ca * s;
+  if (!(ca > 0.f)) return;  // keep the box (degenerate conic)
+  if (disc < 0) { lo = 1; hi = 0; return; }
+  const double r = std::sqrt(disc), c0 = -double(cb) * dy;
+  const double dx_lo = (c0 - r) / ca, dx_hi = (c0 + r) / ca;
+  lo = std::max(lo, int(std::ceil(mx - 0.5 - dx_hi)) - 1);
+  hi = std::min(hi, int(std::floor(mx - 0.5 - dx_lo)) + 1);
+}
+
 template <int D>
 void forward_impl(const float* means2d, const float* conics, const float* colors, const float* opac,
                   const int32_t* radii, const int64_t* offsets, const int64_t* ids, int64_t C,
@@ -91,7 +108,9 @@ void forward_impl(const float* means2d, const float* conics, const float* colors
         box_range(my, float(radii[cg * 2 + 1]), t.y0, t.y0 + t.h - 1, py0, py1);
         for (int py = py0; py <= py1; ++py) {
           const float dy = my - (py + 0.5f);
-          for (int px = px0; px <= px1; ++px) {
+          int lo = px0, hi = px1;
+          row_span(mx, dy, ca, cb, cc, sigma_skip, lo, hi);
+          for (int px = lo; px <= hi; ++px) {
             const int p = (py - t.y0) * t.w + (px - t.x0);
             if (done[p]) continue;
             const float dx = mx - (px + 0.5f);
@@ -187,7 +206,9 @@ void backward_impl(const float* means2d, const float* conics, const float* color
         double g_mx = 0, g_my = 0, g_ca = 0, g_cb = 0, g_cc = 0, g_op = 0, g_col[D] = {};
         for (int py = py0; py <= py1; ++py) {
           const float dy = my - (py + 0.5f);
-          for (int px = px0; px <= px1; ++px) {
+          int lo = px0, hi = px1;
+          row_span(mx, dy, ca, cb, cc, sigma_skip, lo, hi);
+          for (int px = lo; px <= hi; ++px) {
             const int p = (py - t.y0) * t.w + (px - t.x0);
             if (rank >= last[p]) continue;
             const float dx = mx - (px + 0.5f);
@@ -306,9 +327,74 @@ std::vector<torch::Tensor> rasterize_bwd(torch::Tensor means2d, torch::Tensor co
   return {v_means2d, v_conics, v_colors, v_opac};
 }
 
+std::vector<torch::Tensor> project_fwd(torch::Tensor means, torch::Tensor quats,
+                                       torch::Tensor scales, torch::Tensor opac,
+                                       torch::Tensor viewmats, torch::Tensor Ks, int64_t W,
+                                       int64_t H, double near, double far, double eps2d) {
+  check(means, "means", torch::kFloat32);
+  check(quats, "quats", torch::kFloat32);
+  check(scales, "scales", torch::kFloat32);
+  check(opac, "opacities", torch::kFloat32);
+  check(viewmats, "viewmats", torch::kFloat32);
+  check(Ks, "Ks", torch::kFloat32);
+  const int64_t C = viewmats.size(0), N = means.size(0);
+  auto means2d = torch::empty({C, N, 2}, means.options());
+  auto conics = torch::empty({C, N, 3}, means.options());
+  auto depths = torch::empty({C, N}, means.options());
+  auto radii = torch::empty({C, N, 2}, means.options().dtype(torch::kInt32));
+  gscd_proj::project_fwd(means.data_ptr<float>(), quats.data_ptr<float>(),
+                         scales.data_ptr<float>(), opac.data_ptr<float>(),
+                         viewmats.data_ptr<float>(), Ks.data_ptr<float>(), C, N, int(W), int(H),
+                         near, far, eps2d, means2d.data_ptr<float>(), conics.data_ptr<float>(),
+                         depths.data_ptr<float>(), radii.data_ptr<int32_t>());
+  return {means2d, conics, depths, radii};
+}
+
+std::vector<torch::Tensor> project_bwd(torch::Tensor means, torch::Tensor quats,
+                                       torch::Tensor scales, torch::Tensor viewmats,
+                                       torch::Tensor Ks, int64_t W, int64_t H, double near,
+                                       double far, double eps2d, torch::Tensor v_means2d,
+                                       torch::Tensor v_conics, torch::Tensor v_depths) {
+  check(v_means2d, "grad means2d", torch::kFloat32);
+  check(v_conics, "grad conics", torch::kFloat32);
+  check(v_depths, "grad depths", torch::kFloat32);
+  const int64_t C = viewmats.size(0), N = means.size(0);
+  auto v_means = torch::zeros_like(means);
+  auto v_quats = torch::zeros_like(quats);
+  auto v_scales = torch::zeros_like(scales);
+  auto v_viewmats = torch::zeros_like(viewmats);
+  gscd_proj::project_bwd(means.data_ptr<float>(), quats.data_ptr<float>(),
+                         scales.data_ptr<float>(), viewmats.data_ptr<float>(),
+                         Ks.data_ptr<float>(), C, N, int(W), int(H), near, far, eps2d,
+                         v_means2d.data_ptr<float>(), v_conics.data_ptr<float>(),
+                         v_depths.data_ptr<float>(), v_means.data_ptr<float>(),
+                         v_quats.data_ptr<float>(), v_scales.data_ptr<float>(),
+                         v_viewmats.data_ptr<float>());
+  return {v_means, v_quats, v_scales, v_viewmats};
+}
+
+std::vector<torch::Tensor> bin_tiles(torch::Tensor means2d, torch::Tensor radii,
+                                     torch::Tensor depths, int64_t W, int64_t H, int64_t ts) {
+  check(means2d, "means2d", torch::kFloat32);
+  check(radii, "radii", torch::kInt32);
+  check(depths, "depths", torch::kFloat32);
+  const int64_t C = depths.size(0), N = depths.size(1);
+  std::vector<int64_t> offsets, ids;
+  gscd_proj::bin_tiles(means2d.data_ptr<float>(), radii.data_ptr<int32_t>(),
+                       depths.data_ptr<float>(), C, N, int(W), int(H), int(ts), offsets, ids);
+  auto o = torch::empty({int64_t(offsets.size())}, torch::kInt64);
+  auto i = torch::empty({int64_t(ids.size())}, torch::kInt64);
+  std::copy(offsets.begin(), offsets.end(), o.data_ptr<int64_t>());
+  std::copy(ids.begin(), ids.end(), i.data_ptr<int64_t>());
+  return {o, i};
+}
+
 }  // namespace
 
 PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   m.def("rasterize_fwd", &rasterize_fwd, "tile rasterizer forward");
   m.def("rasterize_bwd", &rasterize_bwd, "tile rasterizer backward");
+  m.def("project_fwd", &project_fwd, "fused projection forward");
+  m.def("project_bwd", &project_bwd, "fused projection backward");
+  m.def("bin_tiles", &bin_tiles, "depth-sorted tile lists (CSR)");
 }
