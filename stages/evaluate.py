@@ -129,7 +129,9 @@ def evaluate(ctx: Ctx, params: EvaluateParams, masks, gt_masks, gt, post_images,
     gt_objs = [o for o in (gt or {}).get("objects", []) if o.get("change") not in (None, "unchanged")]
     if gt_objs:
         N = np.asarray(normalization["norm_from_input"], np.float64)
-        root = Path(synth_scene) if synth_scene is not None else getattr(ctx.scene, "path", None)
+        # `?synth.scene` arrives as the synthesised folder (a Path) or, like `scene`, a SceneRef.
+        src = synth_scene if synth_scene is not None else ctx.scene
+        root = src if isinstance(src, Path) else getattr(src, "path", None)
         gr = read_grids(grids, ids)
         match, ov = associate_gt([(i, cls[i]) for i in ids], gr, gt_objs, root, N, params.min_overlap)
         rot, trans = [], []
