@@ -264,3 +264,38 @@ def test_gsplat_backend_requires_cuda():
         pytest.skip("CUDA present: covered by benchmarks/gpu_check.py and test_render_gsplat.py")
     with pytest.raises(ValueError, match="gsplat"):
         resolve_backend("gsplat")
+
+
+def test_compiled_projection_and_binning_match_pytorch(cpu_ready):
+    """The cpu backend's C++ projection (hand-written backward) and binning equal the PyTorch
+    ones, including Gaussians outside the 1.3x field-of-view clamp and behind the camera."""
+    if not cpu_ready:
+        pytest.skip("C++ extension not available")
+    from gscd.splat import _cpu
+
+    s = _scene(n=60, seed=3)
+    s["means"][:6, 0] += torch.tensor([3.0, -3.0, 2.5, -2.5, 4.0, 1.5])  # beyond the x clamp
+    s["means"][6:9, 1] += torch.tensor([3.0, -3.0, 2.0])  # beyond the y clamp
+    s["means"][9, 2] = -1.0  # behind the camera: culled
+    keys = ["means", "quats", "scales", "viewmats"]
+    g = torch.Generator().manual_seed(1)
+    C, N = s["viewmats"].shape[0], s["means"].shape[0]
+    w2, w3, wd = torch.randn(C, N, 2, generator=g), torch.randn(C, N, 3, generator=g), torch.randn(C, N, generator=g)
+    res = {}
+    for name, fn in (("torch", proj.project_gaussians), ("cpu", _cpu.project_cpu)):
+        leaves = {k: s[k].clone().requires_grad_(True) for k in keys}
+        p = fn(leaves["means"], leaves["quats"], leaves["scales"], s["opacities"], leaves["viewmats"],
+               s["Ks"], s["width"], s["height"])
+        ((p.means2d * w2).sum() + (p.conics * w3).sum() + (p.depths * wd).sum()).backward()
+        res[name] = (p, {k: leaves[k].grad for k in keys})
+    (pt, gt), (pc, gc) = res["torch"], res["cpu"]
+    assert torch.equal(pt.radii, pc.radii)
+    assert (pt.radii[0, 9] == 0).all()
+    for f, tol in (("means2d", 1e-4), ("conics", 1e-4), ("depths", 1e-6)):
+        torch.testing.assert_close(getattr(pc, f), getattr(pt, f), atol=tol, rtol=1e-5)
+    for k in keys:
+        err = float((gc[k] - gt[k]).abs().max() / gt[k].abs().max())
+        assert err < 1e-5, f"projection grad {k}: relative error {err:.2e}"
+    bt = proj.bin_gaussians(pt.means2d, pt.radii, pt.depths, s["width"], s["height"])
+    bc = _cpu.bin_cpu(pt.means2d, pt.radii, pt.depths, s["width"], s["height"])
+    assert torch.equal(bt.tile_offsets, bc.tile_offsets) and torch.equal(bt.flat_ids, bc.flat_ids)

@@ -29,6 +29,20 @@ _SOURCES = (Path(__file__).with_name("splat.cpp"), Path(__file__).with_name("pro
 _build_error: str | None = None
 
 
+def _cflags() -> list[str]:
+    """-O3, plus AVX2/FMA when this CPU has them (part of the build name, so a machine without
+    them builds its own copy instead of loading one it cannot run)."""
+    flags = ["-O3"]
+    try:
+        cpu_flags = next((line.split(":", 1)[1].split() for line in
+                          Path("/proc/cpuinfo").read_text().splitlines() if line.startswith("flags")), [])
+    except OSError:
+        cpu_flags = []
+    if {"avx2", "fma"} <= set(cpu_flags):
+        flags += ["-mavx2", "-mfma"]
+    return flags
+
+
 @functools.lru_cache(maxsize=1)
 def load_extension():
     """The compiled module, or None when it cannot be built on this machine."""
@@ -36,7 +50,8 @@ def load_extension():
     try:
         from torch.utils import cpp_extension
 
-        h = hashlib.blake2s(digest_size=6)
+        flags = _cflags()
+        h = hashlib.blake2s(" ".join(flags).encode(), digest_size=6)
         for src in _SOURCES:
             h.update(src.read_bytes())
         name = f"gscd_splat_cpu_{h.hexdigest()}"
@@ -49,7 +64,7 @@ def load_extension():
             sources=[str(_SOURCES[0])],
             extra_include_paths=[str(_SOURCES[0].parent)],
             build_directory=build_dir,
-            extra_cflags=["-O3"],
+            extra_cflags=flags,
             verbose=False,
         )
     except Exception as exc:  # any compiler/linker/ninja failure means "not available"

@@ -15,6 +15,9 @@
 #include <cmath>
 #include <cstring>
 #include <vector>
+#if defined(__AVX2__)
+#include <immintrin.h>
+#endif
 
 #include "project.h"
 
@@ -37,20 +40,77 @@ inline Tile tile_rect(int64_t tile, int tiles_x, int ts, int W, int H) {
   return t;
 }
 
-// exp(x) for x <= 0 to ~2e-7 relative error: round-to-nearest range reduction and a degree-6
-// Taylor polynomial of 2^f on [-0.5, 0.5], inlined (libm's expf call dominated the inner loop).
-inline float fast_exp(float x) {
-  if (x < -87.0f) return 0.0f;
+// exp(-s) to ~2e-7 relative error: round-to-nearest range reduction and a degree-6 Taylor
+// polynomial of 2^f on [-0.5, 0.5], without branches or libm calls so that loops over it
+// vectorise (round-to-nearest by the 1.5 * 2^23 trick; -O3 does not
+// reassociate it). Valid for the s >= 0 that matter; s is clamped to [0, 87].
+inline float exp_neg(float s) {
+  const float x = std::min(0.0f, std::max(-s, -87.0f));
   const float t = x * 1.44269504088896341f;
-  const float n = std::nearbyint(t);
+  const float n = (t + 12582912.0f) - 12582912.0f;
   const float f = (t - n) * 0.693147180559945309f;
   const float p = 1.0f + f * (1.0f + f * (0.5f + f * (1.66666667e-1f + f * (4.16666667e-2f +
                   f * (8.33333333e-3f + f * 1.38888889e-3f)))));
-  int32_t bits = (int32_t(n) + 127) << 23;
+  const int32_t bits = (int32_t(n) + 127) << 23;
   float scale;
   std::memcpy(&scale, &bits, sizeof(scale));
   return p * scale;
 }
+
+constexpr int kLanes = 16;  // a row span never exceeds the tile width
+
+// Alphas of the pixels lo .. lo+15 of a row (0 where the pixel is skipped: sigma < 0, sigma
+// beyond skip, alpha < 1/255) and exp(-sigma), for a fixed 16 lanes (AVX2 when built with
+// it; gcc does not auto-vectorise this loop). Forward and backward call this same code, so
+// both see bit-identical alphas.
+#if defined(__AVX2__) && defined(__FMA__)
+inline void row_alphas(float mx, int lo, float dy, float ca, float cb, float cc, float op,
+                       float skip, float* al, float* vis) {
+  const __m256 qy = _mm256_set1_ps(0.5f * cc * dy * dy), by = _mm256_set1_ps(cb * dy);
+  const __m256 ha = _mm256_set1_ps(0.5f * ca), vmx = _mm256_set1_ps(mx);
+  const __m256 vop = _mm256_set1_ps(op), vskip = _mm256_set1_ps(skip);
+  const __m256 zero = _mm256_setzero_ps(), magic = _mm256_set1_ps(12582912.0f);
+  const __m256 centres = _mm256_setr_ps(0.5f, 1.5f, 2.5f, 3.5f, 4.5f, 5.5f, 6.5f, 7.5f);
+  for (int h = 0; h < kLanes; h += 8) {
+    const __m256 dx = _mm256_sub_ps(vmx, _mm256_add_ps(_mm256_set1_ps(float(lo + h)), centres));
+    const __m256 sigma = _mm256_add_ps(_mm256_mul_ps(_mm256_add_ps(_mm256_mul_ps(ha, dx), by), dx), qy);
+    const __m256 x = _mm256_min_ps(zero, _mm256_max_ps(_mm256_sub_ps(zero, sigma), _mm256_set1_ps(-87.0f)));
+    const __m256 t = _mm256_mul_ps(x, _mm256_set1_ps(1.44269504088896341f));
+    const __m256 n = _mm256_sub_ps(_mm256_add_ps(t, magic), magic);
+    const __m256 f = _mm256_mul_ps(_mm256_sub_ps(t, n), _mm256_set1_ps(0.693147180559945309f));
+    __m256 p = _mm256_set1_ps(1.38888889e-3f);
+    p = _mm256_add_ps(_mm256_mul_ps(p, f), _mm256_set1_ps(8.33333333e-3f));
+    p = _mm256_add_ps(_mm256_mul_ps(p, f), _mm256_set1_ps(4.16666667e-2f));
+    p = _mm256_add_ps(_mm256_mul_ps(p, f), _mm256_set1_ps(1.66666667e-1f));
+    p = _mm256_add_ps(_mm256_mul_ps(p, f), _mm256_set1_ps(0.5f));
+    p = _mm256_add_ps(_mm256_mul_ps(p, f), _mm256_set1_ps(1.0f));
+    p = _mm256_add_ps(_mm256_mul_ps(p, f), _mm256_set1_ps(1.0f));
+    const __m256i bits = _mm256_slli_epi32(
+        _mm256_add_epi32(_mm256_cvtps_epi32(n), _mm256_set1_epi32(127)), 23);
+    const __m256 v = _mm256_mul_ps(p, _mm256_castsi256_ps(bits));
+    const __m256 a = _mm256_min_ps(_mm256_mul_ps(vop, v), _mm256_set1_ps(kAlphaMax));
+    const __m256 ok = _mm256_and_ps(
+        _mm256_and_ps(_mm256_cmp_ps(sigma, zero, _CMP_GE_OQ), _mm256_cmp_ps(sigma, vskip, _CMP_LE_OQ)),
+        _mm256_cmp_ps(a, _mm256_set1_ps(kAlphaThreshold), _CMP_GE_OQ));
+    _mm256_storeu_ps(al + h, _mm256_and_ps(ok, a));
+    _mm256_storeu_ps(vis + h, v);
+  }
+}
+#else
+inline void row_alphas(float mx, int lo, float dy, float ca, float cb, float cc, float op,
+                       float skip, float* al, float* vis) {
+  const float qy = 0.5f * cc * dy * dy, by = cb * dy, ha = 0.5f * ca;
+  for (int i = 0; i < kLanes; ++i) {
+    const float dx = mx - (float(lo + i) + 0.5f);
+    const float sigma = (ha * dx + by) * dx + qy;
+    const float v = exp_neg(sigma);
+    const float a = std::min(kAlphaMax, op * v);
+    const bool ok = sigma >= 0.f && sigma <= skip && a >= kAlphaThreshold;
+    al[i] = ok ? a : 0.f;
+    vis[i] = v;
+  }
+}
+#endif
 
 // Pixel index range [lo, hi] (inclusive) whose centres p + 0.5 lie within m +- r, widened by
 // one pixel against rounding, clipped to [a, b].
@@ -84,6 +144,7 @@ void forward_impl(const float* means2d, const float* conics, const float* colors
     std::vector<float> acc(ts * ts * D);
     std::vector<int32_t> last(ts * ts);
     std::vector<char> done(ts * ts);
+    alignas(64) float al[kLanes], vis[kLanes];
     for (int64_t ct = begin; ct < end; ++ct) {
       const int64_t c = ct / n_tiles;
       const Tile t = tile_rect(ct % n_tiles, tiles_x, ts, W, H);
@@ -110,14 +171,13 @@ void forward_impl(const float* means2d, const float* conics, const float* colors
           const float dy = my - (py + 0.5f);
           int lo = px0, hi = px1;
           row_span(mx, dy, ca, cb, cc, sigma_skip, lo, hi);
-          for (int px = lo; px <= hi; ++px) {
-            const int p = (py - t.y0) * t.w + (px - t.x0);
-            if (done[p]) continue;
-            const float dx = mx - (px + 0.5f);
-            const float sigma = 0.5f * (ca * dx * dx + cc * dy * dy) + cb * dx * dy;
-            if (sigma > sigma_skip) continue;
-            const float alpha = std::min(kAlphaMax, op * fast_exp(-sigma));
-            if (sigma < 0.f || alpha < kAlphaThreshold) continue;
+          if (lo > hi) continue;
+          row_alphas(mx, lo, dy, ca, cb, cc, op, sigma_skip, al, vis);
+          const int rowp = (py - t.y0) * t.w - t.x0 + lo;
+          for (int i = 0; i <= hi - lo; ++i) {
+            const float alpha = al[i];
+            const int p = rowp + i;
+            if (alpha == 0.f || done[p]) continue;
             const double next_T = T[p] * (1.0 - alpha);
             if (next_T <= kTMin) {  // exclusive stop, as in gsplat
               done[p] = 1;
@@ -173,6 +233,7 @@ void backward_impl(const float* means2d, const float* conics, const float* color
     std::vector<double> T(ts * ts), Tf(ts * ts), buf(ts * ts * D);
     std::vector<float> vr(ts * ts * D), va(ts * ts);
     std::vector<int32_t> last(ts * ts);
+    alignas(64) float al[kLanes], vis_row[kLanes];
     for (int64_t ct = begin; ct < end; ++ct) {
       const int64_t c = ct / n_tiles;
       const Tile t = tile_rect(ct % n_tiles, tiles_x, ts, W, H);
@@ -208,16 +269,16 @@ void backward_impl(const float* means2d, const float* conics, const float* color
           const float dy = my - (py + 0.5f);
           int lo = px0, hi = px1;
           row_span(mx, dy, ca, cb, cc, sigma_skip, lo, hi);
-          for (int px = lo; px <= hi; ++px) {
-            const int p = (py - t.y0) * t.w + (px - t.x0);
-            if (rank >= last[p]) continue;
-            const float dx = mx - (px + 0.5f);
-            const float sigma = 0.5f * (ca * dx * dx + cc * dy * dy) + cb * dx * dy;
-            if (sigma > sigma_skip) continue;
-            const float vis = fast_exp(-sigma);
+          if (lo > hi) continue;
+          row_alphas(mx, lo, dy, ca, cb, cc, op, sigma_skip, al, vis_row);
+          const int rowp = (py - t.y0) * t.w - t.x0 + lo;
+          for (int i = 0; i <= hi - lo; ++i) {
+            const float alpha = al[i];
+            const int p = rowp + i;
+            if (alpha == 0.f || rank >= last[p]) continue;
+            const float dx = mx - (float(lo + i) + 0.5f);
+            const float vis = vis_row[i];
             const float raw = op * vis;
-            const float alpha = std::min(kAlphaMax, raw);
-            if (sigma < 0.f || alpha < kAlphaThreshold) continue;
             const double ra = 1.0 / (1.0 - alpha);
             T[p] *= ra;  // transmittance in front of this Gaussian
             const double fac = alpha * T[p];
@@ -288,6 +349,7 @@ std::vector<torch::Tensor> rasterize_fwd(torch::Tensor means2d, torch::Tensor co
   check(radii, "radii", torch::kInt32);
   check(offsets, "tile_offsets", torch::kInt64);
   check(ids, "flat_ids", torch::kInt64);
+  TORCH_CHECK(ts <= kLanes, "tile size: at most ", kLanes, ", got ", ts);
   const int64_t C = colors.size(0), N = colors.size(1), D = colors.size(2);
   auto out = torch::zeros({C, H, W, D}, colors.options());
   auto out_alpha = torch::zeros({C, H, W, 1}, colors.options());
