@@ -30,8 +30,9 @@ class TrainConfig:
     """3DGS training settings. Step-valued fields left at None are the reference (30k-step)
     values scaled to ``iterations``."""
 
-    iterations: int = 3000
-    """Optimisation steps (one training view per step). Reference: 30000."""
+    iterations: int = 800
+    """Optimisation steps (one training view per step). Reference: 30000; 800 is sized for the
+    CPU demo (benchmarks/train.py: 500 steps gave 28.7 dB held-out, 1000 steps 31.3 dB)."""
     resolution_scale: float = 0.5
     """Images and intrinsics are resized by this factor before training and evaluation
     (0.5: 320x240 inputs train at 160x120)."""
@@ -80,7 +81,7 @@ class TrainConfig:
     """Gaussians with opacity below this are pruned."""
     prune_scale3d: float = 0.1
     """Gaussians larger than this times the scene scale are pruned after the first reset."""
-    max_gaussians: int = 60_000
+    max_gaussians: int = 30_000
     """Cap on the Gaussian count during densification (0: none), a CPU time budget."""
     holdout_every: int = 8
     """Every k-th pre view (indices 0, k, 2k, ...) is held out for PSNR (0: none held out)."""

@@ -124,3 +124,26 @@ def test_train_stage_trains_imports_and_exports(tmp_path):
     with pytest.raises(InputError, match="unknown model format"):
         (tmp_path / "m.xyz").write_text("x")
         train(ctx, TrainParams(source="m.xyz"), cams.to_table(), points, images)
+
+
+@pytest.mark.slow
+def test_training_on_a_tiny_synthetic_scene(tmp_path):
+    """PyBullet scene (gscd.scene.synth) with GT poses; points back-projected from GT depth."""
+    from gscd.cameras import backproject_depth
+    from gscd.scene import load_scene
+    from gscd.scene.synth import synthesize
+
+    root = synthesize(tmp_path / "scene", seed=0, scenario="mix", views_pre=24, views_post=1, size=(80, 60))
+    scene = load_scene(root)
+    cams = scene.pre_cameras
+    train_idx, _ = split_holdout(len(cams), 4)
+    pts = np.concatenate([backproject_depth(np.load(root / "gt" / "pre" / f"depth_{i:05d}.npy"), cams.K[i],
+                                            cams.w2c[i]).reshape(-1, 3) for i in train_idx])
+    cols = np.concatenate([scene.pre_images[i].reshape(-1, 3) for i in train_idx])
+    keep = np.random.default_rng(0).choice(len(pts), 4000, replace=False)
+    cfg = TrainConfig(iterations=150, resolution_scale=1.0, sh_degree=1, holdout_every=4, log_every=10,
+                      refine_stop=0, seed=0)
+    _, log, m = train_gaussians(scene.pre_images, cams, pts[keep], cols[keep], cfg)
+    assert np.mean([r["loss"] for r in log[-2:]]) < 0.7 * np.mean([r["loss"] for r in log[:2]])
+    # measured 15.3 -> 20.2 dB (18 training views of 80x60 pixels generalise only so far)
+    assert m["holdout_psnr"] > m["holdout_psnr_init"] + 3.5 and m["holdout_psnr"] > 19.0, m
