@@ -8,18 +8,18 @@ from pathlib import Path
 
 import numpy as np
 
-from gscd.engine import Ctx, InputError, env_fact, exporter, stage
+from gscd.engine import Ctx, FilePath, InputError, exporter, stage
 
 
 @dataclass
 class TrainParams:
-    iterations: int = 3000
-    """Optimisation steps, one training view each (reference recipe: 30000)."""
+    iterations: int = 800
+    """Optimisation steps, one training view each (reference recipe: 30000; 800 fits the CPU demo)."""
     resolution_scale: float = 0.5
     """Train and evaluate at this fraction of the input resolution (0.5: 320x240 -> 160x120)."""
     sh_degree: int = 3
     """Largest spherical-harmonic colour degree (0..3); bands are enabled progressively."""
-    max_gaussians: int = 60_000
+    max_gaussians: int = 30_000
     """Cap on the Gaussian count during densification (0: none); bounds CPU time."""
     n_random: int = 20_000
     """Gaussians of the random initialisation, used when ``sfm.points`` is empty."""
@@ -33,47 +33,50 @@ class TrainParams:
     """A training-log row every this many steps."""
     seed: int = 0
     """Seed of the initialisation, the view order and the split samples."""
-    source: str = ""
+    source: FilePath = ""
     """Import this model instead of training: a 3DGS PLY (INRIA layout, in the frame of
-    ``sfm.cameras``); absolute, or relative to the scene folder. Empty: train."""
+    ``sfm.cameras``) or a nerfstudio splatfacto ``.ckpt``; absolute, or relative to the scene
+    folder. Its content enters the cache key. Empty: train."""
+    source_allow_pickle: bool = False
+    """Let a ``.ckpt`` source run pickled code when ``torch.load(weights_only=True)`` refuses it
+    (only for checkpoints from a trusted source)."""
 
 
 _TRAIN_FIELDS = ("iterations", "resolution_scale", "sh_degree", "max_gaussians", "n_random", "holdout_every",
                  "background", "backend", "log_every", "seed")
 
 
-@env_fact("renderer")
-def renderer_backend() -> str:
-    """The renderer backend an 'auto' request resolves to on this machine (cpu / torch / gsplat)."""
-    from gscd.runtime import choose_device
-    from gscd.splat.render import resolve_backend
-
-    return resolve_backend("auto", choose_device("auto"))
-
-
-def _load_ply(path: Path) -> dict[str, np.ndarray]:
+def _load_ply(path: Path, **_) -> dict[str, np.ndarray]:
     from gscd.splat.ply import read_ply
 
     return read_ply(path)
 
 
-# Model importers by file suffix; a nerfstudio checkpoint loader (issue 9) registers ".ckpt" here.
-MODEL_IMPORTERS = {".ply": _load_ply}
+def _load_ckpt(path: Path, allow_pickle: bool = False, norm_from_input=None) -> dict[str, np.ndarray]:
+    """nerfstudio splatfacto checkpoint: dataparser frame -> scene frame -> sfm's normalised frame."""
+    from gscd.splat.checkpoint import import_splatfacto
+
+    return import_splatfacto(path, allow_pickle=allow_pickle, norm_from_input=norm_from_input)[0].to_arrays()
 
 
-def import_model(source: str, scene_path: Path | None) -> dict[str, np.ndarray]:
+# Model importers by file suffix.
+MODEL_IMPORTERS = {".ply": _load_ply, ".ckpt": _load_ckpt}
+
+
+def import_model(source: str, scene_path: Path | None, **opts) -> dict[str, np.ndarray]:
     """`model` arrays from a model file (``MODEL_IMPORTERS`` by suffix). Raises InputError."""
-    path = Path(source).expanduser()
-    if not path.is_absolute() and scene_path is not None:
-        path = Path(scene_path) / path
-    if not path.is_file():
-        raise InputError(f"train.source: model file {str(path)!r} not found")
+    from gscd.engine.spec import resolve_file_param
+
+    path = resolve_file_param(source, scene_path)
+    if path is None:
+        where = f" (relative paths resolve against the scene folder {scene_path})" if scene_path else ""
+        raise InputError(f"train.source: model file {source!r} not found{where}")
     loader = MODEL_IMPORTERS.get(path.suffix.lower())
     if loader is None:
         raise InputError(f"train.source: {path.name!r} has an unknown model format; expected one of "
                          f"{sorted(MODEL_IMPORTERS)}")
     try:
-        return loader(path)
+        return loader(path, **opts)
     except ValueError as e:
         raise InputError(f"train.source: {e}") from None
 
@@ -96,11 +99,12 @@ def _init_points(points) -> tuple[np.ndarray | None, np.ndarray | None]:
     name="train",
     version="1",
     params=TrainParams,
-    inputs={"cameras": "sfm.cameras", "points": "sfm.points", "images": "ingest.pre_images"},
+    inputs={"cameras": "sfm.cameras", "points": "sfm.points", "images": "ingest.pre_images",
+            "normalization": "?sfm.normalization"},
     outputs={"model": "arrays", "log": "table", "metrics": "json"},
     env=("torch_threads", "renderer"),
 )
-def train(ctx: Ctx, params: TrainParams, cameras, points, images) -> dict:
+def train(ctx: Ctx, params: TrainParams, cameras, points, images, normalization=None) -> dict:
     import pyarrow as pa
 
     from gscd.cameras import CameraSet
@@ -119,7 +123,8 @@ def train(ctx: Ctx, params: TrainParams, cameras, points, images) -> dict:
 
     if params.source:
         scene_path = getattr(ctx.scene, "path", None)
-        arrays = import_model(params.source, scene_path)
+        arrays = import_model(params.source, scene_path, allow_pickle=params.source_allow_pickle,
+                              norm_from_input=(normalization or {}).get("norm_from_input"))
         model = Gaussians.from_arrays(arrays)
         ctx.log(f"imported {len(model)} Gaussians (SH degree {model.sh_degree}) from {params.source}")
         imgs, viewmats, Ks, w, h = prepare_views(images, cams, config.resolution_scale)

@@ -342,15 +342,15 @@ def artifact_export(target: str = typer.Argument(..., help="SCENE:STAGE[/OUTPUT]
                     cache: Optional[str] = CacheOpt):
     """PNG per frame for image/mask stacks, Parquet/CSV/PLY for tables, copies for dirs and JSON."""
     from gscd.engine import InputError
-    from gscd.engine.export import export_output
+    from gscd.engine.export import default_output, export_output
 
     store = _store(cache)
     key, m = _resolve_target(store, target)
     name = target.split(":", 1)[1].split("/", 1)[1] if "/" in target.split(":", 1)[-1] else None
     if name is None:
-        if len(m["outputs"]) != 1:
+        name = default_output(m)
+        if name is None:
             raise InputError(f"{target}: stage {m['stage']!r} has outputs {', '.join(m['outputs'])}; give SCENE:STAGE/OUTPUT")
-        name = next(iter(m["outputs"]))
     if name not in m["outputs"]:
         raise InputError(f"{target}: stage {m['stage']!r} has no output {name!r}; outputs: {', '.join(m['outputs'])}")
     written = export_output(store, key, m, name, out)

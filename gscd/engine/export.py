@@ -75,14 +75,29 @@ def _write_ply(table, out: Path) -> list[Path]:
     return [out]
 
 
-def export_output(store, key: str, manifest: dict, name: str, out: Path) -> list[Path]:
-    stage = manifest["stage"]
-    kind = manifest["outputs"][name]["kind"]
+def _register_exporters(manifest: dict) -> None:
     if manifest.get("module"):
         try:  # registers the stage's own exporters, if any
             importlib.import_module(manifest["module"])
         except ImportError:
             pass
+
+
+def default_output(manifest: dict) -> str | None:
+    """The output ``SCENE:STAGE`` (no ``/OUTPUT``) exports: the only one, else the only one with a
+    stage-registered exporter (e.g. ``train`` -> its model as a 3DGS PLY); None if ambiguous."""
+    outs = list(manifest["outputs"])
+    if len(outs) == 1:
+        return outs[0]
+    _register_exporters(manifest)
+    with_exporter = [o for o in outs if (manifest["stage"], o) in EXPORTERS]
+    return with_exporter[0] if len(with_exporter) == 1 else None
+
+
+def export_output(store, key: str, manifest: dict, name: str, out: Path) -> list[Path]:
+    stage = manifest["stage"]
+    kind = manifest["outputs"][name]["kind"]
+    _register_exporters(manifest)
     value = read_output(store, key, name, kind)
     if (stage, name) in EXPORTERS:
         return list(EXPORTERS[(stage, name)](value, out))
