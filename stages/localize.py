@@ -24,8 +24,10 @@ class LocalizeParams:
     """Fewest PnP inliers for an image to count as registered."""
     max_num_features: int = 4096
     """Most SIFT features per post image (keep equal to sfm's)."""
-    peak_threshold: float = 0.004
+    peak_threshold: float = 0.0067
     """SIFT peak threshold (keep equal to sfm's)."""
+    upsample: float = 0.0
+    """SIFT upsampling factor, 0 auto (keep equal to sfm's)."""
     num_threads: int = 2
     """CPU threads for pycolmap (-1: all cores)."""
     seed: int = 0
@@ -34,7 +36,7 @@ class LocalizeParams:
 
 @stage(
     name="localize",
-    version="1",
+    version="2",
     params=LocalizeParams,
     inputs={
         "sfm_cameras": "sfm.cameras", "points": "sfm.points", "normalization": "sfm.normalization",
@@ -62,7 +64,7 @@ def localize(ctx: Ctx, params: LocalizeParams, sfm_cameras, points, normalizatio
                          f" {params.min_inliers}, {params.ransac_max_error}, {params.num_retrieved}")
     cfg = LocalizeConfig(
         sift=SiftConfig(max_num_features=params.max_num_features, peak_threshold=params.peak_threshold,
-                        num_threads=params.num_threads),
+                        num_threads=params.num_threads, upsample=params.upsample),
         num_retrieved=params.num_retrieved, ransac_max_error=params.ransac_max_error,
         min_inliers=params.min_inliers, seed=params.seed,
     )

@@ -27,8 +27,14 @@ class SfmParams:
     """Neighbours matched per image in sequential mode (frames must be in capture order)."""
     max_num_features: int = 4096
     """Most SIFT features per image."""
-    peak_threshold: float = 0.004
-    """SIFT peak threshold (COLMAP default 0.0067; lower finds more features in small images)."""
+    peak_threshold: float = 0.0067
+    """SIFT peak threshold (COLMAP's default)."""
+    upsample: float = 0.0
+    """SIFT runs on frames upsampled by this integer factor (finer keypoints; 0: auto, so that the
+    longer side reaches 640 px: 2x at 320x240, 4x at 160x120)."""
+    max_point_std: float = 0.015
+    """Drop output points whose std per pixel of keypoint noise exceeds this fraction of the
+    camera extent (far, weakly triangulated points; 0 keeps all)."""
     min_registered_ratio: float = 0.9
     """Fail when fewer than this fraction of the pre frames register."""
     num_threads: int = 2
@@ -42,7 +48,9 @@ def _config(p: SfmParams):
     from gscd.sfm.reconstruct import SfmConfig
 
     return SfmConfig(
-        sift=SiftConfig(max_num_features=p.max_num_features, peak_threshold=p.peak_threshold, num_threads=p.num_threads),
+        sift=SiftConfig(max_num_features=p.max_num_features, peak_threshold=p.peak_threshold,
+                        num_threads=p.num_threads, upsample=p.upsample),
+        max_point_std=p.max_point_std,
         matcher=p.matcher, exhaustive_max=p.exhaustive_max, sequential_overlap=p.sequential_overlap,
         min_registered_ratio=p.min_registered_ratio, seed=p.seed,
     )
@@ -57,7 +65,7 @@ def quiet_pycolmap() -> None:
 
 @stage(
     name="sfm",
-    version="1",
+    version="2",
     params=SfmParams,
     inputs={"images": "ingest.pre_images", "cameras": "ingest.pre_cameras"},
     outputs={"cameras": "table", "points": "table", "normalization": "json", "stats": "json", "model": "dir"},

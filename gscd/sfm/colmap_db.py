@@ -27,13 +27,29 @@ class SiftConfig:
     """Most SIFT features kept per image."""
     first_octave: int = -1
     """First SIFT octave; -1 upsamples once, which matters for small (<= 640 px) images."""
-    peak_threshold: float = 0.004
-    """SIFT difference-of-Gaussian peak threshold; below COLMAP's 0.0067 so that 160-320 px
-    renders still give several hundred keypoints."""
+    peak_threshold: float = 0.0067
+    """SIFT difference-of-Gaussian peak threshold (COLMAP's default). With `upsample` 320x240
+    renders give ~1900 keypoints; 0.004 gave ~2400 and 1.7x the matching time for no gain."""
     max_ratio: float = 0.8
     """Lowe's ratio test threshold for matching."""
     num_threads: int = 2
     """CPU threads for extraction, matching and mapping (-1: all cores)."""
+    upsample: float = 0.0
+    """Extract SIFT on frames upsampled (bicubic) by this factor, keypoints scaled back to the
+    frame's pixels; 0: auto, the smallest integer factor giving >= `upsample_min_side` px on the
+    longer side. Measured on 320x240 renders: keypoint noise 0.37 -> 0.28 px at 2x (3x the
+    extraction/matching time); at 160x120 it is what lets mapping start at all."""
+    upsample_min_side: int = 640
+    """Longer image side the auto `upsample` aims for."""
+
+
+def upsample_factor(cfg: SiftConfig, width: int, height: int) -> int:
+    """The integer feature-extraction upsampling factor for a ``width`` x ``height`` frame."""
+    if cfg.upsample < 0 or (cfg.upsample and cfg.upsample != int(cfg.upsample)):
+        raise ValueError(f"upsample: expected 0 (auto) or a positive integer factor, got {cfg.upsample}")
+    if cfg.upsample:
+        return int(cfg.upsample)
+    return max(1, int(np.ceil(cfg.upsample_min_side / max(int(width), int(height)))))
 
 
 def image_name(prefix: str, index: int) -> str:
@@ -42,8 +58,10 @@ def image_name(prefix: str, index: int) -> str:
     return f"{prefix}/{index:05d}.png"
 
 
-def write_images(image_dir: Path, images, prefix: str) -> list[str]:
-    """Write an image stack (N, H, W, 3) uint8 (array-like, e.g. zarr) as PNGs; return names."""
+def write_images(image_dir: Path, images, prefix: str, factor: int = 1) -> list[str]:
+    """Write an image stack (N, H, W, 3) uint8 (array-like, e.g. zarr) as PNGs; return names.
+
+    ``factor`` > 1 writes bicubic upsampled copies (for `extract` on small frames)."""
     import cv2
 
     n = len(images)
@@ -54,10 +72,23 @@ def write_images(image_dir: Path, images, prefix: str) -> list[str]:
         if img.dtype != np.uint8 or img.ndim != 3 or img.shape[2] != 3:
             raise ValueError(f"images[{i}]: expected uint8 (H, W, 3), got {img.dtype} {img.shape}")
         name = image_name(prefix, i)
+        if factor > 1:
+            img = cv2.resize(img, (img.shape[1] * factor, img.shape[0] * factor), interpolation=cv2.INTER_CUBIC)
         if not cv2.imwrite(str(image_dir / name), img[..., ::-1]):
             raise OSError(f"could not write {image_dir / name}")
         names.append(name)
     return names
+
+
+def write_upsampled(images, cams: CameraSet, image_dir: Path, prefix: str, cfg: SiftConfig) -> Path | None:
+    """Write the upsampled copies `extract` runs SIFT on, in a folder next to ``image_dir``
+    (returned); None when `upsample_factor` is 1."""
+    f = upsample_factor(cfg, int(cams.width[0]), int(cams.height[0]))
+    if f == 1:
+        return None
+    up_dir = Path(image_dir).parent / f"{Path(image_dir).name}_x{f}"
+    write_images(up_dir, images, prefix, f)
+    return up_dir
 
 
 def intrinsics_known(cams: CameraSet) -> bool:
@@ -82,6 +113,7 @@ def extract(
     known_intrinsics: bool,
     cfg: SiftConfig,
     existing_camera_id: int = -1,
+    upsampled_dir: Path | None = None,
 ) -> None:
     """SIFT-extract ``names`` into ``database`` with the camera model the intrinsics allow.
 
@@ -91,13 +123,32 @@ def extract(
     - known but differing: one PINHOLE camera per frame with its own K.
     - unknown: one shared SIMPLE_PINHOLE camera estimated by bundle adjustment (the focal
       length starts at COLMAP's 1.2 * max(W, H) guess; output stays undistorted).
+
+    ``upsampled_dir``: a folder holding the same names written by `write_images` with
+    ``factor = upsample_factor(cfg, W, H)``; SIFT runs there (None: on ``image_dir``).
+    Keypoints and new cameras are scaled back to the frames' own pixels.
     """
     import pycolmap
 
     assert len(names) == len(cams), (len(names), len(cams))
+    # Keypoints scale exactly by 1/f in the +0.5 convention (x_up = f x), so the database ends up
+    # as if SIFT had run on the frames themselves, only with finer localisation.
+    f = upsample_factor(cfg, int(cams.width[0]), int(cams.height[0])) if upsampled_dir is not None else 1
+    if f > 1:
+        cams = cams.subset(np.arange(len(cams)))
+        K = cams.K.copy()
+        K[:, :2, :] *= f
+        cams.K, cams.width, cams.height = K, cams.width * f, cams.height * f
+        image_dir = upsampled_dir
     reader = pycolmap.ImageReaderOptions()
     mode = pycolmap.CameraMode.SINGLE
     if existing_camera_id >= 0:
+        if f > 1:  # the reader checks the frame size against the camera: scale it up meanwhile
+            with pycolmap.Database.open(database) as db:
+                cam = db.read_camera(existing_camera_id)
+                cam.params = np.asarray(cam.params) * f
+                cam.width, cam.height = cam.width * f, cam.height * f
+                db.update_camera(cam)
         reader.existing_camera_id = int(existing_camera_id)
     elif known_intrinsics:
         reader.camera_model = "PINHOLE"
@@ -127,6 +178,24 @@ def extract(
                 cam.width, cam.height = int(cams.width[i]), int(cams.height[i])
                 cam.params = [K[0, 0], K[1, 1], K[0, 2], K[1, 2]]
                 db.update_camera(cam)
+    if f > 1:
+        _scale_back(database, names, 1.0 / f)
+
+
+def _scale_back(database: Path, names: list[str], scale: float) -> None:
+    import pycolmap
+
+    with pycolmap.Database.open(database) as db:
+        images = [db.read_image_with_name(n) for n in names]
+        for im in images:
+            kp = np.asarray(db.read_keypoints(im.image_id), np.float32)
+            db.update_keypoints(im.image_id, kp * np.float32(scale))  # x, y and the affine shape
+        for cam_id in sorted({im.camera_id for im in images}):
+            cam = db.read_camera(cam_id)
+            w, h = round(cam.width * scale), round(cam.height * scale)
+            cam.params = np.asarray(cam.params) * scale  # focal lengths and principal point
+            cam.width, cam.height = w, h
+            db.update_camera(cam)
 
 
 def keypoint_counts(database: Path, names: list[str]) -> np.ndarray:

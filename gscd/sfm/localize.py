@@ -124,7 +124,9 @@ def localize_images(
     tmp = Path(tmp)
     image_dir = tmp / "images"
     names = colmap_db.write_images(image_dir, post_images, "post")
-    colmap_db.extract(database, image_dir, names, post_cams, known_K, cfg.sift, existing_camera_id=existing)
+    up_dir = colmap_db.write_upsampled(post_images, post_cams, image_dir, "post", cfg.sift)
+    colmap_db.extract(database, image_dir, names, post_cams, known_K, cfg.sift, existing_camera_id=existing,
+                      upsampled_dir=up_dir)
     rng = np.random.default_rng(cfg.seed)
     with pycolmap.Database.open(database) as db:
         by_name = {im.name: im for im in db.read_all_images()}

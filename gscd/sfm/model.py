@@ -109,3 +109,29 @@ def points_from_reconstruction(rec) -> SparsePoints:
         track_length=np.array([p.track.length() for p in pts], np.int64),
         error=np.array([p.error for p in pts], np.float64),
     )
+
+
+def point_position_std(rec) -> np.ndarray:
+    """(M,) std of each 3D point along its worst-constrained direction, per pixel of keypoint noise.
+
+    From the point's track with poses and intrinsics fixed: covariance (sum_i J_i^T J_i)^-1 with
+    J_i (2, 3) the pinhole projection Jacobian of observation i. Points sorted by id, as in
+    `points_from_reconstruction`. Units: the reconstruction's world units per pixel.
+    """
+    ids = sorted(rec.points3D.keys())
+    out = np.empty(len(ids))
+    poses = {}
+    for k, pid in enumerate(ids):
+        p = rec.points3D[pid]
+        A = np.zeros((3, 3))
+        for e in p.track.elements:
+            if e.image_id not in poses:
+                im = rec.images[e.image_id]
+                poses[e.image_id] = (im.cam_from_world().matrix(), rec.cameras[im.camera_id].mean_focal_length())
+            T, f = poses[e.image_id]
+            Xc = T[:3, :3] @ p.xyz + T[:3, 3]
+            J = (f / Xc[2]) * np.array([[1.0, 0.0, -Xc[0] / Xc[2]], [0.0, 1.0, -Xc[1] / Xc[2]]]) @ T[:3, :3]
+            A += J.T @ J
+        w = np.linalg.eigvalsh(A)[0]
+        out[k] = 1.0 / np.sqrt(w) if w > 0 else np.inf
+    return out

@@ -5,21 +5,24 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from gscd.cameras import CameraSet, camera_center, invert_rigid, project
+from gscd.cameras import CameraSet, camera_center, invert_rigid
 from gscd.sfm.align import align_cameras, pose_errors, scene_extent, umeyama
 from gscd.sfm.localize import LocalizeConfig
 from gscd.sfm.normalize import Normalization, compute_normalization, transform_cameras
 from gscd.sfm.pipeline import localize_post, sfm_pre
 from gscd.sfm.reconstruct import SfmConfig, run_sfm
-from tests.sfm.scene_io import load_synth
+from tests.sfm.scene_io import gt_surface_distance, load_synth
+
+SEED, SCENARIO = 0, "mix"
 
 
 @pytest.fixture(scope="module")
 def scene(tmp_path_factory):
     from gscd.scene.synth import synthesize
 
-    # 160x120 gives ~200 SIFT keypoints per frame, too few for a stable initial pair; 320x240 works.
-    path = synthesize(tmp_path_factory.mktemp("syn") / "s", seed=0, views_pre=24, views_post=4, size=(320, 240))
+    # The CI scene: 24 views at 160x120 (SIFT runs on 4x upsampled frames, ~1000 keypoints).
+    path = synthesize(tmp_path_factory.mktemp("syn") / "s", seed=SEED, scenario=SCENARIO, views_pre=24,
+                      views_post=4, size=(160, 120))
     return load_synth(path)
 
 
@@ -34,8 +37,9 @@ def test_estimate_and_localize_match_ground_truth(scene, tmp_path):
     aligned, (R, t, s) = align_cameras(model.cameras, pre)
     rot, ctr = pose_errors(aligned, pre)
     ext = scene_extent(pre)
-    # 24 views at 320x240 measure ~0.24 deg / 0.14 %; the 60-view acceptance run is benchmarks/sfm.py
-    assert np.mean(rot) < 0.5 and np.mean(ctr) / ext < 0.005, (np.mean(rot), np.mean(ctr) / ext)
+    # 24 views at 160x120 measure ~0.35 deg / 0.26 %; the 60-view 320x240 targets
+    # (< 0.1 deg, < 0.2 %) are measured by benchmarks/sfm.py (~0.05 deg / 0.04 %)
+    assert np.mean(rot) < 0.6 and np.mean(ctr) / ext < 0.005, (np.mean(rot), np.mean(ctr) / ext)
     # the normalised frame: points centred, robust radius 1
     med = np.median(model.points.xyz, 0)
     assert np.abs(med).max() < 1e-6 and 0.5 < np.quantile(np.linalg.norm(model.points.xyz, axis=1), 0.9) < 1.5
@@ -45,7 +49,7 @@ def test_estimate_and_localize_match_ground_truth(scene, tmp_path):
     assert all(r["method"] == "pnp" and r["inliers"] >= 20 for r in rows)
     assert cams.split == post.split
     rot_p, ctr_p = pose_errors(transform_cameras(cams, R, t, s), post)
-    assert np.mean(rot_p) < 0.5 and np.mean(ctr_p) / ext < 0.005, (rot_p, ctr_p / ext)
+    assert np.mean(rot_p) < 0.6 and np.mean(ctr_p) / ext < 0.005, (rot_p, ctr_p / ext)
 
 
 def test_known_poses_are_kept_and_points_lie_on_surfaces(scene, tmp_path):
@@ -56,16 +60,11 @@ def test_known_poses_are_kept_and_points_lie_on_surfaces(scene, tmp_path):
     np.testing.assert_allclose(back.w2c, pre.w2c, atol=1e-9)
     np.testing.assert_allclose(model.cameras.K, pre.K)
     xyz = (model.points.xyz / model.normalization.scale) + model.normalization.center
-    # distance to the GT surface: the best agreement with GT depth over the views that see the point
-    best = np.full(len(xyz), np.inf)
-    for i in range(len(pre)):
-        uv, z = project(xyz, pre.K[i], pre.w2c[i])
-        H, W = scene["pre_depth"][i].shape
-        ok = (z > 0) & (uv[:, 0] >= 0) & (uv[:, 0] < W) & (uv[:, 1] >= 0) & (uv[:, 1] < H)
-        gt = scene["pre_depth"][i][np.floor(uv[ok, 1]).astype(int), np.floor(uv[ok, 0]).astype(int)]
-        best[ok] = np.minimum(best[ok], np.abs(z[ok] - gt))
-    # measured 3.95 mm here (24 views, 320x240, walls 2-5 m away); the 2 mm target is not met yet
-    assert np.median(best) < 0.005, np.median(best)
+    # exact distance to the scene's primitives (far wall points are dropped by
+    # SfmConfig.max_point_std); 160x120 measures 2.03 mm, at the resolution's limit (objects ~1 m
+    # away, 6 mm per pixel); the 2 mm target is checked at 320x240 in the slow test below
+    dist = gt_surface_distance(xyz, SEED, SCENARIO)
+    assert len(xyz) >= 150 and np.median(dist) < 0.003, (len(xyz), np.median(dist))
 
     # known post poses are only normalised
     post = scene["post"]
@@ -73,6 +72,20 @@ def test_known_poses_are_kept_and_points_lie_on_surfaces(scene, tmp_path):
                                tmp_path / "loc", LocalizeConfig(), poses="auto")
     assert [r["method"] for r in rows] == ["known"] * len(post)
     np.testing.assert_allclose(_denormalize(cams, model.normalization).w2c, post.w2c, atol=1e-9)
+
+
+@pytest.mark.slow
+def test_known_pose_points_within_2mm_of_gt_surfaces(tmp_path):
+    from gscd.scene.synth import synthesize
+
+    s = load_synth(synthesize(tmp_path / "s", seed=SEED, scenario=SCENARIO, views_pre=12, views_post=1,
+                              size=(320, 240)))
+    model = sfm_pre(s["pre_images"], s["pre"], tmp_path / "w", tmp_path / "model", SfmConfig(), poses="known")
+    np.testing.assert_allclose(_denormalize(model.cameras, model.normalization).w2c, s["pre"].w2c, atol=1e-9)
+    xyz = (model.points.xyz / model.normalization.scale) + model.normalization.center
+    dist = gt_surface_distance(xyz, SEED, SCENARIO)
+    # measured: 260 of 354 points kept, median 1.45 mm (all points: 2.23 mm)
+    assert len(xyz) >= 150 and np.median(dist) < 0.002, (len(xyz), np.median(dist))
 
 
 def _cams(n, W=64, H=48):
