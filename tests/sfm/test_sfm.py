@@ -37,9 +37,9 @@ def test_estimate_and_localize_match_ground_truth(scene, tmp_path):
     aligned, (R, t, s) = align_cameras(model.cameras, pre)
     rot, ctr = pose_errors(aligned, pre)
     ext = scene_extent(pre)
-    # 24 views at 160x120 measure ~0.35 deg / 0.26 %; the issue's 60-view 320x240 targets
-    # (< 0.1 deg, < 0.2 %) are measured by benchmarks/sfm.py (~0.05 deg / 0.04 %)
-    assert np.mean(rot) < 0.6 and np.mean(ctr) / ext < 0.005, (np.mean(rot), np.mean(ctr) / ext)
+    # 24 views at 160x120 measured 0.35-0.64 deg / 0.26-0.31 % over runs (pycolmap's threaded BA is
+    # not bit-reproducible); the issue's 60-view 320x240 targets are the slow test below
+    assert np.mean(rot) < 1.0 and np.mean(ctr) / ext < 0.005, (np.mean(rot), np.mean(ctr) / ext)
     # the normalised frame: points centred, robust radius 1
     med = np.median(model.points.xyz, 0)
     assert np.abs(med).max() < 1e-6 and 0.5 < np.quantile(np.linalg.norm(model.points.xyz, axis=1), 0.9) < 1.5
@@ -49,7 +49,7 @@ def test_estimate_and_localize_match_ground_truth(scene, tmp_path):
     assert all(r["method"] == "pnp" and r["inliers"] >= 20 for r in rows)
     assert cams.split == post.split
     rot_p, ctr_p = pose_errors(transform_cameras(cams, R, t, s), post)
-    assert np.mean(rot_p) < 0.6 and np.mean(ctr_p) / ext < 0.005, (rot_p, ctr_p / ext)
+    assert np.mean(rot_p) < 1.0 and np.mean(ctr_p) / ext < 0.005, (rot_p, ctr_p / ext)
 
 
 def test_known_poses_are_kept_and_points_lie_on_surfaces(scene, tmp_path):
@@ -72,6 +72,26 @@ def test_known_poses_are_kept_and_points_lie_on_surfaces(scene, tmp_path):
                                tmp_path / "loc", LocalizeConfig(), poses="auto")
     assert [r["method"] for r in rows] == ["known"] * len(post)
     np.testing.assert_allclose(_denormalize(cams, model.normalization).w2c, post.w2c, atol=1e-9)
+
+
+@pytest.mark.slow
+def test_issue_targets_60_views_320x240(tmp_path):
+    """Issue 4's acceptance run: < 0.1 deg and < 0.2 % of the extent, pre and post, all post registered."""
+    from gscd.scene.synth import synthesize
+
+    s = load_synth(synthesize(tmp_path / "s", seed=SEED, scenario=SCENARIO, views_pre=60, views_post=8,
+                              size=(320, 240)))
+    pre, post = s["pre"], s["post"]
+    model = sfm_pre(s["pre_images"], pre, tmp_path / "w", tmp_path / "model", SfmConfig(), poses="estimate")
+    aligned, (R, t, sc) = align_cameras(model.cameras, pre)
+    rot, ctr = pose_errors(aligned, pre)
+    ext = scene_extent(pre)
+    # measured 0.047 deg / 0.037 %, post 0.048 deg / 0.027 %
+    assert model.stats["num_registered"] == 60 and np.mean(rot) < 0.1 and np.mean(ctr) / ext < 0.002
+    cams, rows = localize_post(tmp_path / "model", s["post_images"], post, model.normalization,
+                               tmp_path / "loc", LocalizeConfig(), poses="estimate")
+    rot_p, ctr_p = pose_errors(transform_cameras(cams, R, t, sc), post)
+    assert np.mean(rot_p) < 0.1 and np.mean(ctr_p) / ext < 0.002, (rot_p, ctr_p / ext)
 
 
 @pytest.mark.slow
