@@ -40,7 +40,7 @@ class SiftConfig:
     longer side. Measured on 320x240 renders: keypoint noise 0.37 -> 0.28 px at 2x (3x the
     extraction/matching time); at 160x120 it is what lets mapping start at all."""
     upsample_min_side: int = 640
-    """Longer image side the auto `upsample` aims for."""
+    """Longer image side the auto `upsample` aims for (auto factors are capped at 4)."""
 
 
 def upsample_factor(cfg: SiftConfig, width: int, height: int) -> int:
@@ -49,7 +49,8 @@ def upsample_factor(cfg: SiftConfig, width: int, height: int) -> int:
         raise ValueError(f"upsample: expected 0 (auto) or a positive integer factor, got {cfg.upsample}")
     if cfg.upsample:
         return int(cfg.upsample)
-    return max(1, int(np.ceil(cfg.upsample_min_side / max(int(width), int(height)))))
+    # capped at 4: interpolation adds no detail, only time, beyond that
+    return int(min(4, max(1, np.ceil(cfg.upsample_min_side / max(int(width), int(height))))))
 
 
 def image_name(prefix: str, index: int) -> str:
