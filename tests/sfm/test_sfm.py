@@ -10,6 +10,7 @@ from gscd.sfm.align import align_cameras, pose_errors, scene_extent, umeyama
 from gscd.sfm.localize import LocalizeConfig
 from gscd.sfm.normalize import Normalization, compute_normalization, transform_cameras
 from gscd.sfm.pipeline import localize_post, sfm_pre
+from gscd.sfm.colmap_db import SiftConfig, upsample_factor
 from gscd.sfm.reconstruct import SfmConfig, run_sfm
 from tests.sfm.scene_io import gt_surface_distance, load_synth
 
@@ -121,9 +122,18 @@ def test_degenerate_inputs_fail_clearly(tmp_path):
         run_sfm(np.repeat(noise, 2, 0), _cams(2), tmp_path / "a", SfmConfig())
     with pytest.raises(ValueError, match="identical"):
         run_sfm(np.repeat(noise, 5, 0), _cams(5), tmp_path / "b", SfmConfig())
+    with pytest.raises(ValueError, match="upsample"):
+        run_sfm(noise[0][None] + np.arange(5, dtype=np.uint8)[:, None, None, None] * 40, _cams(5), tmp_path / "u",
+                SfmConfig(sift=SiftConfig(upsample=1.5)))
     flat = np.stack([np.full((48, 64, 3), 40 * i, np.uint8) for i in range(5)])
     with pytest.raises(ValueError, match="textureless"):
         run_sfm(flat, _cams(5), tmp_path / "c", SfmConfig())
+
+
+def test_upsample_factor():
+    assert upsample_factor(SiftConfig(), 320, 240) == 2 and upsample_factor(SiftConfig(), 160, 120) == 4
+    assert upsample_factor(SiftConfig(), 64, 48) == 4 and upsample_factor(SiftConfig(), 1280, 960) == 1
+    assert upsample_factor(SiftConfig(upsample=3), 320, 240) == 3
 
 
 def test_umeyama_and_normalization_roundtrip():
