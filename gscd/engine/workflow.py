@@ -143,7 +143,10 @@ def _import_stage(name: str, module: str, wf: Path) -> StageSpec:
     spec = REGISTRY.get(name)
     if spec is None or spec.module != module:
         try:
-            importlib.import_module(module)
+            if module in sys.modules:  # imported before, but another module took the name since: re-register
+                importlib.reload(sys.modules[module])
+            else:
+                importlib.import_module(module)
         except ModuleNotFoundError as e:
             if e.name and (module == e.name or module.startswith(e.name + ".")):
                 raise InputError(f"workflow {wf}: stage {name!r}: module {module!r} not found "
