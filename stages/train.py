@@ -140,6 +140,7 @@ def train(ctx: Ctx, params: TrainParams, cameras, points, images, normalization=
         ctx.log(f"sfm.points is empty: random initialisation with {params.n_random} Gaussians")
 
     def on_log(row: dict) -> None:
+        ctx.status(f"loss {row['loss']:.4f}  PSNR {row['psnr']:.2f} dB  {row['n_gaussians']} G")
         if row["step"] % (params.log_every * 10) == 0 or row["step"] == params.iterations - 1:
             ctx.log(f"step {row['step']}: loss {row['loss']:.4f}, PSNR {row['psnr']:.2f} dB, "
                     f"{row['n_gaussians']} Gaussians")

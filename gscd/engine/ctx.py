@@ -14,6 +14,7 @@ class Ctx:
     """Per-build context.
 
     progress(iterable, total=None, desc=...): iterate with a rich progress bar on stderr.
+    status(text): live text beside the running progress bar (e.g. "loss 0.031 PSNR 27.4").
     log(msg): a line to stderr and to the manifest's ``log``.
     out_dir(name) -> Path: the folder a ``dir`` output is written into.
     tmp -> Path: scratch folder, deleted after the build.
@@ -30,6 +31,7 @@ class Ctx:
         self._tmp: Path | None = None
         self._quiet = quiet
         self.messages: list[str] = []
+        self._bar = None  # (rich Progress, task id) while a progress bar is shown
 
     @property
     def tmp(self) -> Path:
@@ -62,8 +64,19 @@ class Ctx:
         from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
 
         with Progress(TextColumn(f"{self.stage_name}: {desc}"), BarColumn(), MofNCompleteColumn(),
-                      TimeRemainingColumn(), console=Console(stderr=True), transient=True) as bar:
-            task = bar.add_task(desc, total=total)
-            for item in iterable:
-                yield item
-                bar.advance(task)
+                      TimeRemainingColumn(), TextColumn("{task.fields[status]}"), console=Console(stderr=True),
+                      transient=True) as bar:
+            task = bar.add_task(desc, total=total, status="")
+            self._bar = (bar, task)
+            try:
+                for item in iterable:
+                    yield item
+                    bar.advance(task)
+            finally:
+                self._bar = None
+
+    def status(self, text: str) -> None:
+        """Show ``text`` beside the running progress bar (no-op without one, e.g. when not a TTY)."""
+        if self._bar is not None:
+            bar, task = self._bar
+            bar.update(task, status=text)
