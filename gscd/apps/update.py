@@ -29,6 +29,7 @@ import torch
 from gscd.splat.losses import photometric_loss, psnr, ssim
 from gscd.splat.model import Gaussians, num_sh_bases, render, rgb_to_sh_dc
 from gscd.splat.strategy import DensifyConfig, DensifyStrategy
+from gscd.splat.train import adam_optimizers
 from gscd.splat.transforms import apply_rigid
 
 
@@ -222,12 +223,7 @@ def optimise_new(frozen: Gaussians, new: Gaussians, images: torch.Tensor, viewma
     t0 = time.perf_counter()
     fz = frozen.detach()
     n_frozen = len(fz)
-    P = {"means": new.means, "quats": new.quats, "log_scales": new.log_scales, "logit_opacities": new.logit_opacities,
-         "sh0": new.sh[:, :1], "shN": new.sh[:, 1:]}
-    P = {k: torch.nn.Parameter(v.detach().clone().contiguous()) for k, v in P.items()}
-    lrs = {"means": params.lr_means * scene_scale, "quats": params.lr_quats, "log_scales": params.lr_scales,
-           "logit_opacities": params.lr_opacities, "sh0": params.lr_sh0, "shN": params.lr_shN}
-    opts = {k: torch.optim.Adam([p], lr=lrs[k], eps=1e-15) for k, p in P.items()}
+    P, opts, _ = adam_optimizers(new, params, scene_scale)
     cfg = DensifyConfig(refine_start=0, refine_stop=max(params.iterations, 1), refine_every=params.refine_every,
                         reset_every=max(params.iterations, 1), grow_grad2d=params.grow_grad2d,
                         prune_opacity=params.prune_opacity, max_gaussians=params.max_new, seed=params.seed)
@@ -246,10 +242,7 @@ def optimise_new(frozen: Gaussians, new: Gaussians, images: torch.Tensor, viewma
         i = order.pop()
         if P["means"].shape[0] == 0:
             break
-        sh = torch.cat([P["sh0"], P["shN"]], 1)
-        g = Gaussians(torch.cat([fz.means, P["means"]]), torch.cat([fz.quats, P["quats"]]),
-                      torch.cat([fz.log_scales, P["log_scales"]]), torch.cat([fz.logit_opacities, P["logit_opacities"]]),
-                      torch.cat([fz.sh, sh]))
+        g = concat(fz, Gaussians.from_params(P))
         rgb, _, meta = render(g, viewmats[i:i + 1], Ks[i:i + 1], width, height, backgrounds=bg, backend=params.backend)
         strategy.step_pre_backward(meta)
         loss, _ = photometric_loss(rgb[0], images[i], params.ssim_lambda)
@@ -264,8 +257,7 @@ def optimise_new(frozen: Gaussians, new: Gaussians, images: torch.Tensor, viewma
             mse = float(((rgb[0].detach().clamp(0, 1) - images[i]) ** 2).mean())
             log.append({"step": step, "view": int(i), "loss": float(loss.detach()),
                         "psnr": 10 * math.log10(1 / max(mse, 1e-12)), "n_new": int(P["means"].shape[0]), **counts})
-    out = Gaussians(P["means"].detach(), P["quats"].detach(), P["log_scales"].detach(), P["logit_opacities"].detach(),
-                    torch.cat([P["sh0"].detach(), P["shN"].detach()], 1))
+    out = Gaussians.from_params({k: p.detach() for k, p in P.items()})
     return OptimiseResult(out, log, time.perf_counter() - t0)
 
 

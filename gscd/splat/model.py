@@ -24,6 +24,10 @@ SH_C0 = 0.28209479177387814
 ARRAY_KEYS = ("means", "quats", "log_scales", "logit_opacities", "sh")
 """Keys of the `model` arrays artifact of the `train` stage (docs/architecture.md)."""
 
+PARAM_KEYS = ("means", "quats", "log_scales", "logit_opacities", "sh0", "shN")
+"""Keys of the optimised parameter dict (`Gaussians.to_params`): ``sh`` is split into the DC band
+``sh0`` (N, 1, 3) and the higher bands ``shN`` (N, K-1, 3), which take different learning rates."""
+
 
 def rgb_to_sh_dc(rgb: torch.Tensor) -> torch.Tensor:
     """Colours in [0, 1] (..., 3) -> DC coefficients (..., 3) that render as those colours."""
@@ -118,6 +122,18 @@ class Gaussians:
     def to_arrays(self) -> dict[str, np.ndarray]:
         """The `model` arrays artifact: float32 numpy arrays keyed as `ARRAY_KEYS`."""
         return {k: getattr(self, k).detach().cpu().numpy().astype(np.float32, copy=True) for k in ARRAY_KEYS}
+
+    def to_params(self, device=None) -> dict[str, torch.nn.Parameter]:
+        """Trainable leaf copies keyed as `PARAM_KEYS` (contiguous, on ``device``; None: same)."""
+        t = {"means": self.means, "quats": self.quats, "log_scales": self.log_scales,
+             "logit_opacities": self.logit_opacities, "sh0": self.sh[:, :1], "shN": self.sh[:, 1:]}
+        return {k: torch.nn.Parameter(v.detach().clone().to(device).contiguous()) for k, v in t.items()}
+
+    @classmethod
+    def from_params(cls, params) -> "Gaussians":
+        """Inverse of `to_params`, keeping the autograd graph (detach the result for a snapshot)."""
+        return cls(params["means"], params["quats"], params["log_scales"], params["logit_opacities"],
+                   torch.cat([params["sh0"], params["shN"]], dim=1))
 
     @classmethod
     def from_arrays(cls, arrays, device="cpu") -> "Gaussians":

@@ -188,21 +188,18 @@ def initial_gaussians(init_points, init_colors, cameras: CameraSet, config: Trai
                                    config.init_opacity, config.init_scale, seed=config.seed)
 
 
-def _params_and_optimizers(g: Gaussians, config: TrainConfig, extent: float, device):
-    params = {
-        "means": g.means, "quats": g.quats, "log_scales": g.log_scales, "logit_opacities": g.logit_opacities,
-        "sh0": g.sh[:, :1], "shN": g.sh[:, 1:],
-    }
-    params = {k: torch.nn.Parameter(v.detach().clone().to(device).contiguous()) for k, v in params.items()}
-    lrs = {"means": config.lr_means * extent, "quats": config.lr_quats, "log_scales": config.lr_scales,
+def adam_optimizers(g: Gaussians, config, scene_scale: float, device=None):
+    """Trainable leaf copies of ``g`` (`Gaussians.to_params`) with one Adam each (eps 1e-15, as gsplat).
+
+    ``config`` holds the rates ``lr_means`` (times ``scene_scale``), ``lr_quats``, ``lr_scales``,
+    ``lr_opacities``, ``lr_sh0`` and ``lr_shN`` (`TrainConfig`, `gscd.apps.update.UpdateParams`).
+    Returns (params, optimizers, learning rates), all keyed as `PARAM_KEYS`.
+    """
+    params = g.to_params(device)
+    lrs = {"means": config.lr_means * scene_scale, "quats": config.lr_quats, "log_scales": config.lr_scales,
            "logit_opacities": config.lr_opacities, "sh0": config.lr_sh0, "shN": config.lr_shN}
     optimizers = {k: torch.optim.Adam([p], lr=lrs[k], eps=1e-15) for k, p in params.items()}
     return params, optimizers, lrs
-
-
-def _gaussians(params: dict) -> Gaussians:
-    return Gaussians(params["means"], params["quats"], params["log_scales"], params["logit_opacities"],
-                     torch.cat([params["sh0"], params["shN"]], dim=1))
 
 
 @torch.no_grad()
@@ -255,7 +252,7 @@ def train_gaussians(
     train_cams = cameras.subset(train_idx)
     extent = scene_scale(train_cams)
     g0 = initial_gaussians(init_points, init_colors, train_cams, config)
-    params, optimizers, lrs = _params_and_optimizers(g0, config, extent, device)
+    params, optimizers, lrs = adam_optimizers(g0, config, extent, device)
     strategy = DensifyStrategy(config.densify_config(), extent)
     bg = torch.tensor([config.background], dtype=torch.float32, device=device)
     imgs, viewmats, Ks = imgs.to(device), viewmats.to(device), Ks.to(device)
@@ -277,7 +274,7 @@ def train_gaussians(
             order = rng.permutation(train_idx).tolist()
         i = order.pop()
         degree = min(step // sh_every, config.sh_degree)
-        g = _gaussians(params)
+        g = Gaussians.from_params(params)
         rgb, _, meta = render(g, viewmats[i:i + 1], Ks[i:i + 1], w, h, sh_degree=degree, backgrounds=bg,
                               backend=backend)
         strategy.step_pre_backward(meta)
@@ -302,7 +299,7 @@ def train_gaussians(
                 on_log(row)
     t_train = time.perf_counter() - t_loop
 
-    model = _gaussians({k: p.detach() for k, p in params.items()})
+    model = Gaussians.from_params({k: p.detach() for k, p in params.items()})
     held = evaluate(model, imgs[held_idx], viewmats[held_idx], Ks[held_idx], w, h, config.background, backend)
     sample = train_idx[:: max(1, len(train_idx) // 8)]
     train_eval = evaluate(model, imgs[sample], viewmats[sample], Ks[sample], w, h, config.background, backend)
