@@ -88,7 +88,7 @@ def evaluate(ctx: Ctx, params: EvaluateParams, masks, gt_masks, gt, post_images,
     import cv2
     import pyarrow as pa
 
-    from gscd.cameras import CameraSet, invert_rigid
+    from gscd.cameras import CameraSet
     from gscd.change.metrics import evaluate_masks, pose_error
     from stages.project import frame_number, read_masks
     from stages.segment3d import read_grids
@@ -140,7 +140,8 @@ def evaluate(ctx: Ctx, params: EvaluateParams, masks, gt_masks, gt, post_images,
             o = gt_objs[g] if g is not None else None
             r = t = float("nan")
             if o is not None and cls[i] == "moved" and o["change"] == "moved" and o.get("dT") is not None:
-                dT_in = invert_rigid(N) @ np.asarray(d["dT"][pi], np.float64).reshape(4, 4) @ N
+                # N is a similarity (scale s), not rigid: a general inverse.
+                dT_in = np.linalg.inv(N) @ np.asarray(d["dT"][pi], np.float64).reshape(4, 4) @ N
                 e = pose_error(dT_in, np.asarray(o["dT"]), center=np.asarray(o["T_pre"])[:3, 3])
                 r, t = e.rotation_deg, e.center_displacement * 1000.0
                 rot.append(r)

@@ -16,11 +16,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-# Settings that keep the whole run inside CI time on 2 cores (see tests/e2e/README in the report).
+# Settings that keep the whole run inside CI time on 2 cores.
 SETS = [
-    "synth.views_pre=16", "synth.views_post=8", "synth.width=160", "synth.height=120",
-    "train.iterations=1200", "train.max_gaussians=20000",
-    "segment3d.resolution=48", "refine.epochs=15", "refine.eval_epochs=15", "refine.patience=5",
+    # 320x240: at 160x120 the objects are ~20 px and too few features match for PnP
+    # (every moved object comes out as removed + inserted); 12 pre views keep embed_pre short.
+    "synth.views_pre=12", "synth.views_post=8", "synth.width=320", "synth.height=240",
+    "train.iterations=1500", "train.max_gaussians=20000",
+    "segment3d.resolution=64", "refine.epochs=15", "refine.eval_epochs=15", "refine.patience=5",
 ]
 
 
