@@ -9,8 +9,6 @@ classic mode, eps2d 0.3, 16-pixel tiles, ``packed=False`` (the layout gsplat's
 
 from __future__ import annotations
 
-import torch
-
 
 def rasterize_gsplat(means, quats, scales, opacities, colors, viewmats, Ks, width, height, *,
                      near_plane, far_plane, backgrounds, render_mode, sh_degree):
