@@ -173,18 +173,19 @@ def rasterize(
     else:
         p = proj.project_gaussians(means, quats, scales, opacities, viewmats, Ks, width, height,
                                    near_plane=near_plane, far_plane=far_plane)
-    if sh_degree is None:
-        feats = colors[None].expand(C, N, colors.shape[1])
-    else:
-        # Camera centre from the inverse pose (differentiable in viewmats): c = -R^T t.
-        R, t = viewmats[:, :3, :3], viewmats[:, :3, 3]
-        campos = -(R.transpose(1, 2) @ t[..., None])[..., 0]
-        dirs = means[None] - campos[:, None]
-        feats = proj.eval_sh(sh_degree, colors[None].expand(C, *colors.shape), dirs)
-    if render_mode == "ED":
+    if render_mode == "ED":  # depth only: the colours (and their SH evaluation) are not needed
         feats = p.depths[..., None]
-    elif render_mode == "RGB+ED":
-        feats = torch.cat([feats, p.depths[..., None]], dim=-1)
+    else:
+        if sh_degree is None:
+            feats = colors[None].expand(C, N, colors.shape[1])
+        else:
+            # Camera centre from the inverse pose (differentiable in viewmats): c = -R^T t.
+            R, t = viewmats[:, :3, :3], viewmats[:, :3, 3]
+            campos = -(R.transpose(1, 2) @ t[..., None])[..., 0]
+            dirs = means[None] - campos[:, None]
+            feats = proj.eval_sh(sh_degree, colors[None].expand(C, *colors.shape), dirs)
+        if render_mode == "RGB+ED":
+            feats = torch.cat([feats, p.depths[..., None]], dim=-1)
     feats = feats.contiguous()
     opac = opacities[None].expand(C, N).contiguous()
     bins = (bin_cpu if fused else proj.bin_gaussians)(p.means2d, p.radii, p.depths, width, height)
