@@ -94,12 +94,13 @@ WfOpt = typer.Option(None, "--workflow", help="Workflow TOML (default: workflows
 CacheOpt = typer.Option(None, "--cache", help="Store root, a path or fsspec URL (default: cache/, env GSCD_CACHE).")
 DataOpt = typer.Option(None, "--data-root", help="Root for relative scene paths (default: env GSCD_DATA, else ./data).")
 SetOpt = typer.Option(None, "--set", help="Param override STAGE.PARAM=VALUE (repeatable).")
+WithOpt = typer.Option(None, "--with", help="Also run this optional stage of the workflow, e.g. update (repeatable).")
 
 
-def _pipeline(scene: str, workflow: Optional[Path], data_root: Optional[str], sets=None):
+def _pipeline(scene: str, workflow: Optional[Path], data_root: Optional[str], sets=None, enable=None):
     from gscd.engine.workflow import load_pipeline, resolve_scene
 
-    return load_pipeline(workflow, resolve_scene(scene, data_root), list(sets or []))
+    return load_pipeline(workflow, resolve_scene(scene, data_root), list(sets or []), list(enable or []))
 
 
 def _store(cache: Optional[str]):
@@ -114,7 +115,7 @@ def _store(cache: Optional[str]):
 def dag_run(scene: str = ScenOpt, until: Optional[str] = typer.Option(None, help="Run this stage and its ancestors."),
             only: Optional[str] = typer.Option(None, help="Run only this stage (its inputs must be cached)."),
             force: Optional[List[str]] = typer.Option(None, help="Rebuild this stage even if cached (repeatable)."),
-            set_: Optional[List[str]] = SetOpt,
+            set_: Optional[List[str]] = SetOpt, with_: Optional[List[str]] = WithOpt,
             executor: str = typer.Option("local", help="local (threads) or dask (Dask distributed)."),
             scheduler: Optional[str] = typer.Option(None, help="Dask scheduler address (default: a LocalCluster on 127.0.0.1)."),
             jobs: int = typer.Option(1, help="Independent stages run at once."),
@@ -137,7 +138,7 @@ def dag_run(scene: str = ScenOpt, until: Optional[str] = typer.Option(None, help
 
     results = run_dag(scene, workflow=workflow, cache=cache, sets=set_, until=until, only=only, force=force or (),
                       executor=executor, jobs=jobs, scheduler=scheduler, data_root=data_root, strict_code=strict_code,
-                      quiet=False, on_result=show)
+                      quiet=False, on_result=show, enable=with_ or ())
     if report:
         report.write_text(json.dumps([{"stage": r.stage, "status": r.status, "seconds": r.seconds, "key": r.key}
                                       for r in results], indent=1) + "\n")
@@ -163,12 +164,13 @@ def dag_run(scene: str = ScenOpt, until: Optional[str] = typer.Option(None, help
 
 @dag_app.command("status")
 @_guard
-def dag_status(scene: str = ScenOpt, set_: Optional[List[str]] = SetOpt, strict_code: bool = typer.Option(False, "--strict-code"),
+def dag_status(scene: str = ScenOpt, set_: Optional[List[str]] = SetOpt, with_: Optional[List[str]] = WithOpt,
+               strict_code: bool = typer.Option(False, "--strict-code"),
                workflow: Optional[Path] = WfOpt, cache: Optional[str] = CacheOpt, data_root: Optional[str] = DataOpt):
     """Per stage: cached / stale (with the reason) / missing. Builds nothing."""
     from gscd.engine.runner import Engine
 
-    engine = Engine(_pipeline(scene, workflow, data_root, set_), _store(cache), strict_code=strict_code, quiet=True)
+    engine = Engine(_pipeline(scene, workflow, data_root, set_, with_), _store(cache), strict_code=strict_code, quiet=True)
     for name, state, detail, key in engine.status():
         typer.echo(f"{name:<12} {state:<8} {(key or '-')[:12]:<12}  {detail}")
 

@@ -13,7 +13,7 @@ __all__ = ["stage", "Ctx", "InputError", "FilePath", "env_fact", "SceneRef", "St
 
 def run_dag(scene: str, workflow=None, cache: str | None = None, sets=None, until=None, only=None, force=(),
             executor: str = "local", jobs: int = 1, scheduler: str | None = None, data_root: str | None = None,
-            strict_code: bool = False, quiet: bool = True, on_result=None):
+            strict_code: bool = False, quiet: bool = True, on_result=None, enable=()):
     """Run a workflow on a scene from Python; returns the list of ``Result`` (one per stage).
 
     Raises InputError for bad input, exactly where the CLI exits 2.
@@ -23,7 +23,7 @@ def run_dag(scene: str, workflow=None, cache: str | None = None, sets=None, unti
     from .workflow import load_pipeline, resolve_scene
 
     sc = resolve_scene(scene, data_root)
-    pl = load_pipeline(workflow, sc, list(sets or ()))
+    pl = load_pipeline(workflow, sc, list(sets or ()), list(enable or ()))
     for f in force:
         pl.check_stage(f, "--force")
     run, lookup = plan_selection(pl, until, only)
@@ -35,7 +35,7 @@ def run_dag(scene: str, workflow=None, cache: str | None = None, sets=None, unti
     if executor == "dask":
         from .dask_exec import run_dask
 
-        config = {"scene": scene, "workflow": str(pl.workflow_path), "cache": store.url, "sets": list(sets or ()),
+        config = {"scene": scene, "workflow": str(pl.workflow_path), "cache": store.url, "sets": list(sets or ()), "enable": list(enable or ()),
                   "data_root": data_root, "strict_code": strict_code, "force": sorted(force), "quiet": quiet}
         return run_dask(engine, config, run, lookup, scheduler=scheduler, jobs=jobs, on_result=on_result)
     raise InputError(f"--executor {executor}: expected 'local' or 'dask'")

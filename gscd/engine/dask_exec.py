@@ -25,7 +25,7 @@ def _engine_for(config: dict) -> Engine:
     with _ENGINES_LOCK:
         if ck not in _ENGINES:
             scene = resolve_scene(config["scene"], config.get("data_root"))
-            pl = load_pipeline(config["workflow"], scene, config.get("sets"))
+            pl = load_pipeline(config["workflow"], scene, config.get("sets"), config.get("enable"))
             _ENGINES[ck] = Engine(pl, Store(config["cache"]), strict_code=config.get("strict_code", False),
                                   force=set(config.get("force", ())), quiet=config.get("quiet", False))
         return _ENGINES[ck]

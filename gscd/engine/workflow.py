@@ -201,16 +201,28 @@ def _authors_config_params(scene: SceneInfo, specs: dict[str, StageSpec]) -> dic
     return out
 
 
-def load_pipeline(workflow: Path | str | None, scene: SceneInfo, sets: list[str] | None = None) -> Pipeline:
+def load_pipeline(workflow: Path | str | None, scene: SceneInfo, sets: list[str] | None = None,
+                  enable: list[str] | None = None) -> Pipeline:
+    """The validated DAG of ``workflow`` on ``scene``; ``enable`` adds stages listed in the
+    workflow's ``[workflow] optional`` (off unless asked for, e.g. the slow ``update``)."""
     wf = Path(workflow) if workflow else default_workflow()
     doc = _read_toml(wf, "workflow")
     names = doc.get("workflow", {}).get("stages")
     if not isinstance(names, list) or not all(isinstance(n, str) for n in names):
         raise InputError(f"workflow {wf}: needs [workflow] stages = [\"stage\", ...] (a list of stage names)")
+    optional = doc.get("workflow", {}).get("optional", [])
+    if not isinstance(optional, list) or not all(isinstance(n, str) for n in optional):
+        raise InputError(f"workflow {wf}: [workflow] optional must be a list of stage names")
     names = list(dict.fromkeys(names))
+    for e in enable or []:
+        if e not in optional and e not in names:
+            raise InputError(f"--with {e}: not an optional stage of workflow {wf}; optional: {', '.join(optional) or 'none'}")
+        if e not in names:
+            names.append(e)
     tables = doc.get("stages", {})
     if scene.synth is not None and SYNTH_STAGE not in names:
         names.append(SYNTH_STAGE)
+    tables = {t: v for t, v in tables.items() if t in names or t not in optional}  # tables of disabled optional stages wait
     for t in tables:
         if t not in names:
             raise InputError(f"workflow {wf}: [stages.{t}] configures a stage not in [workflow] stages")
@@ -219,7 +231,8 @@ def load_pipeline(workflow: Path | str | None, scene: SceneInfo, sets: list[str]
     for label, src in (("--set", set_params), (f"scene {scene.name} [params]", scene_params)):
         for st in src:
             if st not in names:
-                raise InputError(f"{label}: unknown stage {st!r}; stages in this workflow: {', '.join(names)}")
+                hint = f" (optional: add --with {st})" if st in optional else ""
+                raise InputError(f"{label}: unknown stage {st!r}{hint}; stages in this workflow: {', '.join(names)}")
 
     specs: dict[str, StageSpec] = {}
     raw_inputs: dict[str, dict[str, str | Source]] = {}

@@ -183,3 +183,22 @@ def test_file_param_content_enters_key(scene, counter, tmp_path):
     # relative paths resolve against the scene folder
     (scene / "rel.txt").write_text("x\n")
     assert statuses(run(scene, cache, sets=["src.extra=rel.txt"]))["src"] == "ran"
+
+
+def test_optional_stage_runs_only_with_enable(scene, tmp_path):
+    """`[workflow] optional` stages stay out of the DAG unless enabled (`--with`); their params and
+    tables wait until then, and a `--set` for a disabled one says how to enable it."""
+    wf = tmp_path / "opt.toml"
+    wf.write_text(TOY.read_text().replace('stages = ["evaluate", "clip", "double", "src"]',
+                                          'stages = ["evaluate", "clip", "src"]\noptional = ["double"]')
+                  .replace('[stages.clip]\nmodule = "toystages"', '[stages.clip]\nmodule = "toystages"\n'
+                           'inputs = { x = "src.arr" }'))
+    cache = tmp_path / "cache"
+    res = run_dag(str(scene), workflow=wf, cache=str(cache))
+    assert "double" not in statuses(res)
+    with pytest.raises(InputError, match="--with double"):
+        run_dag(str(scene), workflow=wf, cache=str(cache), sets=["double.factor=3"])
+    res = run_dag(str(scene), workflow=wf, cache=str(cache), enable=["double"], sets=["double.factor=3"])
+    assert statuses(res)["double"] == "ran" and statuses(res)["clip"] == "hit"
+    with pytest.raises(InputError, match="not an optional stage"):
+        run_dag(str(scene), workflow=wf, cache=str(cache), enable=["nope"])
