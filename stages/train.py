@@ -127,7 +127,10 @@ def train(ctx: Ctx, params: TrainParams, cameras, points, images, normalization=
                               norm_from_input=(normalization or {}).get("norm_from_input"))
         model = Gaussians.from_arrays(arrays)
         ctx.log(f"imported {len(model)} Gaussians (SH degree {model.sh_degree}) from {params.source}")
-        imgs, viewmats, Ks, w, h = prepare_views(images, cams, config.resolution_scale)
+        try:
+            imgs, viewmats, Ks, w, h = prepare_views(images, cams, config.resolution_scale)
+        except ValueError as e:
+            raise InputError(f"train: {e}") from None
         _, held = split_holdout(len(cams), config.holdout_every)
         held = held if len(held) else np.arange(len(cams))
         ev = evaluate(model, imgs[held], viewmats[held], Ks[held], w, h, config.background, config.backend)
@@ -156,13 +159,19 @@ def train(ctx: Ctx, params: TrainParams, cameras, points, images, normalization=
     return {"model": model.to_arrays(), "log": table, "metrics": metrics}
 
 
-@exporter("train", "model")
-def export_model_ply(value, out_path: Path) -> list[Path]:
-    """Write the `model` arrays as a 3DGS PLY (INRIA layout) at ``out_path``."""
+def write_model_ply(value, out_path: Path, artifact: str) -> list[Path]:
+    """Write `model` arrays (the artifact ``artifact``, e.g. "train.model", named in errors) as a
+    3DGS PLY (INRIA layout) at ``out_path``."""
     from gscd.splat.ply import write_ply
 
     out_path = Path(out_path)
     if out_path.suffix.lower() != ".ply":
-        raise InputError(f"export train.model: expected a .ply output path, got {out_path.name!r}")
+        raise InputError(f"export {artifact}: expected a .ply output path, got {out_path.name!r}")
     return [write_ply(out_path, {k: np.asarray(value[k]) for k in value})]
+
+
+@exporter("train", "model")
+def export_model_ply(value, out_path: Path) -> list[Path]:
+    """Write the `model` arrays as a 3DGS PLY (INRIA layout) at ``out_path``."""
+    return write_model_ply(value, out_path, "train.model")
 

@@ -26,6 +26,7 @@ import numpy as np
 
 from gscd.engine import Ctx, InputError, exporter, stage
 from stages.reset_plan import apply_refined, read_object_grids, read_objects
+from stages.train import write_model_ply
 
 
 @dataclass
@@ -164,7 +165,11 @@ def update(ctx: Ctx, params: UpdateStageParams, model, objects, refined, grids, 
                "iterations": lib.iterations, "scene_scale": extent, "regions": None}
     if ev:
         ecams = cams.subset(ev)
-        eimgs, evm, eKs, _, _ = prepare_views(np.stack([np.asarray(post_images[i]) for i in ev]), ecams, params.resolution_scale)
+        try:
+            eimgs, evm, eKs, _, _ = prepare_views(np.stack([np.asarray(post_images[i]) for i in ev]), ecams,
+                                                  params.resolution_scale)
+        except ValueError as e:
+            raise InputError(f"update: evaluation views: {e}") from None
         regions = gt_regions(getattr(scene, "path", None), list(ecams.names), (w, h))
         if regions is not None:
             rows = evaluate_regions({"updated": updated, "pre": g}, eimgs, evm, eKs, w, h, regions, lib.background, lib.backend)
@@ -184,9 +189,4 @@ def update(ctx: Ctx, params: UpdateStageParams, model, objects, refined, grids, 
 @exporter("update", "model")
 def export_updated_ply(value, out_path: Path) -> list[Path]:
     """Write the updated model as a 3DGS PLY (INRIA layout) at ``out_path``."""
-    from gscd.splat.ply import write_ply
-
-    out_path = Path(out_path)
-    if out_path.suffix.lower() != ".ply":
-        raise InputError(f"export update.model: expected a .ply output path, got {out_path.name!r}")
-    return [write_ply(out_path, {k: np.asarray(value[k]) for k in value})]
+    return write_model_ply(value, out_path, "update.model")
