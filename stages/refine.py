@@ -144,9 +144,15 @@ def refine(ctx: Ctx, params: RefineStageParams, model, grids, gaussians, objects
     moved = [i for i in ids if cls[i] == "moved" and i in masks and masks[i].any()]
     dcams = cams.subset(det)
     images = np.stack([np.asarray(post_images[k]) for k in det])
+    keep_px = ~ignore_masks(gr, cls, dcams, params.ignore_dilation_px)
+    used = keep_px.reshape(len(det), -1).mean(1)
+    ctx.log(f"detection views: fraction of pixels in the loss {np.round(used, 3).tolist()}")
+    if (used < 0.05).any():
+        # An oversized 3D mask (e.g. a template cloud with background points) hides the whole
+        # view: the loss has no gradient there and the poses stay where they started.
+        ctx.log(f"warning: detection views {np.flatnonzero(used < 0.05).tolist()} have < 5 % of pixels in the loss")
     res = refine_poses(g, [masks[i] for i in moved], np.stack([dT0[i] for i in moved]) if moved else np.zeros((0, 4, 4)),
-                       dcams.w2c, dcams.K, images, ~ignore_masks(gr, cls, dcams, params.ignore_dilation_px), lib,
-                       progress=ctx.progress)
+                       dcams.w2c, dcams.K, images, keep_px, lib, progress=ctx.progress)
     dT = dict(dT0)
     dT.update({i: res.dTs[j] for j, i in enumerate(moved)})
     w2c = cams.w2c.copy()
