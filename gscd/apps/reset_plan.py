@@ -33,6 +33,8 @@ from typing import Sequence
 
 import numpy as np
 
+from gscd.cameras import invert_rigid
+
 CLASSES = ("moved", "removed", "inserted")
 ACTIONS = {"moved": "move_back", "removed": "missing", "inserted": "extra"}
 PLAN_FORMAT = "gscd.reset_plan"
@@ -105,7 +107,7 @@ class PlanEntry:
         """(4, 4) the rigid motion the gripper applies to the held object: ``T_place T_pick^-1``."""
         if self.pick is None or self.place is None:
             return None
-        return self.place @ _inv_rigid(self.pick)
+        return self.place @ invert_rigid(self.pick)
 
 
 # ---- frames ------------------------------------------------------------------------------------
@@ -148,13 +150,6 @@ def norm_matrix(normalization: dict) -> np.ndarray:
 
 def _scale_of(N: np.ndarray) -> float:
     return float(np.cbrt(np.linalg.det(N[:3, :3])))
-
-
-def _inv_rigid(T: np.ndarray) -> np.ndarray:
-    out = np.eye(4)
-    out[:3, :3] = T[:3, :3].T
-    out[:3, 3] = -T[:3, :3].T @ T[:3, 3]
-    return out
 
 
 def points_to_input(points: np.ndarray, N: np.ndarray) -> np.ndarray:
@@ -255,7 +250,7 @@ def build_reset_plan(objects: Sequence[ObjectChange], normalization: dict,
             dT_in = pose_change_to_input(o.dT, N)
             new_centroid = dT_in[:3, :3] @ centroid + dT_in[:3, 3]
             pick = _pose(R_grasp, new_centroid)
-            place = _inv_rigid(dT_in) @ pick
+            place = invert_rigid(dT_in) @ pick
             plan.append(PlanEntry(o.id, o.cls, ACTIONS[o.cls], _moved_box(box, dT_in), box, pick, place, dT_in))
         elif o.cls == "inserted":
             plan.append(PlanEntry(o.id, o.cls, ACTIONS[o.cls], box, None, _pose(R_grasp, centroid), None, None))
