@@ -17,7 +17,6 @@ Outputs: ``model`` arrays (the updated model; ``gscd artifact export SCENE:updat
 
 from __future__ import annotations
 
-import re
 import time
 from dataclasses import dataclass, fields
 from pathlib import Path
@@ -54,21 +53,18 @@ class UpdateStageParams:
     """Seed of the view order and the subsamples."""
 
 
-def _frame_number(name: str) -> int | None:
-    m = re.search(r"(\d+)\D*$", name)
-    return None if m is None else int(m.group(1))
-
-
 def gt_regions(scene_path, names: list[str], size: tuple[int, int]) -> dict | None:
     """(V, h, w) bool move-in / move-out masks of the evaluation views from the scene's ``gt/``
     (by the frame number in each camera name), resized to ``size`` (w, h); None when absent."""
     import cv2
 
+    from gscd.scene.loader import frame_number
+
     if scene_path is None:
         return None
     out = {"move_in": [], "move_out": []}
     for n in names:
-        j = _frame_number(n)
+        j = frame_number(n)
         for region in out:
             p = Path(scene_path) / "gt" / f"{region}_{j:05d}.png" if j is not None else None
             if p is None or not p.is_file():

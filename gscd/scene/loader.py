@@ -66,7 +66,9 @@ def read_image(path: Path) -> np.ndarray:
     return img[..., ::-1].copy()
 
 
-def _frame_number(name: str) -> int | None:
+def frame_number(name: str) -> int | None:
+    """The frame number of an image / camera name: the last digit run of its stem
+    (``"rgb/frame_00012.png"`` -> 12); None when it has none."""
     m = re.findall(r"\d+", Path(name).stem)
     return int(m[-1]) if m else None
 
@@ -177,13 +179,13 @@ def _load_masks(root: Path, post: CameraSet, hw: tuple[int, int]) -> np.ndarray:
         return np.zeros((0, *hw), np.uint8)
     by_number = {}
     for p in sorted(mask_dir.iterdir()):
-        if p.suffix.lower() in IMAGE_EXTS and _frame_number(p.name) is not None:
-            by_number.setdefault(_frame_number(p.name), p)
+        if p.suffix.lower() in IMAGE_EXTS and frame_number(p.name) is not None:
+            by_number.setdefault(frame_number(p.name), p)
     masks = []
     for name in eval_names:
-        p = by_number.get(_frame_number(name))
+        p = by_number.get(frame_number(name))
         if p is None:
-            raise ValueError(f"{mask_dir}: no ground-truth mask for evaluation view {name!r} (expected a file numbered {_frame_number(name)})")
+            raise ValueError(f"{mask_dir}: no ground-truth mask for evaluation view {name!r} (expected a file numbered {frame_number(name)})")
         m = cv2.imread(str(p), cv2.IMREAD_GRAYSCALE)
         if m is None:
             raise ValueError(f"{p}: cannot be read as an image")
