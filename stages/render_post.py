@@ -26,26 +26,20 @@ def render_views(arrays, cams, params: RenderPostParams, progress=lambda it, **k
     Args: arrays: mapping with means (N,3), quats (N,4) wxyz, log_scales (N,3), logit_opacities (N,),
         sh (N,K,3); cams: gscd.cameras.CameraSet.
     Returns: rgb (C,H,W,3) uint8, depth (C,H,W) float32, alpha (C,H,W) float32.
+    Raises ValueError naming a missing array or a wrong shape.
     """
     import torch
 
-    from gscd.splat.model import sh_degree_from_bases
-    from gscd.splat.render import rasterize
+    from gscd.splat.model import Gaussians, render
 
-    means = torch.as_tensor(np.asarray(arrays["means"]), dtype=torch.float32)
-    quats = torch.as_tensor(np.asarray(arrays["quats"]), dtype=torch.float32)
-    scales = torch.exp(torch.as_tensor(np.asarray(arrays["log_scales"]), dtype=torch.float32))
-    opac = torch.sigmoid(torch.as_tensor(np.asarray(arrays["logit_opacities"]), dtype=torch.float32).reshape(-1))
-    sh = torch.as_tensor(np.asarray(arrays["sh"]), dtype=torch.float32)
-    deg = sh_degree_from_bases(sh.shape[1])
+    g = Gaussians.from_arrays(arrays)
     bg = torch.tensor([params.background], dtype=torch.float32)
     rgbs, depths, alphas = [], [], []
     for i in progress(range(len(cams)), total=len(cams), desc="render_post"):
         W, H = int(cams.width[i]), int(cams.height[i])
-        out, alpha, _ = rasterize(
-            means, quats, scales, opac, sh,
-            torch.as_tensor(cams.w2c[i:i + 1], dtype=torch.float32), torch.as_tensor(cams.K[i:i + 1], dtype=torch.float32),
-            W, H, backgrounds=bg, render_mode="RGB+ED", sh_degree=deg, backend=params.backend,
+        out, alpha, _ = render(
+            g, torch.as_tensor(cams.w2c[i:i + 1], dtype=torch.float32), torch.as_tensor(cams.K[i:i + 1], dtype=torch.float32),
+            W, H, backgrounds=bg, render_mode="RGB+ED", backend=params.backend,
         )
         rgb = out[0, ..., :3].clamp(0, 1).numpy()
         depth = out[0, ..., 3].numpy().astype(np.float32)
@@ -75,10 +69,6 @@ def render_post(ctx: Ctx, params: RenderPostParams, model, cameras) -> dict:
 
     if len(params.background) != 3:
         raise InputError(f"render_post.background: expected 3 values (RGB in [0, 1]), got {params.background}")
-    need = ["means", "quats", "log_scales", "logit_opacities", "sh"]
-    missing = [k for k in need if k not in model]
-    if missing:
-        raise InputError(f"train.model: missing arrays {missing}; expected {need}")
     cams = CameraSet.from_table(cameras)
     det = [i for i, s in enumerate(cams.split) if s == "det"]
     if not det:
@@ -87,6 +77,9 @@ def render_post(ctx: Ctx, params: RenderPostParams, model, cameras) -> dict:
     if not cams.has_pose.all():
         bad = [n for n, ok in zip(cams.names, cams.has_pose) if not ok]
         raise InputError(f"localize.cameras: detection views without a pose: {bad}")
-    rgb, depth, alpha = render_views(model, cams, params, ctx.progress)
+    try:
+        rgb, depth, alpha = render_views(model, cams, params, ctx.progress)
+    except ValueError as e:
+        raise InputError(f"train.model: {e}") from None
     ctx.log(f"rendered {len(cams)} detection views at {rgb.shape[2]}x{rgb.shape[1]}")
     return {"rgb": rgb, "depth": depth, "alpha": alpha}
