@@ -191,17 +191,15 @@ class OptimiseResult:
     """Wall time of the optimisation loop."""
 
 
-class _NewPart:
-    """The slice of the renderer's meta that belongs to the new Gaussians, in the shape
-    `DensifyStrategy` reads (``means2d`` with its ``.grad``, ``radii``)."""
-
-    @staticmethod
-    def meta(meta: dict, n_frozen: int) -> dict:
-        m2d = meta["means2d"]
-        part = m2d.detach()[..., n_frozen:, :].clone()
-        if m2d.grad is not None:
-            part.grad = m2d.grad[..., n_frozen:, :].clone()
-        return {"means2d": part, "radii": meta["radii"][..., n_frozen:, :]}
+def _new_part_meta(meta: dict, n_frozen: int) -> dict:
+    """The slice of the renderer's meta that belongs to the new Gaussians (those after the first
+    ``n_frozen``), in the shape `DensifyStrategy` reads: ``means2d`` (C, N_new, 2) with its
+    ``.grad``, ``radii`` (C, N_new, 2)."""
+    m2d = meta["means2d"]
+    part = m2d.detach()[..., n_frozen:, :].clone()
+    if m2d.grad is not None:
+        part.grad = m2d.grad[..., n_frozen:, :].clone()
+    return {"means2d": part, "radii": meta["radii"][..., n_frozen:, :]}
 
 
 def optimise_new(frozen: Gaussians, new: Gaussians, images: torch.Tensor, viewmats: torch.Tensor, Ks: torch.Tensor,
@@ -250,7 +248,7 @@ def optimise_new(frozen: Gaussians, new: Gaussians, images: torch.Tensor, viewma
         for opt in opts.values():
             opt.step()
             opt.zero_grad(set_to_none=True)
-        edits = strategy.step_post_backward(P, opts, _NewPart.meta(meta, n_frozen), step, width, height)
+        edits = strategy.step_post_backward(P, opts, _new_part_meta(meta, n_frozen), step, width, height)
         for k in counts:
             counts[k] += edits[k]
         if step % 50 == 0 or step == params.iterations - 1:
