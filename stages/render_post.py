@@ -62,7 +62,7 @@ def render_views(arrays, cams, params: RenderPostParams, progress=lambda it, **k
     params=RenderPostParams,
     inputs={"model": "train.model", "cameras": "localize.cameras"},
     outputs={"rgb": "array", "depth": "array", "alpha": "array"},
-    env=("torch_threads",),
+    env=("torch_threads", "renderer"),
 )
 def render_post(ctx: Ctx, params: RenderPostParams, model, cameras) -> dict:
     from gscd.cameras import CameraSet
