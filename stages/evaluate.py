@@ -74,7 +74,7 @@ def overlay(image: np.ndarray, pred: np.ndarray, gt: np.ndarray, alpha: float) -
 
 @stage(
     name="evaluate",
-    version="1",
+    version="2",
     params=EvaluateParams,
     inputs={
         "masks": "project.masks", "gt_masks": "ingest.gt_masks", "gt": "ingest.gt",
