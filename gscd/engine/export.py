@@ -99,6 +99,7 @@ def export_output(store, key: str, manifest: dict, name: str, out: Path) -> list
     kind = manifest["outputs"][name]["kind"]
     _register_exporters(manifest)
     value = read_output(store, key, name, kind)
+    out.parent.mkdir(parents=True, exist_ok=True)
     if (stage, name) in EXPORTERS:
         return list(EXPORTERS[(stage, name)](value, out))
     suffix = out.suffix.lower()
