@@ -110,7 +110,7 @@ def train(ctx: Ctx, params: TrainParams, cameras, points, images, normalization=
     from gscd.cameras import CameraSet
     from gscd.runtime import configure_threads
     from gscd.splat.model import Gaussians
-    from gscd.splat.train import TrainConfig, evaluate, prepare_views, split_holdout, train_gaussians
+    from gscd.splat.train import TrainConfig, evaluate_views, split_holdout, train_gaussians
 
     configure_threads(import_torch=True)
     try:
@@ -127,15 +127,15 @@ def train(ctx: Ctx, params: TrainParams, cameras, points, images, normalization=
                               norm_from_input=(normalization or {}).get("norm_from_input"))
         model = Gaussians.from_arrays(arrays)
         ctx.log(f"imported {len(model)} Gaussians (SH degree {model.sh_degree}) from {params.source}")
-        try:
-            imgs, viewmats, Ks, w, h = prepare_views(images, cams, config.resolution_scale)
-        except ValueError as e:
-            raise InputError(f"train: {e}") from None
         _, held = split_holdout(len(cams), config.holdout_every)
         held = held if len(held) else np.arange(len(cams))
-        ev = evaluate(model, imgs[held], viewmats[held], Ks[held], w, h, config.background, config.backend)
+        try:  # at the native resolution, the one render_post and change detection use
+            ev = evaluate_views(model, images, cams, held, config.background, config.backend)
+        except ValueError as e:
+            raise InputError(f"train: {e}") from None
         metrics = {"source": str(params.source), "holdout_psnr": ev["psnr"], "holdout_ssim": ev["ssim"],
-                   "holdout_psnr_views": ev["psnr_views"], "n_gaussians": len(model), "width": w, "height": h}
+                   "holdout_psnr_views": ev["psnr_views"], "n_gaussians": len(model),
+                   "width": int(cams.width[0]), "height": int(cams.height[0])}
         return {"model": model.to_arrays(), "log": pa.table({"step": pa.array([], pa.int64())}), "metrics": metrics}
 
     xyz, rgb = _init_points(points)

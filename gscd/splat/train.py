@@ -36,6 +36,12 @@ class TrainConfig:
     resolution_scale: float = 0.5
     """Images and intrinsics are resized by this factor before training and evaluation
     (0.5: 320x240 inputs train at 160x120)."""
+    coarse_fraction: float = 0.0
+    """The first this fraction of the steps trains at ``coarse_scale`` x ``resolution_scale``
+    (coarse-to-fine, like splatfacto's resolution schedule): cheaper steps while the geometry
+    and densification settle, full detail afterwards (0: all steps at ``resolution_scale``)."""
+    coarse_scale: float = 0.5
+    """Resolution factor of the coarse steps, relative to ``resolution_scale``."""
     sh_degree: int = 3
     """Largest spherical-harmonic degree of the colours (0..3)."""
     sh_degree_every: int | None = None
@@ -101,6 +107,10 @@ class TrainConfig:
             raise ValueError(f"iterations: expected >= 1, got {self.iterations}")
         if not 0 < self.resolution_scale <= 4:
             raise ValueError(f"resolution_scale: expected a value in (0, 4], got {self.resolution_scale}")
+        if not 0 <= self.coarse_fraction <= 1:
+            raise ValueError(f"coarse_fraction: expected a value in [0, 1], got {self.coarse_fraction}")
+        if not 0 < self.coarse_scale <= 1:
+            raise ValueError(f"coarse_scale: expected a value in (0, 1], got {self.coarse_scale}")
         if not 0 <= self.sh_degree <= 3:
             raise ValueError(f"sh_degree: expected 0..3, got {self.sh_degree}")
         if self.holdout_every < 0 or self.holdout_every == 1:
@@ -221,6 +231,20 @@ def evaluate(g: Gaussians, images: torch.Tensor, viewmats: torch.Tensor, Ks: tor
             "l1": float(a[:, 2].mean())}
 
 
+def evaluate_views(g: Gaussians, images, cameras: CameraSet, views: np.ndarray, background=(0.0, 0.0, 0.0),
+                   backend: str = "auto") -> dict:
+    """`evaluate` on the views ``views`` (indices into images (N, H, W, 3) uint8 and ``cameras``) at
+    their native resolution: the one that downstream stages (render_post, change detection)
+    render and compare at, whatever resolution training used."""
+    views = np.asarray(views, dtype=np.int64)
+    if len(views) == 0:
+        return evaluate(g, torch.zeros(0, 1, 1, 3), torch.zeros(0, 4, 4), torch.zeros(0, 3, 3), 1, 1)
+    frames = np.stack([np.asarray(images[int(j)]) for j in views])
+    imgs, viewmats, Ks, w, h = prepare_views(frames, cameras.subset(views), 1.0)
+    device = g.means.device
+    return evaluate(g, imgs.to(device), viewmats.to(device), Ks.to(device), w, h, background, backend)
+
+
 def train_gaussians(
     images,
     cameras: CameraSet,
@@ -256,8 +280,11 @@ def train_gaussians(
     strategy = DensifyStrategy(config.densify_config(), extent)
     bg = torch.tensor([config.background], dtype=torch.float32, device=device)
     imgs, viewmats, Ks = imgs.to(device), viewmats.to(device), Ks.to(device)
-    held_init = evaluate(g0.to(device), imgs[held_idx], viewmats[held_idx], Ks[held_idx], w, h,
-                         config.background, backend)
+    n_coarse = int(round(config.coarse_fraction * config.iterations)) if config.coarse_scale < 1 else 0
+    if n_coarse:
+        c_imgs, _, c_Ks, c_w, c_h = prepare_views(images, cameras, config.resolution_scale * config.coarse_scale)
+        c_imgs, c_Ks = c_imgs.to(device), c_Ks.to(device)
+    held_init = evaluate_views(g0.to(device), images, cameras, held_idx, config.background, backend)
 
     rng = np.random.default_rng(config.seed)
     order: list[int] = []
@@ -275,22 +302,23 @@ def train_gaussians(
         i = order.pop()
         degree = min(step // sh_every, config.sh_degree)
         g = Gaussians.from_params(params)
-        rgb, _, meta = render(g, viewmats[i:i + 1], Ks[i:i + 1], w, h, sh_degree=degree, backgrounds=bg,
+        s_imgs, s_Ks, s_w, s_h = (c_imgs, c_Ks, c_w, c_h) if step < n_coarse else (imgs, Ks, w, h)
+        rgb, _, meta = render(g, viewmats[i:i + 1], s_Ks[i:i + 1], s_w, s_h, sh_degree=degree, backgrounds=bg,
                               backend=backend)
         strategy.step_pre_backward(meta)
-        loss, parts = photometric_loss(rgb[0], imgs[i], config.ssim_lambda)
+        loss, parts = photometric_loss(rgb[0], s_imgs[i], config.ssim_lambda)
         loss.backward()
         for opt in optimizers.values():
             opt.step()
             opt.zero_grad(set_to_none=True)
         optimizers["means"].param_groups[0]["lr"] = lrs["means"] * gamma ** (step + 1)
-        edits = strategy.step_post_backward(params, optimizers, meta, step, w, h)
+        edits = strategy.step_post_backward(params, optimizers, meta, step, s_w, s_h)
         for k in counts:
             counts[k] += edits[k]
         if step % config.log_every == 0 or step == config.iterations - 1:
-            mse = float(((rgb[0].detach().clamp(0, 1) - imgs[i]) ** 2).mean())
+            mse = float(((rgb[0].detach().clamp(0, 1) - s_imgs[i]) ** 2).mean())
             row = {"step": step, "view": int(i), "loss": float(loss.detach()), "l1": parts["l1"],
-                   "ssim": parts["ssim"], "psnr": 10 * math.log10(1 / max(mse, 1e-12)),
+                   "ssim": parts["ssim"], "width": s_w, "psnr": 10 * math.log10(1 / max(mse, 1e-12)),
                    "n_gaussians": int(params["means"].shape[0]), "sh_degree": degree,
                    "lr_means": optimizers["means"].param_groups[0]["lr"], **counts,
                    "elapsed_s": time.perf_counter() - t_start}
@@ -300,15 +328,19 @@ def train_gaussians(
     t_train = time.perf_counter() - t_loop
 
     model = Gaussians.from_params({k: p.detach() for k, p in params.items()})
-    held = evaluate(model, imgs[held_idx], viewmats[held_idx], Ks[held_idx], w, h, config.background, backend)
+    held = evaluate_views(model, images, cameras, held_idx, config.background, backend)
+    held_train_res = evaluate(model, imgs[held_idx], viewmats[held_idx], Ks[held_idx], w, h, config.background,
+                              backend)
     sample = train_idx[:: max(1, len(train_idx) // 8)]
-    train_eval = evaluate(model, imgs[sample], viewmats[sample], Ks[sample], w, h, config.background, backend)
+    train_eval = evaluate_views(model, images, cameras, sample, config.background, backend)
     metrics = {
         "holdout_psnr": held["psnr"], "holdout_psnr_init": held_init["psnr"], "holdout_ssim": held["ssim"], "holdout_l1": held["l1"],
-        "holdout_psnr_views": held["psnr_views"], "holdout_views": [cameras.names[j] for j in held_idx],
+        "holdout_psnr_views": held["psnr_views"], "holdout_psnr_train_res": held_train_res["psnr"], "holdout_views": [cameras.names[j] for j in held_idx],
         "train_psnr": train_eval["psnr"], "n_train_views": int(len(train_idx)), "n_holdout_views": int(len(held_idx)),
         "n_gaussians": len(model), "n_initial": len(g0),
-        "init": "points" if init_points is not None and len(init_points) >= 2 else "random", "iterations": config.iterations, "width": w, "height": h,
+        "init": "points" if init_points is not None and len(init_points) >= 2 else "random", "iterations": config.iterations,
+        "width": int(cameras.width[0]), "height": int(cameras.height[0]), "train_width": w, "train_height": h,
+        "coarse_steps": n_coarse, "coarse_width": c_w if n_coarse else None, "coarse_height": c_h if n_coarse else None,
         "train_seconds": t_train, "seconds_per_iteration": t_train / config.iterations,
         "total_seconds": time.perf_counter() - t_start, "scene_scale": extent, "backend": backend,
         "device": str(device), "torch_threads": torch.get_num_threads(), **counts,

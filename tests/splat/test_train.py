@@ -80,11 +80,42 @@ def test_training_is_deterministic_and_random_init_works():
                       refine_start=2, refine_every=3, refine_stop=8, reset_every=1000, seed=3)
     a, log_a, m_a = train_gaussians(images, cams, None, None, cfg)
     b, log_b, _ = train_gaussians(images, cams, None, None, cfg)
-    assert m_a["init"] == "random" and m_a["n_initial"] == 200 and (m_a["width"], m_a["height"]) == (24, 18)
+    assert m_a["init"] == "random" and m_a["n_initial"] == 200
+    assert (m_a["train_width"], m_a["train_height"]) == (24, 18) and (m_a["width"], m_a["height"]) == (48, 36)
     for k, v in a.to_arrays().items():
         assert v.tobytes() == b.to_arrays()[k].tobytes(), k
     assert [r["loss"] for r in log_a] == [r["loss"] for r in log_b]
     assert m_a["cloned"] + m_a["split"] > 0  # densification ran (steps 3 and 6)
+
+
+def test_heldout_psnr_is_measured_at_the_native_resolution():
+    """The ground-truth model reproduces its own renders exactly at the native size; a model
+    trained at half size is scored at the native size too (where render_post renders)."""
+    from gscd.splat.train import evaluate_views
+
+    images, cams, xyz, colors, _ = toy_scene(views=8)
+    gt = Gaussians.from_points(xyz, colors, sh_degree=0, init_opacity=0.8, seed=1)
+    exact = evaluate_views(gt, images, cams, np.array([0, 4]))
+    assert exact["psnr"] > 45.0 and len(exact["psnr_views"]) == 2, exact  # only uint8 rounding
+    cfg = TrainConfig(iterations=30, resolution_scale=0.5, sh_degree=0, holdout_every=4, refine_stop=0, seed=0)
+    model, _, m = train_gaussians(images, cams, xyz, colors, cfg)
+    assert (m["width"], m["height"], m["train_width"], m["train_height"]) == (48, 36, 24, 18)
+    assert m["holdout_psnr"] == pytest.approx(evaluate_views(model, images, cams, np.array([0, 4]))["psnr"])
+    assert m["holdout_psnr_train_res"] != pytest.approx(m["holdout_psnr"])
+
+
+def test_coarse_to_fine_schedule():
+    """The first coarse_fraction of the steps render at coarse_scale x resolution_scale."""
+    images, cams, xyz, colors, rng = toy_scene(views=8)
+    init = xyz + rng.normal(0, 0.05, xyz.shape)
+    cfg = TrainConfig(iterations=40, resolution_scale=1.0, coarse_fraction=0.5, coarse_scale=0.5, sh_degree=0,
+                      holdout_every=4, log_every=5, refine_stop=0, seed=0)
+    _, log, m = train_gaussians(images, cams, init, colors, cfg)
+    assert m["coarse_steps"] == 20 and (m["coarse_width"], m["coarse_height"]) == (24, 18)
+    assert [r["width"] for r in log] == [24] * 4 + [48] * 5  # steps 0..15 coarse, 20..39 fine
+    assert m["holdout_psnr"] > m["holdout_psnr_init"] + 3.0, m
+    with pytest.raises(ValueError, match="coarse_fraction"):
+        TrainConfig(coarse_fraction=1.5)
 
 
 def test_train_stage_trains_imports_and_exports(tmp_path):
