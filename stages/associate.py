@@ -21,6 +21,10 @@ class AssociateParams:
     """Templates seen in this fraction of detection views or fewer are dropped."""
     cloud_percentile: float = 98.0
     """Per-mask clouds keep points within this percentile of distance to their median."""
+    depth_mad_k: float | None = 3.0
+    """Drop move-out mask pixels whose rendered depth is more than this many robust sigmas
+    (1.4826 MAD) from the mask's median depth before building its cloud and 3D features, so
+    background seen through a spilling mask stays out of the template. None = off (authors)."""
     mask_embedding: Literal["medoid", "l1_median"] = "medoid"
     """Per-mask embedding: medoid of sampled vectors (code) or their L1-median (paper)."""
     embedding_samples: int = 50
@@ -83,7 +87,7 @@ def detection_cameras(cameras_table, n_views: int, what: str):
 
 @stage(
     name="associate",
-    version="1",
+    version="2",
     params=AssociateParams,
     inputs={
         "move_out": "change2d.move_out",
@@ -119,9 +123,12 @@ def associate(ctx: Ctx, params: AssociateParams, move_out, move_in, masks, rende
         raise InputError(f"ingest.post_images: {len(post_images)} images, camera table has {max(det) + 1}")
     outs = masks_per_view(move_out, masks, "move_out", n)
     ins = masks_per_view(move_in, masks, "move_in", n)
-    lib = AssociationParams(params.cloud_distance, params.min_similarity, params.min_view_fraction,
-                            params.cloud_percentile, params.mask_embedding, params.embedding_samples,
-                            seed=params.seed)
+    if params.depth_mad_k is not None and params.depth_mad_k <= 0:
+        raise InputError(f"associate.depth_mad_k: {params.depth_mad_k} must be > 0 or None")
+    lib = AssociationParams(cloud_distance=params.cloud_distance, min_similarity=params.min_similarity,
+                            min_view_fraction=params.min_view_fraction, cloud_percentile=params.cloud_percentile,
+                            depth_mad_k=params.depth_mad_k, mask_embedding=params.mask_embedding,
+                            embedding_samples=params.embedding_samples, seed=params.seed)
     seg = get_segmenter(params.segmenter, params.segmenter_checkpoint, params.efficientsam_encoder,
                         params.efficientsam_decoder)
     matcher = get_matcher(params.matcher)

@@ -48,6 +48,10 @@ class Change2dStageParams:
     """Prompt the segmenter on the blurred images instead of the sharp render / capture."""
     map_boxes_to_capture: bool = True
     """Map prompt boxes into the unwarped capture by the inverse homography for move-in masks."""
+    min_color_change: float | None = 12.0
+    """Drop a mask unless render and capture (blurred, aligned) differ inside it by at least this
+    median mean-absolute RGB difference (0-255); rejects masks on unchanged surfaces that only
+    look changed because the render is blurrier than the photo. None = keep all (authors)."""
 
 
 def library_params(p: Change2dStageParams):
@@ -66,13 +70,15 @@ def _check(p: Change2dStageParams) -> None:
         raise InputError(f"change2d.score_threshold: expected in [0, 1), got {p.score_threshold}")
     if p.ransac_px <= 0:
         raise InputError(f"change2d.ransac_px: expected > 0, got {p.ransac_px}")
+    if p.min_color_change is not None and not 0 <= p.min_color_change <= 255:
+        raise InputError(f"change2d.min_color_change: expected in [0, 255] or None, got {p.min_color_change}")
     if p.box_expand < 0:
         raise InputError(f"change2d.box_expand: expected >= 0, got {p.box_expand}")
 
 
 @stage(
     name="change2d",
-    version="1",
+    version="2",
     params=Change2dStageParams,
     inputs={"rgb": "render_post.rgb", "post_images": "ingest.post_images", "cameras": "localize.cameras"},
     outputs={"similarity": "array", "valid": "array", "change_mask": "array", "move_out": "array",
@@ -133,8 +139,10 @@ def change2d(ctx: Ctx, params: Change2dStageParams, rgb, post_images, cameras) -
                 mrows["area"].append(int(m.sum()))
                 stack.append(m.astype(np.uint8))
         stats.append({"view": v, "frame": f, "name": cams.names[f], "homography": r.homography.tolist(),
-                      **{k: r.stats[k] for k in ("homography_inliers", "otsu_threshold", "n_boxes", "n_move_out", "n_move_in")}})
-        ctx.log(f"{cams.names[f]}: {len(r.boxes)} boxes, {len(r.move_out_masks)} move-out, {len(r.move_in_masks)} move-in")
+                      **{k: r.stats[k] for k in ("homography_inliers", "otsu_threshold", "n_boxes", "n_move_out", "n_move_in",
+                                             "dropped_color_out", "dropped_color_in")}})
+        ctx.log(f"{cams.names[f]}: {len(r.boxes)} boxes, {len(r.move_out_masks)} move-out, {len(r.move_in_masks)} move-in "
+                f"({r.stats['dropped_color_out']} + {r.stats['dropped_color_in']} dropped as colour-unchanged)")
     H, W = rgb.shape[1:3]
     empty = np.zeros((0, H, W), np.uint8)
     meta = {"gscd.schema": "gscd.change2d_masks", "gscd.schema_version": "1"}

@@ -24,6 +24,12 @@ class ClassifyStageParams:
     """Must be the matcher `associate` extracted the features with."""
     seed: int = 0
     """RANSAC seed."""
+    min_silhouette_iou: float | None = 0.3
+    """A PnP pose counts only if the template cloud it places, projected into the post view,
+    overlaps the view's move-in mask with this IoU; rejects the chance poses RANSAC finds between
+    differently-placed objects sharing a texture. None = off (authors)."""
+    silhouette_radius_frac: float = 0.01
+    """Disc radius of each projected template point, as a fraction of the image diagonal."""
 
 
 def learned_matcher(name: str):
@@ -42,19 +48,19 @@ def learned_matcher(name: str):
 
 @stage(
     name="classify",
-    version="1",
+    version="2",
     params=ClassifyStageParams,
     inputs={"templates": "associate.templates", "move_in_groups": "associate.move_in_groups",
-            "post_cameras": "localize.cameras"},
+            "post_cameras": "localize.cameras", "move_in": "change2d.move_in", "masks": "change2d.masks"},
     outputs={"objects": "table", "pnp": "table", "stats": "json"},
     env=("torch_threads",),
 )
-def classify(ctx: Ctx, params: ClassifyStageParams, templates, move_in_groups, post_cameras) -> dict:
+def classify(ctx: Ctx, params: ClassifyStageParams, templates, move_in_groups, post_cameras, move_in, masks) -> dict:
     import pyarrow as pa
 
     from gscd.change.associate import templates_from_arrays
     from gscd.change.classify import ClassifyParams, classify_changes, objects_table
-    from stages.associate import detection_cameras
+    from stages.associate import detection_cameras, masks_per_view
 
     if params.min_inliers < 4:
         raise InputError(f"classify.min_inliers: {params.min_inliers}; PnP needs at least 4")
@@ -72,15 +78,23 @@ def classify(ctx: Ctx, params: ClassifyStageParams, templates, move_in_groups, p
         gs = templates_from_arrays(move_in_groups, "g")
     except ValueError as e:
         raise InputError(str(e)) from None
-    lib = ClassifyParams(params.pnp_max_error_px, params.min_inliers, params.pnp_backend,
-                         params.inserted_min_view_fraction, params.seed)
-    objects, pairs = classify_changes(ts, gs, cams.K, cams.w2c, size, lib, learned_matcher(params.matcher), n)
+    if params.min_silhouette_iou is not None and not 0 <= params.min_silhouette_iou <= 1:
+        raise InputError(f"classify.min_silhouette_iou: {params.min_silhouette_iou} must be in [0, 1] or None")
+    lib = ClassifyParams(pnp_max_error_px=params.pnp_max_error_px, min_inliers=params.min_inliers,
+                         pnp_backend=params.pnp_backend, inserted_min_view_fraction=params.inserted_min_view_fraction,
+                         seed=params.seed, min_silhouette_iou=params.min_silhouette_iou,
+                         silhouette_radius_frac=params.silhouette_radius_frac)
+    per_view = masks_per_view(move_in, masks, "move_in", n)
+    in_masks = {(v, j): m for v, stack in enumerate(per_view) for j, m in enumerate(stack)}
+    objects, pairs = classify_changes(ts, gs, cams.K, cams.w2c, size, lib, learned_matcher(params.matcher), n,
+                                      in_masks)
     for o in objects:
         ctx.log(f"{o.cls}: template {o.template}, move-in group {o.move_in_group}, {o.inliers} inliers, views {o.views}")
     pnp = pa.table({
         "template": [p.template for p in pairs], "move_in_group": [p.group for p in pairs],
         "view": [p.view for p in pairs], "matches": [p.num_matches for p in pairs],
         "inliers": [p.num_inliers for p in pairs], "success": [p.cam_from_old is not None for p in pairs],
+        "silhouette_iou": pa.array([p.silhouette_iou for p in pairs], pa.float64()),
     })
     counts = {c: sum(o.cls == c for o in objects) for c in ("moved", "removed", "inserted")}
     return {"objects": objects_table(objects), "pnp": pnp, "stats": {"n_views": n, **counts}}

@@ -40,6 +40,12 @@ class AssociationParams:
     """Templates seen in this fraction of the detection views or fewer are dropped."""
     cloud_percentile: float = 98.0
     """Per-mask clouds keep points within this percentile of distance to their median."""
+    depth_mad_k: float | None = 3.0
+    """Before building a move-out mask's cloud and 3D features, drop mask pixels whose rendered
+    depth is more than this many robust standard deviations (1.4826 MAD) from the mask's median
+    depth. Why: a mask that spills past the object's silhouette, and the blended depth at its
+    edges, put background points metres behind the object into the template; the percentile
+    filter alone keeps 98 % of them. None = off (authors)."""
     mask_embedding: Literal["medoid", "l1_median"] = "medoid"
     """Per-mask embedding: medoid of sampled vectors (code) or their L1-median (paper)."""
     embedding_samples: int = 50
@@ -128,6 +134,23 @@ def select_features(
     return keypoints[inside], descriptors[inside]
 
 
+def depth_consistent(mask: np.ndarray, depth: np.ndarray, k: float, valid: np.ndarray | None = None) -> np.ndarray:
+    """Pixels of ``mask`` (H, W) bool whose ``depth`` (H, W) lies within k * 1.4826 * MAD of the
+    median depth over the mask (and ``valid``). The MAD is floored at 0.1 % of the median so a
+    fronto-parallel flat mask is not cut to a single depth. Returns (H, W) bool."""
+    mask = np.asarray(mask, bool)
+    assert mask.shape == depth.shape, (mask.shape, depth.shape)
+    sel = mask & np.isfinite(depth) & (depth > 0)
+    if valid is not None:
+        sel &= np.asarray(valid, bool)
+    if sel.sum() < 10:
+        return mask
+    d = depth[sel]
+    med = float(np.median(d))
+    mad = max(float(np.median(np.abs(d - med))), 1e-3 * abs(med))
+    return sel & (np.abs(depth - med) <= k * 1.4826 * mad)
+
+
 def move_out_observation(
     view: int,
     mask_index: int,
@@ -148,6 +171,8 @@ def move_out_observation(
     render; valid (H, W) optional pixels with trustworthy depth. Features whose depth is invalid
     are dropped.
     """
+    if params.depth_mad_k is not None:
+        mask = depth_consistent(mask, depth, params.depth_mad_k, valid)
     cloud = mask_point_cloud(depth, mask, K, w2c, params.cloud_percentile, valid)
     kp, desc = select_features(keypoints, descriptors, mask)
     pts, ok = keypoints_to_world(kp, depth, K, w2c)

@@ -52,6 +52,14 @@ class Change2dParams:
     """Prompt the segmenter on the blurred images instead of the sharp render / capture."""
     map_boxes_to_capture: bool = True
     """Map prompt boxes into the unwarped capture by the inverse homography for move-in masks."""
+    min_color_change: float | None = 12.0
+    """Drop a move-out / move-in mask unless the render and the capture, both blurred as for the
+    embeddings and aligned, differ inside it by at least this median per-pixel mean absolute
+    RGB difference (0-255 scale). Why: the embedding similarity is also low where the render is
+    merely blurrier than the photo (under-trained background), and SAM then segments an
+    unchanged surface; a real change (an object gone or arrived) changes the colours under the
+    mask, a blur artefact does not. Measured on synthetic scenes: unchanged-surface masks 5-8,
+    object masks 17-40. None = keep all (authors)."""
 
 
 @dataclass
@@ -255,6 +263,21 @@ def split_components(mask: np.ndarray, min_area_frac: float = 0.01) -> list[np.n
     return [labels == i for i in ids]
 
 
+def color_change(image_a: np.ndarray, image_b: np.ndarray, mask: np.ndarray, valid: np.ndarray | None = None) -> float:
+    """Median over ``mask`` (and ``valid``) of the per-pixel mean absolute RGB difference.
+
+    Args: image_a, image_b (H, W, 3) aligned images (uint8 or float, 0-255); mask, valid (H, W)
+    bool. Returns: float in [0, 255]; 0 when no pixel is left.
+    """
+    assert image_a.shape == image_b.shape and image_a.ndim == 3, (image_a.shape, image_b.shape)
+    assert mask.shape == image_a.shape[:2], (mask.shape, image_a.shape)
+    sel = mask if valid is None else mask & valid
+    if not sel.any():
+        return 0.0
+    d = np.abs(image_a[sel].astype(np.float32) - image_b[sel].astype(np.float32)).mean(-1)
+    return float(np.median(d))
+
+
 def _confident_parts(masks, scores, thr, min_area_frac, H, W):
     out_m, out_s, out_b = [], [], []
     for k, (m, s) in enumerate(zip(masks, scores)):
@@ -313,7 +336,22 @@ def detect_changes(render_rgb: np.ndarray, capture_rgb: np.ndarray, segmenter, m
         s_out = s_in = np.zeros(0, np.float32)
     mo, so, bo = _confident_parts(m_out, s_out, p.score_threshold, p.min_area_frac, H, W)
     mi, si, bi = _confident_parts(m_in, s_in, p.score_threshold, p.min_area_frac, H, W)
-    stats = {"homography_inliers": n_inl, "otsu_threshold": t, "n_boxes": len(boxes),
+    n_dropped = [0, 0]
+    if p.min_color_change is not None:
+        # Move-out masks live on the render: compare with the warped capture there. Move-in masks
+        # live on the unwarped capture: bring the render into the capture's frame.
+        Hcv_inv = _UNSHIFT @ np.linalg.inv(Hm) @ _SHIFT
+        render_in_cap = cv2.warpPerspective(render_rgb, Hcv_inv, (W, H), flags=cv2.INTER_LINEAR, borderValue=0)
+        valid_in_cap = cv2.warpPerspective(np.ones((H, W), np.uint8), Hcv_inv, (W, H), flags=cv2.INTER_NEAREST,
+                                           borderValue=0).astype(bool)
+        capture_b, render_cap_b = blur(capture_rgb, p.blur_frac), blur(render_in_cap, p.blur_frac)
+        keep_o = np.array([color_change(render_b, warped_b, m, valid) >= p.min_color_change for m in mo], bool)
+        keep_i = np.array([color_change(capture_b, render_cap_b, m, valid_in_cap) >= p.min_color_change
+                           for m in mi], bool)
+        n_dropped = [int((~keep_o).sum()), int((~keep_i).sum())]
+        mo, so, bo = mo[keep_o] if len(mo) else mo, so[keep_o] if len(so) else so, bo[keep_o] if len(bo) else bo
+        mi, si, bi = mi[keep_i] if len(mi) else mi, si[keep_i] if len(si) else si, bi[keep_i] if len(bi) else bi
+    stats = {"dropped_color_out": n_dropped[0], "dropped_color_in": n_dropped[1],"homography_inliers": n_inl, "otsu_threshold": t, "n_boxes": len(boxes),
              "n_move_out": len(mo), "n_move_in": len(mi),
              "box_scores_render": s_out.tolist(), "box_scores_capture": s_in.tolist()}
     return ChangeResult(sim, valid, change, Hm, boxes, mo, so, bo, mi, si, bi, stats)

@@ -68,6 +68,17 @@ class ClassifyParams:
     detection views (the same visibility rule as for templates)."""
     seed: int = 0
     """RANSAC seed."""
+    min_silhouette_iou: float | None = 0.3
+    """Geometric verification of each PnP hypothesis: the template cloud placed by the PnP pose
+    and projected into the post view must overlap that view's move-in mask with at least this
+    IoU. Why: the objects of a scene often share textures, so RANSAC-PnP at a loose pixel
+    threshold finds 'consistent' poses between unrelated objects (inliers ~ matches); such a
+    pose puts the template somewhere else than the move-in mask. Lenient (0.3) because the
+    cloud is only the template's visible side and the mask may be partly occluded. None = off
+    (authors). Needs the move-in masks; without them the check is skipped."""
+    silhouette_radius_frac: float = 0.01
+    """Each projected point is drawn as a disc of this fraction of the image diagonal (pixels
+    between sparse projected points are then filled)."""
 
 
 @dataclass
@@ -83,6 +94,8 @@ class PairResult:
     """Distinct move-in keypoints among the PnP inliers."""
     cam_from_old: np.ndarray | None
     """(4, 4) pose of the template's points in the post camera, None when PnP failed."""
+    silhouette_iou: float | None = None
+    """IoU of the posed template's footprint with the move-in mask (None: not checked)."""
 
 
 @dataclass
@@ -136,6 +149,32 @@ def correspondences(
     return np.concatenate(p2).astype(np.float64), np.concatenate(p3).astype(np.float64), np.concatenate(idx)
 
 
+def cloud_silhouette(cloud: np.ndarray, K: np.ndarray, cam_from_world: np.ndarray, image_size: tuple[int, int],
+                     radius_px: float) -> np.ndarray:
+    """(H, W) bool image footprint of world points ``cloud`` (N, 3) seen by a camera with
+    intrinsics K (3, 3) and world-to-camera ``cam_from_world`` (4, 4): points in front of the
+    camera, each drawn as a disc of ``radius_px`` pixels (+0.5 pixel convention)."""
+    import cv2
+
+    H, W = image_size
+    cloud = np.asarray(cloud, np.float64).reshape(-1, 3)
+    pc = cloud @ cam_from_world[:3, :3].T + cam_from_world[:3, 3]
+    pc = pc[pc[:, 2] > 1e-6]
+    out = np.zeros((H, W), np.uint8)
+    if len(pc) == 0:
+        return out.astype(bool)
+    uv = pc[:, :2] / pc[:, 2:3] @ K[:2, :2].T + K[:2, 2]
+    col, row = np.floor(uv[:, 0]).astype(int), np.floor(uv[:, 1]).astype(int)
+    ok = (col >= 0) & (col < W) & (row >= 0) & (row < H)
+    out[row[ok], col[ok]] = 1
+    r = max(1, int(round(radius_px)))
+    return cv2.dilate(out, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1))).astype(bool)
+
+
+def _iou(a: np.ndarray, b: np.ndarray) -> float:
+    return float((a & b).sum() / max((a | b).sum(), 1))
+
+
 def pnp_all_pairs(
     templates: list[Template],
     groups: list[Template],
@@ -143,12 +182,17 @@ def pnp_all_pairs(
     image_size: tuple[int, int],
     matcher: Matcher,
     params: ClassifyParams,
+    move_in_masks: dict[tuple[int, int], np.ndarray] | None = None,
 ) -> list[PairResult]:
     """PnP for every (template, group, view of the group). K: (Nd, 3, 3) per detection view.
 
     Inliers are counted as distinct move-in keypoints, so a keypoint matched in several template
     views counts once (duplicates would otherwise pass the 4-inlier rule with 2 real points).
+    move_in_masks maps (view, mask_index) of a move-in observation to its (H, W) bool mask; with
+    it and ``params.min_silhouette_iou``, a pose whose projected template misses the mask fails.
     """
+    H, W = image_size
+    radius = params.silhouette_radius_frac * float(np.hypot(H, W))
     out = []
     for ti, t in enumerate(templates):
         for gi, g in enumerate(groups):
@@ -160,7 +204,13 @@ def pnp_all_pairs(
                 )
                 n_inl = len(np.unique(idx[res.inliers]))
                 pose = res.cam_from_world if n_inl >= params.min_inliers else None
-                out.append(PairResult(ti, gi, o.view, len(np.unique(idx)), n_inl, pose))
+                iou = None
+                mask = None if move_in_masks is None else move_in_masks.get((o.view, o.mask_index))
+                if pose is not None and params.min_silhouette_iou is not None and mask is not None:
+                    iou = _iou(cloud_silhouette(t.cloud, K[o.view], pose, image_size, radius), mask)
+                    if iou < params.min_silhouette_iou:
+                        pose = None
+                out.append(PairResult(ti, gi, o.view, len(np.unique(idx)), n_inl, pose, iou))
     return out
 
 
@@ -173,12 +223,14 @@ def classify_changes(
     params: ClassifyParams,
     matcher: Matcher | None = None,
     n_views: int | None = None,
+    move_in_masks: dict[tuple[int, int], np.ndarray] | None = None,
 ) -> tuple[list[ChangedObject], list[PairResult]]:
     """Classify templates and move-in groups into moved / removed / inserted objects.
 
     K (Nd, 3, 3) and w2c (Nd, 4, 4) are the post detection cameras (indexed by the observations'
     ``view``); image_size (H, W). matcher defaults to `descriptor_matcher()`. n_views (default Nd)
-    is the detection-view count for the inserted-visibility rule. Returns the objects (moved and
+    is the detection-view count for the inserted-visibility rule. move_in_masks: see
+    `pnp_all_pairs` (geometric verification). Returns the objects (moved and
     removed in template order, then inserted in group order) and every PnP tried.
     """
     K = np.asarray(K, np.float64).reshape(-1, 3, 3)
@@ -187,24 +239,52 @@ def classify_changes(
         raise ValueError(f"classify_changes: {len(K)} intrinsics but {len(w2c)} poses")
     n_views = len(w2c) if n_views is None else n_views
     matcher = matcher or descriptor_matcher()
-    pairs = pnp_all_pairs(templates, groups, K, image_size, matcher, params)
+    pairs = pnp_all_pairs(templates, groups, K, image_size, matcher, params, move_in_masks)
     ok = [p for p in pairs if p.cam_from_old is not None and p.num_inliers >= params.min_inliers]
 
-    objects = []
+    objects, explained = [], set()
     for ti, t in enumerate(templates):
         mine = [p for p in ok if p.template == ti]
         if not mine:
             objects.append(ChangedObject("removed", np.eye(4), 0, t.views, ti, -1, -1))
             continue
-        best = max(mine, key=lambda p: (p.num_inliers, -p.view))
-        dT = invert_rigid(w2c[best.view]) @ best.cam_from_old
+        best, dT = None, None
+        for cand in sorted(mine, key=lambda p: (-p.num_inliers, p.view)):
+            dT_c = invert_rigid(w2c[cand.view]) @ cand.cam_from_old
+            if _explains_group(t, groups[cand.group], dT_c, K, w2c, image_size, params, move_in_masks):
+                best, dT = cand, dT_c
+                break
+        if best is None:
+            objects.append(ChangedObject("removed", np.eye(4), 0, t.views, ti, -1, -1))
+            continue
         views = sorted({p.view for p in mine if p.group == best.group})
         objects.append(ChangedObject("moved", dT, best.num_inliers, views, ti, best.group, best.view))
-    explained = {p.group for p in ok}
+        explained.add(best.group)
     for gi, g in enumerate(groups):
         if gi not in explained and len(g.views) > params.inserted_min_view_fraction * n_views:
             objects.append(ChangedObject("inserted", np.eye(4), 0, g.views, -1, gi, -1))
     return objects, pairs
+
+
+def _explains_group(template: Template, group: Template, dT: np.ndarray, K: np.ndarray, w2c: np.ndarray,
+                    image_size: tuple[int, int], params: ClassifyParams,
+                    move_in_masks: dict[tuple[int, int], np.ndarray] | None) -> bool:
+    """Multi-view check of a pose change found by PnP in one view: one rigid motion of a real
+    moved object explains its move-in masks in every view, so the template cloud moved by dT
+    (4, 4) must overlap the group's mask with median IoU >= ``params.min_silhouette_iou`` over
+    the group's views. A chance PnP pose between similar-looking objects fits one view only.
+    True when the check is off or no mask is available."""
+    if params.min_silhouette_iou is None or move_in_masks is None:
+        return True
+    H, W = image_size
+    radius = params.silhouette_radius_frac * float(np.hypot(H, W))
+    ious = []
+    for o in group.observations:
+        mask = move_in_masks.get((o.view, o.mask_index))
+        if mask is not None:
+            sil = cloud_silhouette(template.cloud, K[o.view], w2c[o.view] @ dT, image_size, radius)
+            ious.append(_iou(sil, mask))
+    return not ious or float(np.median(ious)) >= params.min_silhouette_iou
 
 
 def objects_table(objects: list[ChangedObject]):

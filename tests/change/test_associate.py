@@ -125,3 +125,18 @@ def test_move_out_observation_from_depth():
     np.testing.assert_allclose(o.points3d[0, :2], [(15.5 - 25) / 60 * 2, (15.5 - 20) / 60 * 2], atol=1e-6)
     np.testing.assert_allclose(o.embedding, emb(4), atol=1e-6)
     assert len(o.cloud) >= 0.98 * 400 - 1
+
+
+def test_depth_consistent_drops_background_behind_a_spilling_mask():
+    from gscd.change.associate import depth_consistent
+
+    depth = np.full((60, 80), 5.0)  # background wall
+    depth[20:40, 20:40] = 1.0 + np.linspace(0, 0.05, 20)[None, :]  # a slanted object in front
+    mask = np.zeros((60, 80), bool)
+    mask[18:42, 18:42] = True  # SAM mask spills two pixels onto the wall
+    kept = depth_consistent(mask, depth, 3.0)
+    assert kept[20:40, 20:40].all()
+    assert not kept[mask & (depth > 2)].any()
+    # A flat mask keeps every pixel (the MAD floor).
+    flat = np.ones((60, 80))
+    assert depth_consistent(mask, flat, 3.0).sum() == mask.sum()

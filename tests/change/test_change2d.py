@@ -194,3 +194,26 @@ def test_render_post_depth_and_empty_pixels():
     assert abs(depth[0, H // 2, W // 2] - 2.0) < 0.02 and alpha[0, H // 2, W // 2] > 0.99
     empty = alpha[0] < 1e-4
     assert empty[0, 0] and np.all(depth[0][empty] == depth[0][~empty].max())
+
+
+def test_color_change_separates_blur_from_a_real_change():
+    """A mask over a surface that is only blurrier in the render scores ~0 once both images get
+    the comparison blur; a mask where an object left scores its colour difference."""
+    from gscd.change.change2d import blur, color_change
+
+    rng = np.random.default_rng(0)
+    H, W = 120, 160
+    photo = np.full((H, W, 3), 90, np.uint8)
+    photo[:, :, 1] = (60 + 40 * (np.arange(W) % 8 < 4))[None, :]  # fine stripes on the wall
+    render = photo.copy()
+    render[:, :80] = cv2.GaussianBlur(photo, (9, 9), 0)[:, :80]  # render blurry on the left half
+    render[70:100, 100:130] = (200, 30, 30)  # an object the photo no longer shows
+    render += rng.integers(0, 3, render.shape).astype(np.uint8)
+    blurry = np.zeros((H, W), bool)
+    blurry[20:60, 10:70] = True
+    gone = np.zeros((H, W), bool)
+    gone[72:98, 102:128] = True
+    rb, pb = blur(render, 0.03), blur(photo, 0.03)
+    assert color_change(rb, pb, blurry) < 5.0
+    assert color_change(rb, pb, gone) > 50.0
+    assert color_change(rb, pb, gone, valid=np.zeros((H, W), bool)) == 0.0

@@ -202,3 +202,47 @@ def test_single_detection_view_end_to_end():
     assert [(o.cls, o.template, o.move_in_group) for o in objects] == [("moved", 0, 0), ("inserted", -1, 1)]
     R_err = np.degrees(np.arccos(np.clip((np.trace(objects[0].dT[:3, :3].T @ DT_TRUE[:3, :3]) - 1) / 2, -1, 1)))
     assert R_err < 0.5 and np.linalg.norm(objects[0].dT[:3, 3] - DT_TRUE[:3, 3]) < 5e-3
+
+
+def test_cloud_silhouette_covers_projected_box():
+    from gscd.change.classify import cloud_silhouette
+
+    w2c = cameras(1)[0]
+    X = np.random.default_rng(0).uniform(-0.05, 0.05, (4000, 3))
+    sil = cloud_silhouette(X, K1, w2c, (H, W), 2.0)
+    uv, _ = project(X, K1, w2c)
+    lo, hi = np.floor(uv.min(0)).astype(int), np.floor(uv.max(0)).astype(int)
+    box = np.zeros((H, W), bool)
+    box[lo[1]:hi[1] + 1, lo[0]:hi[0] + 1] = True
+    assert (sil & box).sum() / box.sum() > 0.75  # a cube's projected hexagon fills most of its box
+    assert not sil[:, : lo[0] - 3].any() and not sil[:, hi[0] + 4:].any()  # and nothing beyond the discs
+
+
+@pytest.mark.parametrize("wrong_mask", [False, True])
+def test_silhouette_verification(wrong_mask):
+    """A PnP pose whose posed template misses the move-in mask is rejected: the template is then
+    'removed' and the group 'inserted'; with the right mask the object stays 'moved'."""
+    from gscd.change.classify import cloud_silhouette
+
+    w2c, templates, groups, X1 = scene()
+    X1_new = X1 @ DT_TRUE[:3, :3].T + DT_TRUE[:3, 3]
+    X_elsewhere = X1_new + [0.0, 0.45, 0.0]
+    truth = [X_elsewhere if wrong_mask else X1_new, None, None]  # groups 1-2: masks of their own points
+    masks = {}
+    for gi, g in enumerate(groups):
+        for o in g.observations:
+            o.mask_index = gi  # one move-in mask per group and view
+            X = truth[gi] if truth[gi] is not None else X1_new + np.array([0.0, -0.6, 0.0]) * gi
+            masks[(o.view, gi)] = cloud_silhouette(X, K1, w2c[o.view], (H, W), 8.0)
+    objects, pairs = classify_changes(templates, groups, np.stack([K1] * 4), w2c, (H, W), ClassifyParams(),
+                                      move_in_masks=masks)
+    checked = [p for p in pairs if p.template == 0 and p.group == 0]
+    assert all(p.silhouette_iou is not None for p in checked)
+    if wrong_mask:
+        assert all(p.silhouette_iou < 0.3 and p.cam_from_old is None for p in checked)
+        assert ("removed", 0, -1) in [(o.cls, o.template, o.move_in_group) for o in objects]
+        assert ("inserted", -1, 0) in [(o.cls, o.template, o.move_in_group) for o in objects]
+    else:
+        assert all(p.silhouette_iou > 0.5 for p in checked)
+        assert (objects[0].cls, objects[0].move_in_group) == ("moved", 0)
+        check_moved(objects[0], w2c, X1)
