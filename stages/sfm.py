@@ -32,9 +32,12 @@ class SfmParams:
     upsample: float = 0.0
     """SIFT runs on frames upsampled by this integer factor (finer keypoints; 0: auto, so that the
     longer side reaches 640 px: 2x at 320x240, 4x at 160x120)."""
-    max_point_std: float = 0.015
+    max_point_std: float = 0.0
     """Drop output points whose std per pixel of keypoint noise exceeds this fraction of the
-    camera extent (far, weakly triangulated points; 0 keeps all)."""
+    camera extent (far, weakly triangulated points); 0 keeps all. Default 0: the points
+    initialise the 3DGS model (train), and the far ones are the walls and floor, which are
+    otherwise missing from the initialisation and end up smeared (demo: 0.015 dropped 40 % of
+    the points and cost 1.2 dB held-out). Set e.g. 0.015 where only accurate points matter."""
     min_registered_ratio: float = 0.9
     """Fail when fewer than this fraction of the pre frames register."""
     num_threads: int = 2

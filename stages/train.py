@@ -13,10 +13,20 @@ from gscd.engine import Ctx, FilePath, InputError, exporter, stage
 
 @dataclass
 class TrainParams:
-    iterations: int = 800
-    """Optimisation steps, one training view each (reference recipe: 30000; 800 fits the CPU demo)."""
-    resolution_scale: float = 0.5
-    """Train and evaluate at this fraction of the input resolution (0.5: 320x240 -> 160x120)."""
+    iterations: int = 1000
+    """Optimisation steps, one training view each (reference recipe: 30000). 1000 is sized for a
+    CPU: with ``coarse_fraction`` 0.5 it costs ~250 s CPU at 320x240 with 30k Gaussians
+    (docs/training.md); raise it freely on a GPU."""
+    resolution_scale: float = 1.0
+    """Train at this fraction of the input resolution. 1.0: the detail render_post renders and
+    change detection compares at (0.5 trained at 160x120 left renders blurred by 2x upsampling:
+    -1.1 dB held-out at 320x240 on the demo); lower it only for large frames."""
+    coarse_fraction: float = 0.5
+    """The first this fraction of the steps trains at ``coarse_scale`` x ``resolution_scale``
+    (coarse-to-fine, as splatfacto's resolution schedule): the coarse steps cost ~1/3 and fix the
+    geometry and densification, the fine steps the detail (0: all steps at full size)."""
+    coarse_scale: float = 0.5
+    """Resolution factor of the coarse steps relative to ``resolution_scale``."""
     sh_degree: int = 3
     """Largest spherical-harmonic colour degree (0..3); bands are enabled progressively."""
     max_gaussians: int = 30_000
@@ -42,7 +52,7 @@ class TrainParams:
     (only for checkpoints from a trusted source)."""
 
 
-_TRAIN_FIELDS = ("iterations", "resolution_scale", "sh_degree", "max_gaussians", "n_random", "holdout_every",
+_TRAIN_FIELDS = ("iterations", "resolution_scale", "coarse_fraction", "coarse_scale", "sh_degree", "max_gaussians", "n_random", "holdout_every",
                  "background", "backend", "log_every", "seed")
 
 
@@ -97,7 +107,7 @@ def _init_points(points) -> tuple[np.ndarray | None, np.ndarray | None]:
 
 @stage(
     name="train",
-    version="1",
+    version="2",
     params=TrainParams,
     inputs={"cameras": "sfm.cameras", "points": "sfm.points", "images": "ingest.pre_images",
             "normalization": "?sfm.normalization"},
