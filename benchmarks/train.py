@@ -1,7 +1,7 @@
 """Demo-quality 3DGS training: held-out PSNR and time on the synthetic demo scene.
 
 Goal (issue 5): on the demo scene (60 pre views, 320x240) a held-out PSNR >= 28 dB on pre views
-that were not trained on, in <= 5 min on the 2-core CPU machine with one torch thread.
+that were not trained on, measured at 320x240 (where render_post renders), in <= 5 min on the 2-core CPU machine with one torch thread.
 
 The scene is synthesised (PyBullet, ~1 min) when ``--scene`` does not exist. Initial points:
 ``depth`` back-projects the generator's ground-truth depth of the training views (a stand-in for
@@ -43,6 +43,7 @@ def main() -> None:
     ap.add_argument("--scene", default="/tmp/gscd_demo_scene")
     ap.add_argument("--iterations", type=int, default=None)
     ap.add_argument("--resolution-scale", type=float, default=None)
+    ap.add_argument("--coarse-fraction", type=float, default=None)
     ap.add_argument("--init", choices=["depth", "random"], default="depth")
     ap.add_argument("--n-init", type=int, default=20_000)
     ap.add_argument("--max-gaussians", type=int, default=None)
@@ -70,6 +71,7 @@ def main() -> None:
     scene = load_scene(root)
     images, cams = scene.pre_images, scene.pre_cameras
     overrides = {k: v for k, v in {"iterations": args.iterations, "resolution_scale": args.resolution_scale,
+                                   "coarse_fraction": args.coarse_fraction,
                                    "max_gaussians": args.max_gaussians, "sh_degree": args.sh_degree,
                                    "refine_every": args.refine_every, "reset_every": args.reset_every}.items()
                  if v is not None}
@@ -90,13 +92,14 @@ def main() -> None:
     model, log, m = train_gaussians(images, cams, xyz, rgb, config, on_log=on_log)
     wall, cpu = time.perf_counter() - t0, time.process_time() - cpu0
     print(f"scene {root} ({len(cams)} pre views {images.shape[2]}x{images.shape[1]}), init {args.init} "
-          f"({m['n_initial']}), trained at {m['width']}x{m['height']} on {m['n_train_views']} views, "
+          f"({m['n_initial']}), trained at {m['train_width']}x{m['train_height']} "
+          f"({m['coarse_steps']} coarse steps) on {m['n_train_views']} views, "
           f"backend {m['backend']}, {torch.get_num_threads()} thread(s)")
     print(f"iterations {config.iterations}: {m['train_seconds']:.1f} s training "
           f"({1000 * m['seconds_per_iteration']:.1f} ms/it), total {wall:.1f} s wall / {cpu:.1f} s CPU")
     print(f"Gaussians {m['n_initial']} -> {m['n_gaussians']} (cloned {m['cloned']}, split {m['split']}, "
           f"pruned {m['pruned']})")
-    print(f"held-out PSNR {m['holdout_psnr']:.2f} dB (init {m['holdout_psnr_init']:.2f}) on "
+    print(f"held-out PSNR at {m['width']}x{m['height']} {m['holdout_psnr']:.2f} dB (init {m['holdout_psnr_init']:.2f}) on "
           f"{m['n_holdout_views']} views, SSIM {m['holdout_ssim']:.4f}; train PSNR {m['train_psnr']:.2f} dB")
     print(f"goal: held-out PSNR >= 28 dB: {'met' if m['holdout_psnr'] >= 28 else 'NOT met'}; "
           f"<= 300 s: {'met' if wall <= 300 else 'NOT met'}")
