@@ -48,7 +48,7 @@ def learned_matcher(name: str):
 
 @stage(
     name="classify",
-    version="2",
+    version="3",
     params=ClassifyStageParams,
     inputs={"templates": "associate.templates", "move_in_groups": "associate.move_in_groups",
             "post_cameras": "localize.cameras", "move_in": "change2d.move_in", "masks": "change2d.masks"},

@@ -58,8 +58,8 @@ class Change2dParams:
     RGB difference (0-255 scale). Why: the embedding similarity is also low where the render is
     merely blurrier than the photo (under-trained background), and SAM then segments an
     unchanged surface; a real change (an object gone or arrived) changes the colours under the
-    mask, a blur artefact does not. Measured on synthetic scenes: unchanged-surface masks 5-8,
-    object masks 17-40. None = keep all (authors)."""
+    mask, a blur artefact does not. Measured on the demo scene (seed 0): masks on unchanged
+    surfaces 4-8, masks on changed objects 17-36. None = keep all (authors)."""
 
 
 @dataclass
