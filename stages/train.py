@@ -13,18 +13,19 @@ from gscd.engine import Ctx, FilePath, InputError, exporter, stage
 
 @dataclass
 class TrainParams:
-    iterations: int = 1000
-    """Optimisation steps, one training view each (reference recipe: 30000). 1000 is sized for a
-    CPU: with ``coarse_fraction`` 0.5 it costs ~250 s CPU at 320x240 with 30k Gaussians
+    iterations: int = 1200
+    """Optimisation steps, one training view each (reference recipe: 30000). 1200 is sized for a
+    CPU: with ``coarse_fraction`` 0.6 it costs ~270 s CPU at 320x240 with 30k Gaussians
     (docs/training.md); raise it freely on a GPU."""
     resolution_scale: float = 1.0
     """Train at this fraction of the input resolution. 1.0: the detail render_post renders and
     change detection compares at (0.5 trained at 160x120 left renders blurred by 2x upsampling:
     -1.1 dB held-out at 320x240 on the demo); lower it only for large frames."""
-    coarse_fraction: float = 0.5
+    coarse_fraction: float = 0.6
     """The first this fraction of the steps trains at ``coarse_scale`` x ``resolution_scale``
     (coarse-to-fine, as splatfacto's resolution schedule): the coarse steps cost ~1/3 and fix the
-    geometry and densification, the fine steps the detail (0: all steps at full size)."""
+    geometry and densification (densification ends at half the run), the fine steps the detail
+    (0: all steps at full size)."""
     coarse_scale: float = 0.5
     """Resolution factor of the coarse steps relative to ``resolution_scale``."""
     sh_degree: int = 3

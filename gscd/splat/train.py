@@ -30,14 +30,14 @@ class TrainConfig:
     """3DGS training settings. Step-valued fields left at None are the reference (30k-step)
     values scaled to ``iterations``."""
 
-    iterations: int = 1000
-    """Optimisation steps (one training view per step). Reference: 30000; 1000 is sized for a
-    CPU (demo, 52 views at 320x240 with coarse_fraction 0.5: 28.0 dB held-out, ~250 s CPU)."""
+    iterations: int = 1200
+    """Optimisation steps (one training view per step). Reference: 30000; 1200 is sized for a
+    CPU (demo, 52 views at 320x240 with coarse_fraction 0.6: 28.7 dB held-out, ~270 s CPU)."""
     resolution_scale: float = 1.0
     """Images and intrinsics are resized by this factor before training (0.5: 320x240 inputs
     train at 160x120). Held-out PSNR is always measured at the native size, the one
     downstream renders use."""
-    coarse_fraction: float = 0.5
+    coarse_fraction: float = 0.6
     """The first this fraction of the steps trains at ``coarse_scale`` x ``resolution_scale``
     (coarse-to-fine, like splatfacto's resolution schedule): cheaper steps while the geometry
     and densification settle, full detail afterwards (0: all steps at ``resolution_scale``)."""
