@@ -80,3 +80,18 @@ def raycast_boxes_depth(boxes, K, w2c, W, H, background: float = 50.0) -> np.nda
     for bmin, bmax in boxes:
         t_best = np.minimum(t_best, ray_box_t(origin, dw, bmin, bmax))
     return np.where(np.isfinite(t_best), t_best, background).reshape(H, W)
+
+
+def rot(axis, deg) -> np.ndarray:
+    """3x3 rotation of ``deg`` degrees about ``axis`` (Rodrigues)."""
+    axis = np.asarray(axis, float) / np.linalg.norm(axis)
+    a = np.deg2rad(deg)
+    Kx = np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]])
+    return np.eye(3) + np.sin(a) * Kx + (1 - np.cos(a)) * Kx @ Kx
+
+
+def rigid(R, t) -> np.ndarray:
+    """4x4 rigid transform from a rotation and a translation."""
+    T = np.eye(4)
+    T[:3, :3], T[:3, 3] = R, t
+    return T

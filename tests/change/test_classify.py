@@ -16,23 +16,12 @@ from gscd.change.associate import (
     templates_to_arrays,
 )
 from gscd.change.classify import ClassifyParams, classify_changes, objects_table, read_objects
+from cd2_geometry import rigid, rot
 
 H, W = 480, 640
 K1 = make_K(500.0, 500.0, 320.0, 240.0)
 D = 32
 
-
-def rot(axis, deg):
-    axis = np.asarray(axis, float) / np.linalg.norm(axis)
-    a = np.deg2rad(deg)
-    Kx = np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]])
-    return np.eye(3) + np.sin(a) * Kx + (1 - np.cos(a)) * Kx @ Kx
-
-
-def rigid(R, t):
-    T = np.eye(4)
-    T[:3, :3], T[:3, 3] = R, t
-    return T
 
 
 def look_at(eye, target=(0, 0, 0), up=(0, 0, 1)):

@@ -17,19 +17,8 @@ from gscd.change.geometry import (
     mutual_nn_match,
     robust_pnp,
 )
+from cd2_geometry import rigid, rot
 
-
-def rot(axis, deg):
-    axis = np.asarray(axis, float) / np.linalg.norm(axis)
-    a = np.deg2rad(deg)
-    Kx = np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]])
-    return np.eye(3) + np.sin(a) * Kx + (1 - np.cos(a)) * Kx @ Kx
-
-
-def rigid(R, t):
-    T = np.eye(4)
-    T[:3, :3], T[:3, 3] = R, t
-    return T
 
 
 def rot_err_deg(Ra, Rb):
