@@ -145,6 +145,27 @@ def backproject_depth(depth: np.ndarray, K: np.ndarray, w2c: np.ndarray) -> np.n
     return Xc @ c2w[:3, :3].T + c2w[:3, 3]
 
 
+def look_at_w2c(eye, target, up=(0.0, 0.0, 1.0)) -> np.ndarray:
+    """World-to-camera (4, 4), OpenCV axes, camera at ``eye`` (3,) looking at ``target`` (3,).
+
+    ``up`` is the world direction that appears upwards in the image (-y of the camera); when it is
+    parallel to the viewing direction, world +y is used instead.
+    """
+    eye, target = np.asarray(eye, np.float64), np.asarray(target, np.float64)
+    z = target - eye
+    z /= np.linalg.norm(z)
+    x = np.cross(z, np.asarray(up, np.float64))
+    if np.linalg.norm(x) < 1e-9:
+        x = np.cross(z, [0.0, 1.0, 0.0])
+    x /= np.linalg.norm(x)
+    y = np.cross(z, x)
+    R = np.stack([x, y, z])  # rows: camera axes in world
+    T = np.eye(4)
+    T[:3, :3] = R
+    T[:3, 3] = -R @ eye
+    return T
+
+
 def make_K(fx: float, fy: float, cx: float, cy: float) -> np.ndarray:
     return np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
 

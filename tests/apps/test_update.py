@@ -11,22 +11,12 @@ from gscd.apps.update import (UpdateParams, concat, duplicate, edit_model, evalu
 from gscd.cameras import make_K
 from gscd.splat.model import Gaussians, render, rgb_to_sh_dc
 from gscd.splat.transforms import se3_exp
+from gscd.cameras import look_at_w2c
 
 torch.set_num_threads(1)
 W, H = 48, 36
 BACKEND = "torch"
 
-
-def look_at_w2c(eye, target, up) -> np.ndarray:
-    """World-to-camera 4x4 (OpenCV axes) looking from eye at target."""
-    eye, target, up = (np.asarray(a, np.float64) for a in (eye, target, up))
-    z = (target - eye) / np.linalg.norm(target - eye)
-    x = np.cross(z, up)
-    x /= np.linalg.norm(x)
-    R = np.stack([x, np.cross(z, x), z])
-    T = np.eye(4)
-    T[:3, :3], T[:3, 3] = R, -R @ eye
-    return T
 
 
 def _gaussians(means, scales, rgb, opacity_logit=3.0):

@@ -5,24 +5,7 @@ from __future__ import annotations
 import numpy as np
 from scipy.spatial import ConvexHull
 
-from gscd.cameras import make_K
-
-
-def look_at_w2c(eye, target, up=(0.0, 0.0, 1.0)) -> np.ndarray:
-    """World-to-camera 4x4 (OpenCV: x right, y down, z forward) looking from eye at target."""
-    eye, target, up = (np.asarray(a, np.float64) for a in (eye, target, up))
-    z = target - eye
-    z /= np.linalg.norm(z)
-    x = np.cross(z, up)
-    if np.linalg.norm(x) < 1e-9:
-        x = np.cross(z, [0.0, 1.0, 0.0])
-    x /= np.linalg.norm(x)
-    y = np.cross(z, x)
-    R = np.stack([x, y, z])
-    T = np.eye(4)
-    T[:3, :3] = R
-    T[:3, 3] = -R @ eye
-    return T
+from gscd.cameras import look_at_w2c, make_K  # look_at_w2c is re-exported for the tests
 
 
 def orbit_cameras(n: int, radius: float, heights, target=(0.0, 0.0, 0.0), W=96, H=72, f=80.0):

@@ -17,6 +17,7 @@ from gscd.change.associate import (
 )
 from gscd.change.classify import ClassifyParams, classify_changes, objects_table, read_objects
 from cd2_geometry import rigid, rot
+from gscd.cameras import look_at_w2c
 
 H, W = 480, 640
 K1 = make_K(500.0, 500.0, 320.0, 240.0)
@@ -24,15 +25,8 @@ D = 32
 
 
 
-def look_at(eye, target=(0, 0, 0), up=(0, 0, 1)):
-    eye, target = np.asarray(eye, float), np.asarray(target, float)
-    z = target - eye
-    z /= np.linalg.norm(z)
-    x = np.cross(z, up)
-    x /= np.linalg.norm(x)
-    y = np.cross(z, x)
-    R = np.stack([x, y, z])  # rows: camera axes in world
-    return rigid(R, -R @ eye)
+def look_at(eye, target=(0, 0, 0), up=(0, 0, 1)) -> np.ndarray:
+    return look_at_w2c(eye, target, up)
 
 
 def cameras(n):

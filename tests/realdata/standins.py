@@ -11,6 +11,7 @@ import torch
 from gscd.cameras import CameraSet, make_K, quat_wxyz_to_R
 from gscd.scene.nerfstudio import transforms_from_cameras
 from gscd.splat.model import Gaussians
+from gscd.cameras import look_at_w2c
 
 
 def random_gaussians(n=150, seed=0, sh_degree=3) -> Gaussians:
@@ -21,15 +22,7 @@ def random_gaussians(n=150, seed=0, sh_degree=3) -> Gaussians:
 
 
 def look_at(eye, target=(0.0, 0.0, 0.0), up=(0.0, 0.0, 1.0)) -> np.ndarray:
-    eye = np.asarray(eye, float)
-    fwd = np.asarray(target) - eye
-    fwd /= np.linalg.norm(fwd)
-    r = np.cross(fwd, up)
-    r /= np.linalg.norm(r)
-    R = np.stack([r, np.cross(fwd, r), fwd])
-    T = np.eye(4)
-    T[:3, :3], T[:3, 3] = R, -R @ eye
-    return T
+    return look_at_w2c(eye, target, up)
 
 
 def ring_cameras(n=6, W=48, H=36, radius=3.5, f=40.0, names=None, split=None) -> CameraSet:

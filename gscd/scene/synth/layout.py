@@ -9,6 +9,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from gscd.cameras import look_at_w2c
 from gscd.scene.synth.meshes import Box, Cylinder, Shape
 
 ROOM_SIZE = (6.0, 6.0, 2.6)
@@ -127,20 +128,6 @@ def layout_objects(rng: np.random.Generator, scenario: str) -> list[SceneObject]
             continue
     raise RuntimeError(f"could not lay out scenario {scenario!r} on the table")
 
-
-def look_at_w2c(eye: np.ndarray, target: np.ndarray, up=(0.0, 0.0, 1.0)) -> np.ndarray:
-    """World-to-camera (4, 4), OpenCV axes, camera at ``eye`` looking at ``target``."""
-    eye, target = np.asarray(eye, np.float64), np.asarray(target, np.float64)
-    z = target - eye
-    z /= np.linalg.norm(z)
-    x = np.cross(z, np.asarray(up, np.float64))
-    x /= np.linalg.norm(x)
-    y = np.cross(z, x)
-    R = np.stack([x, y, z])  # rows: camera axes in world
-    T = np.eye(4)
-    T[:3, :3] = R
-    T[:3, 3] = -R @ eye
-    return T
 
 
 def pre_orbit(rng: np.random.Generator, n: int) -> np.ndarray:
