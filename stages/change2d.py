@@ -52,6 +52,9 @@ class Change2dStageParams:
     """Drop a mask unless render and capture (blurred, aligned) differ inside it by at least this
     median mean-absolute RGB difference (0-255); rejects masks on unchanged surfaces that only
     look changed because the render is blurrier than the photo. None = keep all (authors)."""
+    min_changed_fraction: float = 0.7
+    """... and unless this fraction of its pixels differ that much (0.5 = median test): drops
+    whole-object masks of unchanged objects that a moved object now partly hides or reveals."""
 
 
 def library_params(p: Change2dStageParams):
@@ -72,13 +75,15 @@ def _check(p: Change2dStageParams) -> None:
         raise InputError(f"change2d.ransac_px: expected > 0, got {p.ransac_px}")
     if p.min_color_change is not None and not 0 <= p.min_color_change <= 255:
         raise InputError(f"change2d.min_color_change: expected in [0, 255] or None, got {p.min_color_change}")
+    if not 0 < p.min_changed_fraction <= 1:
+        raise InputError(f"change2d.min_changed_fraction: expected in (0, 1], got {p.min_changed_fraction}")
     if p.box_expand < 0:
         raise InputError(f"change2d.box_expand: expected >= 0, got {p.box_expand}")
 
 
 @stage(
     name="change2d",
-    version="2",
+    version="3",
     params=Change2dStageParams,
     inputs={"rgb": "render_post.rgb", "post_images": "ingest.post_images", "cameras": "localize.cameras"},
     outputs={"similarity": "array", "valid": "array", "change_mask": "array", "move_out": "array",

@@ -60,6 +60,14 @@ class Change2dParams:
     unchanged surface; a real change (an object gone or arrived) changes the colours under the
     mask, a blur artefact does not. Measured on the demo scene (seed 0): masks on unchanged
     surfaces 4-8, masks on changed objects 17-36. None = keep all (authors)."""
+    min_changed_fraction: float = 0.7
+    """... and unless at least this fraction of the mask's pixels differ by ``min_color_change``
+    (0.5 = the median test alone). Why: SAM returns whole objects, and an object that did not
+    move but is now partly hidden by a moved-in object (or partly revealed by one that left) is
+    segmented whole, with only the covered part changed. Such masks put unchanged neighbours
+    into object templates and move-in groups. Measured on the demo scene (seed 0): masks of
+    changed objects 0.75-1.00 of their pixels changed, masks of partly covered unchanged
+    objects 0.55-0.65."""
 
 
 @dataclass
@@ -263,19 +271,22 @@ def split_components(mask: np.ndarray, min_area_frac: float = 0.01) -> list[np.n
     return [labels == i for i in ids]
 
 
-def color_change(image_a: np.ndarray, image_b: np.ndarray, mask: np.ndarray, valid: np.ndarray | None = None) -> float:
-    """Median over ``mask`` (and ``valid``) of the per-pixel mean absolute RGB difference.
+def color_change(image_a: np.ndarray, image_b: np.ndarray, mask: np.ndarray, valid: np.ndarray | None = None,
+                 changed_fraction: float = 0.5) -> float:
+    """The per-pixel mean absolute RGB difference that ``changed_fraction`` of the pixels of
+    ``mask`` (and ``valid``) reach: its (1 - changed_fraction) quantile (0.5 = the median).
 
     Args: image_a, image_b (H, W, 3) aligned images (uint8 or float, 0-255); mask, valid (H, W)
-    bool. Returns: float in [0, 255]; 0 when no pixel is left.
+    bool; changed_fraction in (0, 1]. Returns: float in [0, 255]; 0 when no pixel is left.
     """
+    assert 0 < changed_fraction <= 1, changed_fraction
     assert image_a.shape == image_b.shape and image_a.ndim == 3, (image_a.shape, image_b.shape)
     assert mask.shape == image_a.shape[:2], (mask.shape, image_a.shape)
     sel = mask if valid is None else mask & valid
     if not sel.any():
         return 0.0
     d = np.abs(image_a[sel].astype(np.float32) - image_b[sel].astype(np.float32)).mean(-1)
-    return float(np.median(d))
+    return float(np.quantile(d, 1.0 - changed_fraction))
 
 
 def _confident_parts(masks, scores, thr, min_area_frac, H, W):
@@ -345,8 +356,9 @@ def detect_changes(render_rgb: np.ndarray, capture_rgb: np.ndarray, segmenter, m
         valid_in_cap = cv2.warpPerspective(np.ones((H, W), np.uint8), Hcv_inv, (W, H), flags=cv2.INTER_NEAREST,
                                            borderValue=0).astype(bool)
         capture_b, render_cap_b = blur(capture_rgb, p.blur_frac), blur(render_in_cap, p.blur_frac)
-        keep_o = np.array([color_change(render_b, warped_b, m, valid) >= p.min_color_change for m in mo], bool)
-        keep_i = np.array([color_change(capture_b, render_cap_b, m, valid_in_cap) >= p.min_color_change
+        f = p.min_changed_fraction
+        keep_o = np.array([color_change(render_b, warped_b, m, valid, f) >= p.min_color_change for m in mo], bool)
+        keep_i = np.array([color_change(capture_b, render_cap_b, m, valid_in_cap, f) >= p.min_color_change
                            for m in mi], bool)
         n_dropped = [int((~keep_o).sum()), int((~keep_i).sum())]
         mo, so, bo = mo[keep_o] if len(mo) else mo, so[keep_o] if len(so) else so, bo[keep_o] if len(bo) else bo

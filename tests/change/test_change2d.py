@@ -217,3 +217,26 @@ def test_color_change_separates_blur_from_a_real_change():
     assert color_change(rb, pb, blurry) < 5.0
     assert color_change(rb, pb, gone) > 50.0
     assert color_change(rb, pb, gone, valid=np.zeros((H, W), bool)) == 0.0
+
+
+def test_color_change_fraction_rejects_a_partly_covered_object():
+    """An unchanged object that a moved-in object now covers by 40 % is segmented whole; its
+    median colour change passes, but not 70 % of its pixels changed. A removed object's
+    whole mask changed and passes both tests."""
+    from gscd.change.change2d import color_change
+
+    H, W = 100, 100
+    render = np.full((H, W, 3), 50, np.uint8)
+    render[20:60, 10:40] = (200, 180, 40)  # object A (stays)
+    render[20:60, 60:90] = (40, 180, 200)  # object B (removed)
+    capture = render.copy()
+    capture[20:60, 60:90] = 50  # B gone: the background shows
+    capture[44:60, 10:40] = (180, 30, 160)  # A's lower 40 % hidden by a moved-in object
+    a = np.zeros((H, W), bool)
+    a[20:60, 10:40] = True
+    b = np.zeros((H, W), bool)
+    b[20:60, 60:90] = True
+    assert color_change(render, capture, a, changed_fraction=0.3) > 90  # 40 % changed
+    assert color_change(render, capture, a, changed_fraction=0.7) == 0.0
+    assert color_change(render, capture, b, changed_fraction=0.7) > 90
+    assert color_change(render, capture, b) == color_change(render, capture, b, changed_fraction=0.5)
