@@ -45,8 +45,9 @@ class Segment3dStageParams:
     """Inserted objects: points sampled in the scene box for the first vote."""
     inserted_vote: float = 0.99
     """Inserted objects: a sample is kept when inside the move-in mask in this fraction of the views seeing it."""
-    inserted_min_views: int = 2
-    """Inserted objects: a sample (and a node) must be seen by at least this many post views."""
+    inserted_min_views: int = 3
+    """Inserted objects: a sample (and a node) must be seen by at least this many post views (at
+    most the object's mask count); two nearby views leave a long sliver along their rays."""
     inserted_percentile: float = 80.0
     """Inserted objects: keep the samples within this percentile of distance to their median."""
     scene_box_percentile: float = 1.0
@@ -93,7 +94,7 @@ def scene_box(points, percentile: float) -> tuple[np.ndarray, np.ndarray]:
 
 @stage(
     name="segment3d",
-    version="1",
+    version="2",
     params=Segment3dStageParams,
     inputs={
         "objects": "classify.objects", "templates": "associate.templates",

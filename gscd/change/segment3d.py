@@ -50,8 +50,11 @@ class Segment3DParams:
     """Inserted objects: points sampled uniformly in the scene box for the first vote (code: 1e6)."""
     inserted_vote: float = 0.99
     """Inserted objects: a sample is kept when inside the move-in mask in this fraction of the views seeing it."""
-    inserted_min_views: int = 2
-    """Inserted objects: a sample (and a node) must be seen by at least this many post views."""
+    inserted_min_views: int = 3
+    """Inserted objects: a sample (and a node) must be seen by at least this many post views (at
+    most the object's mask count). Why 3: the masks' cones from two nearby detection views
+    intersect in a long sliver along the viewing direction, which projects across the table in
+    the evaluation views; a third view cuts it (demo: pooled precision 0.27 -> 0.57 from 2 to 3)."""
     inserted_percentile: float = 80.0
     """Inserted objects: keep the samples within this percentile of distance to their median."""
     seed: int = 0
@@ -215,7 +218,7 @@ def segment_inserted(
     rng = np.random.default_rng(params.seed)
     pts = lo + rng.random((params.inserted_samples, 3)) * (hi - lo)
     seen, inside = mask_votes(pts, masks, Ks, w2cs)
-    need = max(params.inserted_min_views, 1)
+    need = max(1, min(params.inserted_min_views, V))
     sel = (seen >= need) & (inside >= params.inserted_vote * seen - 1e-9)
     if sel.sum() < 4:
         return Segment3DResult(None, np.arange(V), masks, None, f"only {int(sel.sum())} sampled points agree with the move-in masks")
@@ -223,7 +226,7 @@ def segment_inserted(
     d = np.linalg.norm(p - np.median(p, 0), axis=1)
     p = p[d <= np.percentile(d, params.inserted_percentile)]
     blo, bhi = _nondegenerate(*expand_box(p.min(0), p.max(0), params.bbox_expand))
-    min_views = max(params.min_views, params.inserted_min_views)
+    min_views = max(params.min_views, need)
     grid = vote_grid(blo, bhi, params.resolution, masks, Ks, w2cs, params.vote_threshold, min_views, params.dilation)
     return Segment3DResult(grid, np.arange(V), masks, None)
 
