@@ -7,6 +7,7 @@ Writers always write into a local build folder; readers read through the store's
 from __future__ import annotations
 
 import json
+import math
 import re
 from pathlib import Path
 from typing import Any
@@ -15,6 +16,7 @@ from .hashing import to_jsonable
 
 _ARRAY_KEY_RE = re.compile(r"^[A-Za-z0-9_.-]+$")
 _ROW_CHUNK_BYTES = 4 << 20
+_FRAME_MIN_BYTES = 16 << 10  # a 64 x 64 uint8 frame and up is chunked per frame
 
 
 def artifact_relpath(name: str, kind: str) -> str:
@@ -24,13 +26,15 @@ def artifact_relpath(name: str, kind: str) -> str:
 
 
 def _chunks(a) -> tuple[int, ...]:
-    # Frame-like arrays (N, H, W[, C]) get one chunk per frame, as the contract says; row-like
-    # arrays (N,) / (N, K) would make N tiny chunks, so they get ~4 MB row blocks instead.
+    # Frame-like arrays (N, H, W[, C]) get one chunk per frame, as the contract says. Rows of a
+    # few bytes (N,) / (N, K), or small per-item blocks such as (N, 16, 3) SH coefficients, would
+    # make N tiny chunk files (30k files and 23 s to read a 3DGS model), so they get ~4 MB row
+    # blocks instead.
     if a.ndim == 0:
         return ()
-    if a.ndim >= 3:
+    row_bytes = max(1, a.itemsize * math.prod(a.shape[1:]))
+    if a.ndim >= 3 and row_bytes >= _FRAME_MIN_BYTES:
         return (1, *a.shape[1:])
-    row_bytes = max(1, a.itemsize * (a.shape[1] if a.ndim == 2 else 1))
     return (max(1, min(a.shape[0], _ROW_CHUNK_BYTES // row_bytes)), *a.shape[1:])
 
 

@@ -160,7 +160,7 @@ def test_cache_show_ls_gc(scene, tmp_path):
     gscd("dag", "run", *base)
     gscd("dag", "run", *base, "--set", "double.factor=3")
     r = gscd("cache", "show", "scene_a:src", "--cache", cache)
-    assert "output arr: array shape=(3, 4, 5) dtype=float32 chunks=(1, 4, 5)" in r.stdout
+    assert "output arr: array shape=(3, 4, 5) dtype=float32 chunks=(3, 4, 5)" in r.stdout
     assert "output tab: table rows=3" in r.stdout and "'gscd.stage': 'src'" in r.stdout
     assert "scene_a              double" in gscd("cache", "ls", "--cache", cache).stdout
     assert len(Store(str(cache)).keys()) == 7
