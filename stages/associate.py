@@ -87,7 +87,7 @@ def detection_cameras(cameras_table, n_views: int, what: str):
 
 @stage(
     name="associate",
-    version="2",
+    version="3",
     params=AssociateParams,
     inputs={
         "move_out": "change2d.move_out",
@@ -96,6 +96,7 @@ def detection_cameras(cameras_table, n_views: int, what: str):
         "render_rgb": "render_post.rgb",
         "render_depth": "render_post.depth",
         "render_alpha": "render_post.alpha",
+        "render_embeddings": "change2d.render_embeddings", "capture_embeddings": "change2d.capture_embeddings",
         "post_images": "ingest.post_images",
         "post_cameras": "localize.cameras",
     },
@@ -103,7 +104,7 @@ def detection_cameras(cameras_table, n_views: int, what: str):
     env=("torch_threads",),
 )
 def associate(ctx: Ctx, params: AssociateParams, move_out, move_in, masks, render_rgb, render_depth, render_alpha,
-              post_images, post_cameras) -> dict:
+              render_embeddings, capture_embeddings, post_images, post_cameras) -> dict:
     import pyarrow as pa
 
     from gscd.change.associate import (
@@ -133,10 +134,17 @@ def associate(ctx: Ctx, params: AssociateParams, move_out, move_in, masks, rende
                         params.efficientsam_decoder)
     matcher = get_matcher(params.matcher)
 
-    def dense(image):
+    if len(render_embeddings) != n or len(capture_embeddings) != n:
+        raise InputError(f"change2d embeddings: {len(render_embeddings)} render / {len(capture_embeddings)} capture "
+                         f"frames for {n} detection views")
+
+    def dense(image, embedding):
+        # change2d embedded the same sharp image with the same segmenter; reuse it.
+        import torch
+
         H, W = image.shape[:2]
         h, w = -(-H // params.embedding_cell_px), -(-W // params.embedding_cell_px)
-        return seg.dense_embedding(seg.embed(image), h, w).numpy()
+        return seg.dense_embedding(torch.from_numpy(np.asarray(embedding, np.float32)), h, w).numpy()
 
     obs_out, obs_in = [], []
     for v in ctx.progress(range(n), desc="associate: masks"):
@@ -146,7 +154,7 @@ def associate(ctx: Ctx, params: AssociateParams, move_out, move_in, masks, rende
             raise InputError(f"change2d masks of view {v}: shape {outs[v].shape[1:]} differs from depth {depth.shape}")
         row = []
         if len(outs[v]):
-            f, emb = matcher.extract(rgb, params.max_keypoints), dense(rgb)
+            f, emb = matcher.extract(rgb, params.max_keypoints), dense(rgb, render_embeddings[v])
             for j, m in enumerate(outs[v]):
                 o = move_out_observation(v, j, m, depth, cams.K[v], cams.w2c[v], emb, f.keypoints, f.descriptors,
                                          lib, valid=alpha > params.min_alpha)
@@ -157,7 +165,7 @@ def associate(ctx: Ctx, params: AssociateParams, move_out, move_in, masks, rende
         obs_out.append(row)
         row = []
         if len(ins[v]):
-            f, emb = matcher.extract(capture, params.max_keypoints), dense(capture)
+            f, emb = matcher.extract(capture, params.max_keypoints), dense(capture, capture_embeddings[v])
             row = [move_in_observation(v, j, m, emb, f.keypoints, f.descriptors, lib) for j, m in enumerate(ins[v])]
         obs_in.append(row)
 

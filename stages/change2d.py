@@ -83,11 +83,12 @@ def _check(p: Change2dStageParams) -> None:
 
 @stage(
     name="change2d",
-    version="3",
+    version="4",
     params=Change2dStageParams,
     inputs={"rgb": "render_post.rgb", "post_images": "ingest.post_images", "cameras": "localize.cameras"},
     outputs={"similarity": "array", "valid": "array", "change_mask": "array", "move_out": "array",
-             "move_in": "array", "masks": "table", "boxes": "table", "stats": "json"},
+             "move_in": "array", "masks": "table", "boxes": "table", "stats": "json",
+             "render_embeddings": "array", "capture_embeddings": "array"},
     env=("torch_threads",),
 )
 def change2d(ctx: Ctx, params: Change2dStageParams, rgb, post_images, cameras) -> dict:
@@ -112,7 +113,7 @@ def change2d(ctx: Ctx, params: Change2dStageParams, rgb, post_images, cameras) -
         raise InputError(f"change2d.matcher: {e}") from None
     lp = library_params(params)
 
-    sims, valids, changes, outs, ins = [], [], [], [], []
+    sims, valids, changes, outs, ins, emb_r, emb_c = [], [], [], [], [], [], []
     mrows = {k: [] for k in ("index", "view", "frame", "name", "kind", "score", "box_index", "x1", "y1", "x2", "y2", "area")}
     brows = {k: [] for k in ("view", "frame", "name", "box_index", "x1", "y1", "x2", "y2", "score_render", "score_capture")}
     stats = []
@@ -123,6 +124,8 @@ def change2d(ctx: Ctx, params: Change2dStageParams, rgb, post_images, cameras) -
             raise InputError(f"view {cams.names[f]}: render {render.shape} and capture {capture.shape} differ in size")
         r = detect_changes(render, capture, seg, matcher, lp)
         sims.append(r.similarity)
+        emb_r.append(r.render_embedding.astype(np.float16))
+        emb_c.append(r.capture_embedding.astype(np.float16))
         valids.append(r.valid.astype(np.uint8))
         changes.append(r.change_mask.astype(np.uint8))
         for k, b in enumerate(r.boxes):
@@ -153,6 +156,8 @@ def change2d(ctx: Ctx, params: Change2dStageParams, rgb, post_images, cameras) -
     meta = {"gscd.schema": "gscd.change2d_masks", "gscd.schema_version": "1"}
     return {
         "similarity": np.stack(sims).astype(np.float32),
+        "render_embeddings": np.stack(emb_r),
+        "capture_embeddings": np.stack(emb_c),
         "valid": np.stack(valids),
         "change_mask": np.stack(changes),
         "move_out": np.stack(outs) if outs else empty,

@@ -98,6 +98,10 @@ class ChangeResult:
     """(L',) int64 index into `boxes`."""
     stats: dict = field(default_factory=dict)
     """Diagnostics: homography inliers, Otsu threshold, counts."""
+    render_embedding: np.ndarray | None = None
+    """(C, h, w) float32 segmenter embedding of the sharp render (association reuses it)."""
+    capture_embedding: np.ndarray | None = None
+    """(C, h, w) float32 segmenter embedding of the sharp capture."""
 
 
 def _check_rgb(img: np.ndarray, what: str) -> np.ndarray:
@@ -331,17 +335,20 @@ def detect_changes(render_rgb: np.ndarray, capture_rgb: np.ndarray, segmenter, m
     if p.box_expand:
         boxes = expand_boxes(boxes, p.box_expand, H, W)
 
+    # The sharp images are embedded even without prompts: association needs both of every view.
+    emb_render, emb_capture = segmenter.embed(render_rgb), segmenter.embed(capture_rgb)
     if p.segment_blurred:
         seg_r, emb_r, seg_c = render_b, emb_rb, blur(capture_rgb, p.blur_frac)
+        emb_c = segmenter.embed(seg_c)
     else:
-        seg_r, emb_r, seg_c = render_rgb, None, capture_rgb
+        seg_r, emb_r, seg_c, emb_c = render_rgb, emb_render, capture_rgb, emb_capture
     boxes_c = transform_boxes(boxes, np.linalg.inv(Hm), H, W) if p.map_boxes_to_capture else boxes
     if len(boxes):
         ok = (boxes_c[:, 2] > boxes_c[:, 0]) & (boxes_c[:, 3] > boxes_c[:, 1])
         m_out, s_out = segmenter.segment(seg_r, boxes, embedding=emb_r)
         m_in, s_in = np.zeros((len(boxes), H, W), bool), np.zeros(len(boxes), np.float32)
         if ok.any():
-            m_in[ok], s_in[ok] = segmenter.segment(seg_c, boxes_c[ok])
+            m_in[ok], s_in[ok] = segmenter.segment(seg_c, boxes_c[ok], embedding=emb_c)
     else:
         m_out = m_in = np.zeros((0, H, W), bool)
         s_out = s_in = np.zeros(0, np.float32)
@@ -366,4 +373,5 @@ def detect_changes(render_rgb: np.ndarray, capture_rgb: np.ndarray, segmenter, m
     stats = {"dropped_color_out": n_dropped[0], "dropped_color_in": n_dropped[1],"homography_inliers": n_inl, "otsu_threshold": t, "n_boxes": len(boxes),
              "n_move_out": len(mo), "n_move_in": len(mi),
              "box_scores_render": s_out.tolist(), "box_scores_capture": s_in.tolist()}
-    return ChangeResult(sim, valid, change, Hm, boxes, mo, so, bo, mi, si, bi, stats)
+    return ChangeResult(sim, valid, change, Hm, boxes, mo, so, bo, mi, si, bi, stats,
+                        np.asarray(emb_render, np.float32), np.asarray(emb_capture, np.float32))
