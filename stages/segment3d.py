@@ -48,6 +48,10 @@ class Segment3dStageParams:
     inserted_min_views: int = 3
     """Inserted objects: a sample (and a node) must be seen by at least this many post views (at
     most the object's mask count); two nearby views leave a long sliver along their rays."""
+    inserted_depth_margin: float | None = 0.05
+    """Inserted objects: drop points behind the pre-change surface seen at the detection views
+    (rendered depth) by more than this fraction of its depth; where the object is visible it is in
+    front of what was there. None = off (authors)."""
     inserted_percentile: float = 80.0
     """Inserted objects: keep the samples within this percentile of distance to their median."""
     scene_box_percentile: float = 1.0
@@ -94,21 +98,21 @@ def scene_box(points, percentile: float) -> tuple[np.ndarray, np.ndarray]:
 
 @stage(
     name="segment3d",
-    version="2",
+    version="3",
     params=Segment3dStageParams,
     inputs={
         "objects": "classify.objects", "templates": "associate.templates",
         "move_in_groups": "associate.move_in_groups", "embeddings": "embed_pre.embeddings",
         "pre_images": "ingest.pre_images", "pre_cameras": "sfm.cameras", "points": "sfm.points",
         "model": "train.model", "move_in": "change2d.move_in", "masks": "change2d.masks",
-        "post_cameras": "localize.cameras",
+        "post_cameras": "localize.cameras", "render_depth": "render_post.depth",
     },
     outputs={"grids": "arrays", "gaussians": "arrays", "object_table": "table", "views": "table",
              "objects": "dir"},
     env=("torch_threads",),
 )
 def segment3d(ctx: Ctx, params: Segment3dStageParams, objects, templates, move_in_groups, embeddings, pre_images,
-              pre_cameras, points, model, move_in, masks, post_cameras) -> dict:
+              pre_cameras, points, model, move_in, masks, post_cameras, render_depth) -> dict:
     import pyarrow as pa
 
     from gscd.cameras import CameraSet
@@ -120,6 +124,8 @@ def segment3d(ctx: Ctx, params: Segment3dStageParams, objects, templates, move_i
 
     if params.resolution < 2:
         raise InputError(f"segment3d.resolution: {params.resolution}; expected >= 2 nodes per axis")
+    if params.inserted_depth_margin is not None and params.inserted_depth_margin < 0:
+        raise InputError(f"segment3d.inserted_depth_margin: {params.inserted_depth_margin}; expected >= 0 or None")
     if not 0 < params.vote_threshold <= 1:
         raise InputError(f"segment3d.vote_threshold: {params.vote_threshold}; expected in (0, 1]")
     try:
@@ -169,7 +175,8 @@ def segment3d(ctx: Ctx, params: Segment3dStageParams, objects, templates, move_i
             views = np.asarray(move_in_groups[f"g{g}.views"]).astype(int)
             midx = np.asarray(move_in_groups[f"g{g}.mask_index"]).astype(int)
             ms = [per_view[v][j] for v, j in zip(views, midx)]
-            results[k] = segment_inserted(ms, det.K[views], det.w2c[views], lo, hi, lib)
+            depths = [np.asarray(render_depth[v]) for v in views]
+            results[k] = segment_inserted(ms, det.K[views], det.w2c[views], lo, hi, lib, depths)
 
     grids, gauss, rows = {}, {}, []
     vrows = {k: [] for k in ("object", "view", "name", "in_image", "in_mask", "score", "kept")}

@@ -18,7 +18,7 @@ from typing import Callable, Sequence
 
 import numpy as np
 
-from gscd.change.voxels import VoxelGrid, expand_box, mask_votes, pixel_index, vote_grid
+from gscd.change.voxels import VoxelGrid, behind_surface, expand_box, mask_votes, pixel_index, vote_grid
 
 SegmentFn = Callable[[int, np.ndarray], tuple[np.ndarray, np.ndarray]]
 
@@ -55,6 +55,12 @@ class Segment3DParams:
     most the object's mask count). Why 3: the masks' cones from two nearby detection views
     intersect in a long sliver along the viewing direction, which projects across the table in
     the evaluation views; a third view cuts it (demo: pooled precision 0.27 -> 0.57 from 2 to 3)."""
+    inserted_depth_margin: float | None = 0.05
+    """Inserted objects: drop samples and nodes that lie behind the pre-change surface (rendered
+    depth at the detection views, given to `segment_inserted`) by more than this fraction of its
+    depth. Why: where an inserted object is visible it is in front of what was there before, so
+    a point behind that surface is not on it; this cuts the masks' cones where they run on through
+    the table or into the floor and walls. None = off (authors)."""
     inserted_percentile: float = 80.0
     """Inserted objects: keep the samples within this percentile of distance to their median."""
     seed: int = 0
@@ -195,6 +201,7 @@ def segment_inserted(
     scene_min: np.ndarray,
     scene_max: np.ndarray,
     params: Segment3DParams = Segment3DParams(),
+    depths: Sequence[np.ndarray] | None = None,
 ) -> Segment3DResult:
     """3D segmentation of an inserted object from its post-change move-in masks (world frame).
 
@@ -207,6 +214,8 @@ def segment_inserted(
     Args:
         masks: V (H_v, W_v) bool move-in masks of this object. Ks: (V, 3, 3). w2cs: (V, 4, 4).
         scene_min, scene_max: (3,) the region the object can be in (e.g. the SfM points' box).
+        depths: optional V (H_v, W_v) pre-change z-depth at the same views (rendered); with
+            ``params.inserted_depth_margin`` points behind that surface are dropped (steps 1, 3).
     """
     V = len(masks)
     if V == 0:
@@ -220,6 +229,11 @@ def segment_inserted(
     seen, inside = mask_votes(pts, masks, Ks, w2cs)
     need = max(1, min(params.inserted_min_views, V))
     sel = (seen >= need) & (inside >= params.inserted_vote * seen - 1e-9)
+    carve = depths is not None and params.inserted_depth_margin is not None
+    if carve:
+        if len(depths) != V:
+            raise ValueError(f"segment_inserted: {len(depths)} depth maps for {V} masks")
+        sel[sel] = ~behind_surface(pts[sel], depths, Ks, w2cs, params.inserted_depth_margin)
     if sel.sum() < 4:
         return Segment3DResult(None, np.arange(V), masks, None, f"only {int(sel.sum())} sampled points agree with the move-in masks")
     p = pts[sel]
@@ -228,6 +242,11 @@ def segment_inserted(
     blo, bhi = _nondegenerate(*expand_box(p.min(0), p.max(0), params.bbox_expand))
     min_views = max(params.min_views, need)
     grid = vote_grid(blo, bhi, params.resolution, masks, Ks, w2cs, params.vote_threshold, min_views, params.dilation)
+    if carve:
+        occ = grid.occupancy.reshape(-1).copy()
+        nodes = grid.node_points().reshape(-1, 3)
+        occ[occ] = ~behind_surface(nodes[occ], depths, Ks, w2cs, params.inserted_depth_margin)
+        grid = VoxelGrid(occ.reshape(grid.resolution), grid.bbox_min, grid.bbox_max)
     return Segment3DResult(grid, np.arange(V), masks, None)
 
 

@@ -130,6 +130,28 @@ def mask_votes(
     return seen, inside
 
 
+def behind_surface(points: np.ndarray, depths, Ks: np.ndarray, w2cs: np.ndarray, rel_margin: float) -> np.ndarray:
+    """(M,) bool: the point lies behind a known surface in some view.
+
+    Args:
+        points: (M, 3) world points. depths: V (H_v, W_v) z-depth maps (e.g. rendered from a
+        model). Ks: (V, 3, 3). w2cs: (V, 4, 4). rel_margin: slack as a fraction of the map's depth.
+    A point counts as behind in view v when it is in front of the camera, inside the image, and
+    its z-depth exceeds ``(1 + rel_margin) * depth`` at its pixel.
+    """
+    points = np.asarray(points, dtype=np.float64)
+    assert points.ndim == 2 and points.shape[1] == 3, points.shape
+    V = len(depths)
+    assert np.shape(Ks) == (V, 3, 3) and np.shape(w2cs) == (V, 4, 4), (V, np.shape(Ks), np.shape(w2cs))
+    out = np.zeros(len(points), bool)
+    for v in range(V):
+        d = np.asarray(depths[v], np.float64)
+        rows, cols, ok = pixel_index(points, Ks[v], w2cs[v], d.shape[1], d.shape[0])
+        z = points @ w2cs[v][2, :3] + w2cs[v][2, 3]
+        out |= ok & (z > (1.0 + rel_margin) * d[rows, cols])
+    return out
+
+
 def pixel_index(points: np.ndarray, K: np.ndarray, w2c: np.ndarray, W: int, H: int, near: float = 1e-6):
     """(M, 3) world points -> (row (M,), col (M,), ok (M,) bool) of the pixel each lands in.
 

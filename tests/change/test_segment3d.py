@@ -122,3 +122,37 @@ def test_gaussians_inside():
     )
     means = np.array([[0.0, 0, 0], [0.15, -0.15, 0.1], [0.5, 0, 0], [0, 0, 0.33]])
     assert gaussians_inside(res.grid, means).tolist() == [0, 1]
+
+
+def _plane_depth(K, w2c, z0):
+    """(H, W) z-depth of the plane z = z0 (1e3 where a ray misses it)."""
+    R, t = w2c[:3, :3], w2c[:3, 3]
+    u, v = np.meshgrid(np.arange(W) + 0.5, np.arange(H) + 0.5)
+    d = np.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], np.ones_like(u)], -1) @ R
+    o = -R.T @ t
+    s = (z0 - o[2]) / d[..., 2]
+    return np.where(s > 0, s, 1e3)
+
+
+def test_segment_inserted_drops_points_behind_the_pre_change_surface():
+    """Three nearby views of a cube standing on a floor leave a hull that runs on through the
+    floor along their rays; the floor's depth at those views cuts it there, the cube stays."""
+    lo, hi = CUBE
+    eyes = [(3.0, 0.0, 1.5), (3.0, 0.5, 1.6), (2.9, -0.4, 1.4)]
+    K = orbit_cameras(1, 3.0, heights=(0.0,), W=W, H=H, f=160.0)[0][0]
+    w2cs = np.stack([look_at_w2c(e, (0, 0, 0)) for e in eyes])
+    Ks = np.repeat(K[None], 3, 0)
+    masks = [box_mask(lo, hi, K, T, W, H) for T in w2cs]
+    depths = [_plane_depth(K, T, lo[2]) for T in w2cs]
+    params = Segment3DParams(resolution=40, dilation=0, inserted_samples=100_000, seed=1, inserted_min_views=3)
+    box = (np.array([-1.5, -1.5, -1.5]), np.array([1.5, 1.5, 1.5]))
+    plain = segment_inserted(masks, Ks, w2cs, *box, params).grid
+    carved = segment_inserted(masks, Ks, w2cs, *box, params, depths=depths).grid
+
+    def below_floor(g):
+        return (g.occupied_points()[:, 2] < lo[2] - 0.1).sum()
+
+    assert below_floor(plain) > 100  # the cones run on under the floor
+    assert below_floor(carved) == 0
+    inside = lambda g: np.all((g.occupied_points() >= lo - 0.02) & (g.occupied_points() <= hi + 0.02), 1).sum()
+    assert inside(carved) > 0.9 * inside(plain)  # the cube itself is kept
