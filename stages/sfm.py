@@ -40,8 +40,10 @@ class SfmParams:
     the points and cost 1.2 dB held-out). Set e.g. 0.015 where only accurate points matter."""
     min_registered_ratio: float = 0.9
     """Fail when fewer than this fraction of the pre frames register."""
-    num_threads: int = 2
-    """CPU threads for pycolmap (-1: all cores)."""
+    num_threads: int = 1
+    """CPU threads for pycolmap (-1: all cores). 1 keeps the result bit-identical run to run:
+    with 2 threads the 24-view tiny scene triangulated 690 or 689 points, and every model and
+    mask downstream then differs; with 1 the points and the trained 3DGS were identical."""
     seed: int = 0
     """Seed of pycolmap's RANSAC and mapper."""
 

@@ -32,8 +32,9 @@ class SiftConfig:
     renders give ~1900 keypoints; 0.004 gave ~2400 and 1.7x the matching time for no gain."""
     max_ratio: float = 0.8
     """Lowe's ratio test threshold for matching."""
-    num_threads: int = 2
-    """CPU threads for extraction, matching and mapping (-1: all cores)."""
+    num_threads: int = 1
+    """CPU threads for extraction, matching and mapping (-1: all cores); more than one makes the
+    matches, and so the points, vary from run to run."""
     upsample: float = 0.0
     """Extract SIFT on frames upsampled (bicubic) by this factor, keypoints scaled back to the
     frame's pixels; 0: auto, the smallest integer factor giving >= `upsample_min_side` px on the

@@ -115,6 +115,16 @@ def _cams(n, W=64, H=48):
                      w2c=np.tile(np.eye(4), (n, 1, 1)), has_pose=[False] * n)
 
 
+def test_default_sfm_is_bit_reproducible(scene, tmp_path):
+    """With the default single thread, the same images give the same points (with 2 threads
+    the matching order varies and the point set with it, and so does everything trained on it)."""
+    pre = scene["pre"]
+    runs = [sfm_pre(scene["pre_images"], pre, tmp_path / f"w{i}", tmp_path / f"m{i}", SfmConfig(), poses="auto")
+            for i in range(2)]
+    assert len(runs[0].points.xyz) > 100
+    np.testing.assert_array_equal(runs[0].points.xyz, runs[1].points.xyz)
+
+
 def test_degenerate_inputs_fail_clearly(tmp_path):
     rng = np.random.default_rng(0)
     noise = rng.integers(0, 255, (1, 48, 64, 3), dtype=np.uint8)
