@@ -30,6 +30,10 @@ class ClassifyStageParams:
     differently-placed objects sharing a texture. None = off (authors)."""
     silhouette_radius_frac: float = 0.01
     """Disc radius of each projected template point, as a fraction of the image diagonal."""
+    max_false_alarms: float | None = 1.0
+    """A PnP counts only if its inlier count is unlikely by chance (a-contrario, as ORSA): the
+    expected number of pairs reaching it with random matches in the move-in mask must stay below
+    this. None = off (authors)."""
 
 
 def learned_matcher(name: str):
@@ -48,7 +52,7 @@ def learned_matcher(name: str):
 
 @stage(
     name="classify",
-    version="3",
+    version="4",
     params=ClassifyStageParams,
     inputs={"templates": "associate.templates", "move_in_groups": "associate.move_in_groups",
             "post_cameras": "localize.cameras", "move_in": "change2d.move_in", "masks": "change2d.masks"},
@@ -78,12 +82,15 @@ def classify(ctx: Ctx, params: ClassifyStageParams, templates, move_in_groups, p
         gs = templates_from_arrays(move_in_groups, "g")
     except ValueError as e:
         raise InputError(str(e)) from None
+    if params.max_false_alarms is not None and params.max_false_alarms <= 0:
+        raise InputError(f"classify.max_false_alarms: {params.max_false_alarms} must be > 0 or None")
     if params.min_silhouette_iou is not None and not 0 <= params.min_silhouette_iou <= 1:
         raise InputError(f"classify.min_silhouette_iou: {params.min_silhouette_iou} must be in [0, 1] or None")
     lib = ClassifyParams(pnp_max_error_px=params.pnp_max_error_px, min_inliers=params.min_inliers,
                          pnp_backend=params.pnp_backend, inserted_min_view_fraction=params.inserted_min_view_fraction,
                          seed=params.seed, min_silhouette_iou=params.min_silhouette_iou,
-                         silhouette_radius_frac=params.silhouette_radius_frac)
+                         silhouette_radius_frac=params.silhouette_radius_frac,
+                         max_false_alarms=params.max_false_alarms)
     per_view = masks_per_view(move_in, masks, "move_in", n)
     in_masks = {(v, j): m for v, stack in enumerate(per_view) for j, m in enumerate(stack)}
     objects, pairs = classify_changes(ts, gs, cams.K, cams.w2c, size, lib, learned_matcher(params.matcher), n,

@@ -79,6 +79,14 @@ class ClassifyParams:
     silhouette_radius_frac: float = 0.01
     """Each projected point is drawn as a disc of this fraction of the image diagonal (pixels
     between sparse projected points are then filled)."""
+    max_false_alarms: float | None = 1.0
+    """A-contrario check of each PnP (as ORSA): its inliers must be unlikely by chance. A random
+    match lands within the threshold of a pose's projection with probability
+    p = pi * pnp_max_error_px^2 / (move-in mask area); the expected number of pairs (over all
+    pairs tried) reaching the PnP's inlier count by chance, n_pairs * P[Bin(n - 4, p) >= k - 4]
+    for k inliers of n matches (4 fix the pose), must stay below this. Why: on a 40-px object a
+    12 px threshold makes p ~ 0.2, and 4 of 8 matches fit any pose (demo: a removed can was
+    called moved with 4 inliers). None = off (authors)."""
 
 
 @dataclass
@@ -171,6 +179,19 @@ def cloud_silhouette(cloud: np.ndarray, K: np.ndarray, cam_from_world: np.ndarra
     return cv2.dilate(out, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1))).astype(bool)
 
 
+def chance_inliers(n_matches: int, n_inliers: int, max_error_px: float, area_px: int, sample: int = 4) -> float:
+    """P[Bin(n - sample, p) >= k - sample] with p = pi max_error_px^2 / area_px (capped at 1):
+    the chance that random matches inside a region of ``area_px`` pixels give ``n_inliers`` of
+    ``n_matches`` within ``max_error_px`` of a pose fitted to ``sample`` of them."""
+    from scipy.stats import binom
+
+    p = min(1.0, np.pi * max_error_px**2 / max(area_px, 1))
+    n, k = n_matches - sample, n_inliers - sample
+    if k <= 0:
+        return 1.0
+    return float(binom.sf(k - 1, n, p))
+
+
 def _iou(a: np.ndarray, b: np.ndarray) -> float:
     return float((a & b).sum() / max((a | b).sum(), 1))
 
@@ -193,6 +214,7 @@ def pnp_all_pairs(
     """
     H, W = image_size
     radius = params.silhouette_radius_frac * float(np.hypot(H, W))
+    n_pairs = len(templates) * sum(len(g.observations) for g in groups)
     out = []
     for ti, t in enumerate(templates):
         for gi, g in enumerate(groups):
@@ -206,6 +228,10 @@ def pnp_all_pairs(
                 pose = res.cam_from_world if n_inl >= params.min_inliers else None
                 iou = None
                 mask = None if move_in_masks is None else move_in_masks.get((o.view, o.mask_index))
+                if pose is not None and params.max_false_alarms is not None and mask is not None:
+                    nfa = n_pairs * chance_inliers(len(np.unique(idx)), n_inl, params.pnp_max_error_px, int(mask.sum()))
+                    if nfa >= params.max_false_alarms:
+                        pose = None
                 if pose is not None and params.min_silhouette_iou is not None and mask is not None:
                     iou = _iou(cloud_silhouette(t.cloud, K[o.view], pose, image_size, radius), mask)
                     if iou < params.min_silhouette_iou:

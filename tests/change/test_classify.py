@@ -229,3 +229,44 @@ def test_silhouette_verification(wrong_mask):
         assert all(p.silhouette_iou > 0.5 for p in checked)
         assert (objects[0].cls, objects[0].move_in_group) == ("moved", 0)
         check_moved(objects[0], w2c, X1)
+
+
+def test_chance_inliers_known_values():
+    from gscd.change.classify import chance_inliers
+
+    p = np.pi * 12.0**2 / 2400
+    assert chance_inliers(8, 4, 12.0, 2400) == 1.0  # the 4 points that fix the pose prove nothing
+    assert chance_inliers(8, 5, 12.0, 2400) == pytest.approx(1 - (1 - p) ** 4)
+    assert chance_inliers(8, 5, 4.0, 2400) < chance_inliers(8, 5, 12.0, 2400)  # tighter threshold
+    assert chance_inliers(100, 60, 4.0, 1600) < 1e-40
+    assert chance_inliers(8, 6, 12.0, 10) == 1.0  # threshold disc larger than the mask: p = 1
+
+
+@pytest.mark.parametrize("n_keep", [80, 5])
+def test_few_inliers_in_a_small_mask_are_rejected_as_chance(n_keep):
+    """The moved object's move-in features cut to 5 (exact) points inside a mask of ~40 x 40 px:
+    a 12 px PnP fits 5 points of such a region by chance (p ~ 0.28 each), so the pose is not
+    trusted and the template is removed; with all 80 points it is moved."""
+    w2c, templates, groups, X1 = scene()
+    for o in groups[0].observations:
+        o.keypoints, o.descriptors = o.keypoints[:n_keep], o.descriptors[:n_keep]
+    masks = {}
+    for gi, g in enumerate(groups):
+        for o in g.observations:
+            o.mask_index = gi
+            c = np.median(o.keypoints, 0).astype(int)
+            m = np.zeros((H, W), bool)
+            m[c[1] - 20:c[1] + 20, c[0] - 20:c[0] + 20] = True
+            masks[(o.view, gi)] = m
+    params = ClassifyParams(min_silhouette_iou=None)
+    objects, pairs = classify_changes(templates, groups, np.stack([K1] * 4), w2c, (H, W), params, move_in_masks=masks)
+    kinds = [(o.cls, o.template, o.move_in_group) for o in objects]
+    if n_keep == 5:
+        assert all(p.num_inliers == 5 and p.cam_from_old is None for p in pairs if p.template == 0 and p.group == 0)
+        assert ("removed", 0, -1) in kinds and ("inserted", -1, 0) in kinds
+    else:
+        assert kinds[0] == ("moved", 0, 0)
+        check_moved(objects[0], w2c, X1)
+    off = classify_changes(templates, groups, np.stack([K1] * 4), w2c, (H, W),
+                           ClassifyParams(min_silhouette_iou=None, max_false_alarms=None), move_in_masks=masks)[0]
+    assert off[0].cls == "moved"  # the authors' rule: 4 inliers suffice
