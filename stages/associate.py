@@ -8,6 +8,7 @@ from typing import Literal
 import numpy as np
 
 from gscd.engine import Ctx, InputError, stage
+from stages import library_params
 
 
 @dataclass
@@ -126,10 +127,7 @@ def associate(ctx: Ctx, params: AssociateParams, move_out, move_in, masks, rende
     ins = masks_per_view(move_in, masks, "move_in", n)
     if params.depth_mad_k is not None and params.depth_mad_k <= 0:
         raise InputError(f"associate.depth_mad_k: {params.depth_mad_k} must be > 0 or None")
-    lib = AssociationParams(cloud_distance=params.cloud_distance, min_similarity=params.min_similarity,
-                            min_view_fraction=params.min_view_fraction, cloud_percentile=params.cloud_percentile,
-                            depth_mad_k=params.depth_mad_k, mask_embedding=params.mask_embedding,
-                            embedding_samples=params.embedding_samples, seed=params.seed)
+    lib = library_params(params, AssociationParams)
     seg = get_segmenter(params.segmenter, params.segmenter_checkpoint, params.efficientsam_encoder,
                         params.efficientsam_decoder)
     matcher = get_matcher(params.matcher)

@@ -12,6 +12,7 @@ from pathlib import Path
 import numpy as np
 
 from gscd.engine import Ctx, InputError, exporter, stage
+from stages import library_params
 
 
 @dataclass
@@ -57,13 +58,6 @@ class Change2dStageParams:
     whole-object masks of unchanged objects that a moved object now partly hides or reveals."""
 
 
-def library_params(p: Change2dStageParams):
-    from gscd.change.change2d import Change2dParams
-
-    names = Change2dParams.__dataclass_fields__.keys()
-    return Change2dParams(**{k: getattr(p, k) for k in names})
-
-
 def _check(p: Change2dStageParams) -> None:
     if not 0 <= p.blur_frac < 0.5:
         raise InputError(f"change2d.blur_frac: expected in [0, 0.5), got {p.blur_frac}")
@@ -95,7 +89,7 @@ def change2d(ctx: Ctx, params: Change2dStageParams, rgb, post_images, cameras) -
     import pyarrow as pa
 
     from gscd.cameras import CameraSet
-    from gscd.change.change2d import detect_changes
+    from gscd.change.change2d import Change2dParams, detect_changes
     from gscd.models.features import get_matcher
     from stages.embed_pre import load_segmenter
 
@@ -111,7 +105,7 @@ def change2d(ctx: Ctx, params: Change2dStageParams, rgb, post_images, cameras) -
         matcher = get_matcher(params.matcher) if params.prealign else None
     except (ValueError, FileNotFoundError) as e:
         raise InputError(f"change2d.matcher: {e}") from None
-    lp = library_params(params)
+    lp = library_params(params, Change2dParams)
 
     sims, valids, changes, outs, ins, emb_r, emb_c = [], [], [], [], [], [], []
     mrows = {k: [] for k in ("index", "view", "frame", "name", "kind", "score", "box_index", "x1", "y1", "x2", "y2", "area")}

@@ -8,6 +8,7 @@ from typing import Literal
 import numpy as np
 
 from gscd.engine import Ctx, InputError, stage
+from stages import library_params
 
 
 @dataclass
@@ -86,11 +87,7 @@ def classify(ctx: Ctx, params: ClassifyStageParams, templates, move_in_groups, p
         raise InputError(f"classify.max_false_alarms: {params.max_false_alarms} must be > 0 or None")
     if params.min_silhouette_iou is not None and not 0 <= params.min_silhouette_iou <= 1:
         raise InputError(f"classify.min_silhouette_iou: {params.min_silhouette_iou} must be in [0, 1] or None")
-    lib = ClassifyParams(pnp_max_error_px=params.pnp_max_error_px, min_inliers=params.min_inliers,
-                         pnp_backend=params.pnp_backend, inserted_min_view_fraction=params.inserted_min_view_fraction,
-                         seed=params.seed, min_silhouette_iou=params.min_silhouette_iou,
-                         silhouette_radius_frac=params.silhouette_radius_frac,
-                         max_false_alarms=params.max_false_alarms)
+    lib = library_params(params, ClassifyParams)
     per_view = masks_per_view(move_in, masks, "move_in", n)
     in_masks = {(v, j): m for v, stack in enumerate(per_view) for j, m in enumerate(stack)}
     objects, pairs = classify_changes(ts, gs, cams.K, cams.w2c, size, lib, learned_matcher(params.matcher), n,

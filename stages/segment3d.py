@@ -14,11 +14,12 @@ object and pre view, the check figures); ``objects`` dir with ``object_<id>_<cla
 
 from __future__ import annotations
 
-from dataclasses import dataclass, fields
+from dataclasses import dataclass
 
 import numpy as np
 
 from gscd.engine import Ctx, InputError, stage
+from stages import library_params
 
 
 @dataclass
@@ -68,12 +69,6 @@ class Segment3dStageParams:
     """efficientsam: path of efficient_sam_vitt_decoder.onnx."""
 
 
-def library_params(p: Segment3dStageParams):
-    from gscd.change.segment3d import Segment3DParams
-
-    return Segment3DParams(**{f.name: getattr(p, f.name) for f in fields(Segment3DParams)})
-
-
 def read_grids(grids, object_ids) -> dict:
     """`segment3d.grids` -> {object id: VoxelGrid} for the ids that have a grid."""
     from gscd.change.voxels import VoxelGrid
@@ -117,7 +112,7 @@ def segment3d(ctx: Ctx, params: Segment3dStageParams, objects, templates, move_i
 
     from gscd.cameras import CameraSet
     from gscd.change.classify import read_objects
-    from gscd.change.segment3d import gaussians_inside, segment_inserted, segment_objects
+    from gscd.change.segment3d import Segment3DParams, gaussians_inside, segment_inserted, segment_objects
     from gscd.splat.ply import write_ply
     from stages.associate import detection_cameras, masks_per_view
     from stages.embed_pre import load_segmenter
@@ -139,7 +134,7 @@ def segment3d(ctx: Ctx, params: Segment3dStageParams, objects, templates, move_i
                          f"embed_pre.embeddings {len(embeddings)} frames")
     posed = np.flatnonzero(pre.has_pose)
     means = np.asarray(model["means"], np.float64)
-    lib = library_params(params)
+    lib = library_params(params, Segment3DParams)
 
     # Moved and removed objects: one segmenter call per pre view with all objects' boxes.
     old = [k for k, o in enumerate(objs) if o.cls in ("moved", "removed")]

@@ -18,12 +18,13 @@ Outputs: ``model`` arrays (the updated model; ``gscd artifact export SCENE:updat
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, fields
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
 from gscd.engine import Ctx, InputError, exporter, stage
+from stages import library_params
 from stages.reset_plan import apply_refined, read_object_grids, read_objects
 from stages.train import write_model_ply
 
@@ -98,9 +99,8 @@ def update(ctx: Ctx, params: UpdateStageParams, model, objects, refined, grids, 
 
     configure_threads(import_torch=True)
     t0 = time.perf_counter()
-    lib_fields = {f.name for f in fields(UpdateParams)}
     try:
-        lib = UpdateParams(**{f.name: getattr(params, f.name) for f in fields(params) if f.name in lib_fields})
+        lib = library_params(params, UpdateParams)
         g = Gaussians.from_arrays(model)
     except ValueError as e:
         raise InputError(f"update: {e}") from None

@@ -224,19 +224,19 @@ def pnp_all_pairs(
                     p2, p3, K[o.view], image_size, params.pnp_max_error_px, params.min_inliers,
                     params.pnp_backend, params.seed,
                 )
-                n_inl = len(np.unique(idx[res.inliers]))
+                n_match, n_inl = len(np.unique(idx)), len(np.unique(idx[res.inliers]))
                 pose = res.cam_from_world if n_inl >= params.min_inliers else None
                 iou = None
                 mask = None if move_in_masks is None else move_in_masks.get((o.view, o.mask_index))
                 if pose is not None and params.max_false_alarms is not None and mask is not None:
-                    nfa = n_pairs * chance_inliers(len(np.unique(idx)), n_inl, params.pnp_max_error_px, int(mask.sum()))
+                    nfa = n_pairs * chance_inliers(n_match, n_inl, params.pnp_max_error_px, int(mask.sum()))
                     if nfa >= params.max_false_alarms:
                         pose = None
                 if pose is not None and params.min_silhouette_iou is not None and mask is not None:
                     iou = _iou(cloud_silhouette(t.cloud, K[o.view], pose, image_size, radius), mask)
                     if iou < params.min_silhouette_iou:
                         pose = None
-                out.append(PairResult(ti, gi, o.view, len(np.unique(idx)), n_inl, pose, iou))
+                out.append(PairResult(ti, gi, o.view, n_match, n_inl, pose, iou))
     return out
 
 
