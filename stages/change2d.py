@@ -56,6 +56,13 @@ class Change2dStageParams:
     min_changed_fraction: float = 0.7
     """... and unless this fraction of its pixels differ that much (0.5 = median test): drops
     whole-object masks of unchanged objects that a moved object now partly hides or reveals."""
+    reprompt_rounds: int = 1
+    """Rounds of re-prompting the changed pixels no kept mask covers (a contour spanning several
+    objects gives one mask per box); 0 = the authors' single pass."""
+    max_duplicate_overlap: float = 0.5
+    """Re-prompting: drop a new mask with more than this fraction inside an earlier one."""
+    same_box_iou: float = 0.9
+    """Re-prompting: do not retry a box with at least this IoU with a box already tried."""
 
 
 def _check(p: Change2dStageParams) -> None:
@@ -71,13 +78,19 @@ def _check(p: Change2dStageParams) -> None:
         raise InputError(f"change2d.min_color_change: expected in [0, 255] or None, got {p.min_color_change}")
     if not 0 < p.min_changed_fraction <= 1:
         raise InputError(f"change2d.min_changed_fraction: expected in (0, 1], got {p.min_changed_fraction}")
+    if p.reprompt_rounds < 0:
+        raise InputError(f"change2d.reprompt_rounds: expected >= 0, got {p.reprompt_rounds}")
+    if not 0 < p.max_duplicate_overlap <= 1:
+        raise InputError(f"change2d.max_duplicate_overlap: expected in (0, 1], got {p.max_duplicate_overlap}")
+    if not 0 < p.same_box_iou <= 1:
+        raise InputError(f"change2d.same_box_iou: expected in (0, 1], got {p.same_box_iou}")
     if p.box_expand < 0:
         raise InputError(f"change2d.box_expand: expected >= 0, got {p.box_expand}")
 
 
 @stage(
     name="change2d",
-    version="4",
+    version="5",
     params=Change2dStageParams,
     inputs={"rgb": "render_post.rgb", "post_images": "ingest.post_images", "cameras": "localize.cameras"},
     outputs={"similarity": "array", "valid": "array", "change_mask": "array", "move_out": "array",

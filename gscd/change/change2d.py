@@ -20,6 +20,9 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
+from gscd.change.prompts import (ColorRef, box_iou, color_change, mask_box, prompt_boxes, residual_changes,  # noqa: F401
+                                 split_components, transform_boxes)
+
 # +0.5 convention <-> OpenCV's integer pixel centres.
 _SHIFT = np.array([[1.0, 0, 0.5], [0, 1.0, 0.5], [0, 0, 1.0]])
 _UNSHIFT = np.array([[1.0, 0, -0.5], [0, 1.0, -0.5], [0, 0, 1.0]])
@@ -68,6 +71,18 @@ class Change2dParams:
     into object templates and move-in groups. Measured on the demo scene (seed 0): masks of
     changed objects 0.75-1.00 of their pixels changed, masks of partly covered unchanged
     objects 0.55-0.65."""
+    reprompt_rounds: int = 1
+    """Rounds of re-prompting: changed pixels that no kept mask covers, grown by the blur
+    kernel and opened by it, are split into parts >= min_area_frac
+    H W whose boxes prompt the segmenter again. Why: one contour often spans a moved-in object
+    and its neighbour, or an old and a new place; its box gives one mask, and the other object
+    is lost. 0 = the authors' single pass."""
+    max_duplicate_overlap: float = 0.5
+    """A re-prompted mask with more than this fraction inside an earlier mask of the same image
+    is the same object found again, and is dropped."""
+    same_box_iou: float = 0.9
+    """A re-prompt box with at least this IoU with a box already tried is not tried again (the
+    segmenter would answer the same, e.g. with a mask dropped as colour-unchanged)."""
 
 
 @dataclass
@@ -244,67 +259,6 @@ def expand_boxes(boxes: np.ndarray, frac: float, H: int, W: int) -> np.ndarray:
     return b
 
 
-def transform_boxes(boxes: np.ndarray, Hm: np.ndarray, H: int, W: int) -> np.ndarray:
-    """Axis-aligned boxes of the corners of xyxy boxes mapped by homography Hm, clipped.
-
-    Args: boxes (K, 4); Hm (3, 3) in the +0.5 convention. Returns (K, 4) float32.
-    """
-    b = np.asarray(boxes, np.float64).reshape(-1, 4)
-    if len(b) == 0:
-        return np.zeros((0, 4), np.float32)
-    corners = np.stack([b[:, [0, 1]], b[:, [2, 1]], b[:, [0, 3]], b[:, [2, 3]]], 1)  # (K, 4, 2)
-    ph = np.concatenate([corners, np.ones(corners.shape[:2] + (1,))], -1) @ Hm.T
-    xy = ph[..., :2] / ph[..., 2:3]
-    out = np.concatenate([xy.min(1), xy.max(1)], -1)
-    out[:, [0, 2]] = out[:, [0, 2]].clip(0, W)
-    out[:, [1, 3]] = out[:, [1, 3]].clip(0, H)
-    return out.astype(np.float32)
-
-
-def split_components(mask: np.ndarray, min_area_frac: float = 0.01) -> list[np.ndarray]:
-    """8-connected components of ``mask`` with >= min_area_frac H W pixels, largest first.
-
-    Args: mask (H, W) bool. Returns: list of (H, W) bool masks.
-    """
-    mask = np.asarray(mask)
-    assert mask.ndim == 2, mask.shape
-    H, W = mask.shape
-    n, labels, stats, _ = cv2.connectedComponentsWithStats(mask.astype(np.uint8), connectivity=8)
-    ids = [i for i in range(1, n) if stats[i, cv2.CC_STAT_AREA] >= min_area_frac * H * W]
-    ids.sort(key=lambda i: -stats[i, cv2.CC_STAT_AREA])
-    return [labels == i for i in ids]
-
-
-def color_change(image_a: np.ndarray, image_b: np.ndarray, mask: np.ndarray, valid: np.ndarray | None = None,
-                 changed_fraction: float = 0.5) -> float:
-    """The per-pixel mean absolute RGB difference that ``changed_fraction`` of the pixels of
-    ``mask`` (and ``valid``) reach: its (1 - changed_fraction) quantile (0.5 = the median).
-
-    Args: image_a, image_b (H, W, 3) aligned images (uint8 or float, 0-255); mask, valid (H, W)
-    bool; changed_fraction in (0, 1]. Returns: float in [0, 255]; 0 when no pixel is left.
-    """
-    assert 0 < changed_fraction <= 1, changed_fraction
-    assert image_a.shape == image_b.shape and image_a.ndim == 3, (image_a.shape, image_b.shape)
-    assert mask.shape == image_a.shape[:2], (mask.shape, image_a.shape)
-    sel = mask if valid is None else mask & valid
-    if not sel.any():
-        return 0.0
-    d = np.abs(image_a[sel].astype(np.float32) - image_b[sel].astype(np.float32)).mean(-1)
-    return float(np.quantile(d, 1.0 - changed_fraction))
-
-
-def _confident_parts(masks, scores, thr, min_area_frac, H, W):
-    out_m, out_s, out_b = [], [], []
-    for k, (m, s) in enumerate(zip(masks, scores)):
-        if s > thr:
-            for part in split_components(m, min_area_frac):
-                out_m.append(part)
-                out_s.append(s)
-                out_b.append(k)
-    stack = np.stack(out_m) if out_m else np.zeros((0, H, W), bool)
-    return stack, np.asarray(out_s, np.float32), np.asarray(out_b, np.int64)
-
-
 def detect_changes(render_rgb: np.ndarray, capture_rgb: np.ndarray, segmenter, matcher,
                    params: Change2dParams | None = None) -> ChangeResult:
     """Change masks at one view from the pre-change render and the post-change capture.
@@ -342,35 +296,42 @@ def detect_changes(render_rgb: np.ndarray, capture_rgb: np.ndarray, segmenter, m
         emb_c = segmenter.embed(seg_c)
     else:
         seg_r, emb_r, seg_c, emb_c = render_rgb, emb_render, capture_rgb, emb_capture
-    boxes_c = transform_boxes(boxes, np.linalg.inv(Hm), H, W) if p.map_boxes_to_capture else boxes
-    if len(boxes):
-        ok = (boxes_c[:, 2] > boxes_c[:, 0]) & (boxes_c[:, 3] > boxes_c[:, 1])
-        m_out, s_out = segmenter.segment(seg_r, boxes, embedding=emb_r)
-        m_in, s_in = np.zeros((len(boxes), H, W), bool), np.zeros(len(boxes), np.float32)
-        if ok.any():
-            m_in[ok], s_in[ok] = segmenter.segment(seg_c, boxes_c[ok], embedding=emb_c)
-    else:
-        m_out = m_in = np.zeros((0, H, W), bool)
-        s_out = s_in = np.zeros(0, np.float32)
-    mo, so, bo = _confident_parts(m_out, s_out, p.score_threshold, p.min_area_frac, H, W)
-    mi, si, bi = _confident_parts(m_in, s_in, p.score_threshold, p.min_area_frac, H, W)
-    n_dropped = [0, 0]
-    if p.min_color_change is not None:
-        # Move-out masks live on the render: compare with the warped capture there. Move-in masks
-        # live on the unwarped capture: bring the render into the capture's frame.
-        Hcv_inv = _UNSHIFT @ np.linalg.inv(Hm) @ _SHIFT
-        render_in_cap = cv2.warpPerspective(render_rgb, Hcv_inv, (W, H), flags=cv2.INTER_LINEAR, borderValue=0)
-        valid_in_cap = cv2.warpPerspective(np.ones((H, W), np.uint8), Hcv_inv, (W, H), flags=cv2.INTER_NEAREST,
-                                           borderValue=0).astype(bool)
-        capture_b, render_cap_b = blur(capture_rgb, p.blur_frac), blur(render_in_cap, p.blur_frac)
-        f = p.min_changed_fraction
-        keep_o = np.array([color_change(render_b, warped_b, m, valid, f) >= p.min_color_change for m in mo], bool)
-        keep_i = np.array([color_change(capture_b, render_cap_b, m, valid_in_cap, f) >= p.min_color_change
-                           for m in mi], bool)
-        n_dropped = [int((~keep_o).sum()), int((~keep_i).sum())]
-        mo, so, bo = mo[keep_o] if len(mo) else mo, so[keep_o] if len(so) else so, bo[keep_o] if len(bo) else bo
-        mi, si, bi = mi[keep_i] if len(mi) else mi, si[keep_i] if len(si) else si, bi[keep_i] if len(bi) else bi
-    stats = {"dropped_color_out": n_dropped[0], "dropped_color_in": n_dropped[1],"homography_inliers": n_inl, "otsu_threshold": t, "n_boxes": len(boxes),
+    # Colour-change references: move-out masks live on the render and compare with the warped
+    # capture there; move-in masks live on the unwarped capture, so bring the render there.
+    Hcv_inv = _UNSHIFT @ np.linalg.inv(Hm) @ _SHIFT
+    render_in_cap = cv2.warpPerspective(render_rgb, Hcv_inv, (W, H), flags=cv2.INTER_LINEAR, borderValue=0)
+    valid_in_cap = cv2.warpPerspective(np.ones((H, W), np.uint8), Hcv_inv, (W, H), flags=cv2.INTER_NEAREST,
+                                       borderValue=0).astype(bool)
+    ref = ColorRef(render_b, warped_b, valid, blur(capture_rgb, p.blur_frac), blur(render_in_cap, p.blur_frac),
+                    valid_in_cap)
+    Hcv = _UNSHIFT @ Hm @ _SHIFT
+    parts = prompt_boxes(segmenter, boxes, seg_r, emb_r, seg_c, emb_c, Hm, ref, p, 0)
+    all_boxes, box_s_r, box_s_c = [boxes], [parts.scores_r], [parts.scores_c]
+    n_reprompt = 0
+    for _ in range(p.reprompt_rounds):
+        # Changed pixels no prompt explained yet: a contour that spans several objects gives a
+        # box on which the segmenter returns one of them; the rest get their own prompt.
+        explained = parts.explained_render(Hcv, H, W)
+        residual = residual_changes(change, explained, blur_kernel_size(W, p.blur_frac))
+        new = np.array([mask_box(c) for c in split_components(residual, p.min_area_frac)], np.float32).reshape(-1, 4)
+        # A prompt tried before gives the same answer again (e.g. a mask dropped as unchanged).
+        tried = np.concatenate(all_boxes)
+        if len(new) and len(tried):
+            new = new[box_iou(new, tried).max(1) < p.same_box_iou]
+        if not len(new):
+            break
+        offset = sum(len(b) for b in all_boxes)
+        more = prompt_boxes(segmenter, new, seg_r, emb_r, seg_c, emb_c, Hm, ref, p, offset)
+        more.drop_duplicates(parts, p.max_duplicate_overlap)
+        parts.extend(more)
+        all_boxes.append(new), box_s_r.append(more.scores_r), box_s_c.append(more.scores_c)
+        n_reprompt += len(new)
+    boxes = np.concatenate(all_boxes).astype(np.float32)
+    s_out, s_in = np.concatenate(box_s_r), np.concatenate(box_s_c)
+    mo, so, bo, mi, si, bi = parts.out_m, parts.out_s, parts.out_b, parts.in_m, parts.in_s, parts.in_b
+    n_dropped = parts.dropped
+    stats = {"dropped_color_out": n_dropped[0], "dropped_color_in": n_dropped[1], "homography_inliers": n_inl,
+             "otsu_threshold": t, "n_boxes": len(boxes), "n_reprompt_boxes": n_reprompt,
              "n_move_out": len(mo), "n_move_in": len(mi),
              "box_scores_render": s_out.tolist(), "box_scores_capture": s_in.tolist()}
     return ChangeResult(sim, valid, change, Hm, boxes, mo, so, bo, mi, si, bi, stats,
