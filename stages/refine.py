@@ -99,7 +99,7 @@ def ignore_masks(grids: dict, objects_cls: dict, cams, dilation_px: int) -> np.n
     params=RefineStageParams,
     inputs={
         "model": "train.model", "grids": "segment3d.grids", "gaussians": "segment3d.gaussians",
-        "objects": "classify.objects", "post_cameras": "localize.cameras", "post_images": "ingest.post_images",
+        "objects": "pair.objects", "post_cameras": "localize.cameras", "post_images": "ingest.post_images",
     },
     outputs={"objects": "table", "cameras": "table", "loss": "table", "stats": "json"},
     env=("torch_threads", "renderer"),
@@ -120,7 +120,7 @@ def refine(ctx: Ctx, params: RefineStageParams, model, grids, gaussians, objects
     try:
         objs = read_objects(objects)
     except ValueError as e:
-        raise InputError(f"classify.objects: {e}") from None
+        raise InputError(f"pair.objects: {e}") from None
     ids = [int(i) for i in objects.column("id").to_pylist()]
     cls = dict(zip(ids, [o.cls for o in objs]))
     dT0 = {i: o.dT for i, o in zip(ids, objs)}

@@ -2,7 +2,7 @@
 
 Inputs:
 
-- `classify.objects`: table ``id``, ``class``, ``dT`` (16 floats, row-major) — `gscd.change.classify.objects_table`.
+- `pair.objects` (classify's table after pairing): ``id``, ``class``, ``dT`` (16 floats, row-major) — `gscd.change.classify.objects_table`.
 - `segment3d.grids`: arrays ``o<id>.grid`` (Nx, Ny, Nz) uint8 and ``o<id>.box`` (2, 3) per
   object with a 3D mask (read by `stages.segment3d.read_grids`); an object whose 3D
   segmentation failed has no keys and is left out of the plan (logged).
@@ -26,7 +26,7 @@ import numpy as np
 from gscd.engine import Ctx, InputError, exporter, stage
 
 
-def read_objects(table, what: str = "classify.objects") -> list[dict]:
+def read_objects(table, what: str = "pair.objects") -> list[dict]:
     """-> [{"id": int, "cls": str, "dT": (4, 4) float64}] in table order."""
     missing = [c for c in ("id", "class", "dT") if c not in table.column_names]
     if missing:
@@ -100,7 +100,7 @@ def plan_objects(objects: list[dict], grids: dict, log=lambda msg: None) -> list
     name="reset_plan",
     version="1",
     params=ResetPlanStageParams,
-    inputs={"objects": "classify.objects", "grids": "segment3d.grids", "poses": "?refine.objects",
+    inputs={"objects": "pair.objects", "grids": "segment3d.grids", "poses": "?refine.objects",
             "normalization": "sfm.normalization"},
     outputs={"plan": "table"},
 )

@@ -79,7 +79,7 @@ def gt_regions(scene_path, names: list[str], size: tuple[int, int]) -> dict | No
     name="update",
     version="1",
     params=UpdateStageParams,
-    inputs={"model": "train.model", "objects": "classify.objects", "refined": "?refine.objects",
+    inputs={"model": "train.model", "objects": "pair.objects", "refined": "?refine.objects",
             "grids": "segment3d.grids", "gaussians": "segment3d.gaussians", "post_cameras": "localize.cameras",
             "refined_cameras": "?refine.cameras", "post_images": "ingest.post_images", "pre_cameras": "sfm.cameras",
             "scene": "scene"},

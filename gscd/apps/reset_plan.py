@@ -57,7 +57,7 @@ class ObjectChange:
     """One detected change, in the normalised frame (the stages' outputs)."""
 
     id: int
-    """Object id (row id of `classify.objects`)."""
+    """Object id (the `id` column of `pair.objects`)."""
     cls: str
     """Change class: 'moved', 'removed' or 'inserted'."""
     points: np.ndarray

@@ -73,7 +73,7 @@ def test_stage_uses_refined_poses_and_checks_inputs():
     np.testing.assert_allclose(dT[:3, 3], [0.05, 0, 0], atol=1e-12)  # 0.1 normalised units = 5 cm
     with pytest.raises(InputError, match="o0.box"):
         reset_plan(_ctx(), ResetPlanStageParams(), objects, {"o0.grid": grids["o0.grid"]}, None, norm)
-    with pytest.raises(InputError, match="classify.objects"):
+    with pytest.raises(InputError, match="pair.objects"):
         reset_plan(_ctx(), ResetPlanStageParams(), objects.drop_columns(["dT"]), grids, None, norm)
     with pytest.raises(InputError, match="normalization"):
         reset_plan(_ctx(), ResetPlanStageParams(), objects, grids, None, {"scale": 0})

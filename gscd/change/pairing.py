@@ -1,0 +1,333 @@
+"""Silhouette alignment of an object's 3D mask to move-in masks: pose changes without features.
+
+Why: classification (`gscd.change.classify`) finds a moved object only when its template
+features match the move-in features. Small, weakly textured or far objects give too few
+matches, so a moved object comes out twice: its old place as *removed* and its new place as
+*inserted*. Both halves carry a shape: the removed object's voxel grid (fused from many
+pre-change views) and the inserted object's move-in masks at the detection views. A rigid motion
+that makes the grid's projected silhouettes cover those masks is a pose change, and a good fit
+in every view at once is strong evidence that the two are one object moved.
+
+Search (`best_pose`): turns about the support-plane normal (objects are moved on a surface) in
+``yaw_steps`` steps, each with a translation descent of the silhouette score (median over views
+of the IoU of silhouette and mask) from the masks' centre. A few views' silhouettes fit many
+turns about equally well, so the candidates are ranked by appearance (`AppearanceScore`: the
+object's Gaussians rendered there against the captures), and the best is polished on it.
+
+Conventions: `gscd.cameras` (OpenCV axes, world-to-camera 4x4, +0.5 pixel centres).
+``X_new = dT @ X_old``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+
+@dataclass
+class AlignParams:
+    """Parameters of the silhouette alignment."""
+
+    yaw_steps: int = 24
+    """Rotations about the up axis tried from scratch (360 / yaw_steps degrees apart)."""
+    step_fractions: tuple[float, ...] = (0.2, 0.1, 0.05, 0.02)
+    """Translation steps of the descent, as fractions of the object's size (its node-box diagonal)."""
+    max_points: int = 4000
+    """Surface nodes of the grid projected per silhouette (a fixed random subset beyond this)."""
+    max_iterations: int = 20
+    """Descent passes per step size."""
+
+
+def rotation(axis: np.ndarray, angle: float) -> np.ndarray:
+    """(3, 3) rotation by ``angle`` radians about unit-normalised ``axis`` (Rodrigues)."""
+    a = np.asarray(axis, np.float64)
+    a = a / np.linalg.norm(a)
+    Kx = np.array([[0, -a[2], a[1]], [a[2], 0, -a[0]], [-a[1], a[0], 0]])
+    return np.eye(3) + np.sin(angle) * Kx + (1 - np.cos(angle)) * Kx @ Kx
+
+
+def up_axis(w2c: np.ndarray) -> np.ndarray:
+    """(C, 4, 4) world-to-camera -> (3,) unit world "up": the mean of the cameras' -y axes."""
+    w2c = np.asarray(w2c, np.float64).reshape(-1, 4, 4)
+    up = -w2c[:, 1, :3].sum(0)  # row 1 of R is the camera y axis in world coordinates
+    n = np.linalg.norm(up)
+    if n < 1e-9:
+        raise ValueError("up_axis: the cameras' up directions cancel out")
+    return up / n
+
+
+def surface_points(occupancy: np.ndarray, bbox_min: np.ndarray, spacing: np.ndarray, max_points: int,
+                   seed: int = 0) -> np.ndarray:
+    """(M, 3) world coordinates of occupied nodes with an empty 6-neighbour (the silhouette of a
+    solid is that of its surface), at most ``max_points`` of them (a fixed random subset)."""
+    from scipy.ndimage import binary_erosion
+
+    occ = np.asarray(occupancy, bool)
+    surf = occ & ~binary_erosion(occ, border_value=0)
+    idx = np.argwhere(surf)
+    if len(idx) > max_points:
+        idx = idx[np.random.default_rng(seed).choice(len(idx), max_points, replace=False)]
+    return np.asarray(bbox_min, np.float64) + idx * np.asarray(spacing, np.float64)
+
+
+def silhouette(points: np.ndarray, K: np.ndarray, w2c: np.ndarray, H: int, W: int, radius: int) -> np.ndarray:
+    """(H, W) bool footprint of (N, 3) world points, each a (2 radius + 1) square."""
+    pc = points @ w2c[:3, :3].T + w2c[:3, 3]
+    pc = pc[pc[:, 2] > 1e-6]
+    out = np.zeros((H, W), np.uint8)
+    if len(pc):
+        uv = pc[:, :2] / pc[:, 2:3] @ K[:2, :2].T + K[:2, 2]
+        c, r = np.floor(uv[:, 0]).astype(np.int64), np.floor(uv[:, 1]).astype(np.int64)
+        ok = (c >= 0) & (c < W) & (r >= 0) & (r < H)
+        out[r[ok], c[ok]] = 1
+        if radius > 0:
+            out = cv2.dilate(out, np.ones((2 * radius + 1, 2 * radius + 1), np.uint8))
+    return out.astype(bool)
+
+
+def footprint_radius(points: np.ndarray, spacing: float, K: np.ndarray, w2c: np.ndarray, n_points: int,
+                     n_surface: int) -> int:
+    """Square half-side (pixels) that closes the gaps between projected surface nodes: one node
+    spacing at the points' median depth, scaled up by sqrt(n_surface / n_points) for subsampling."""
+    z = np.median(points @ w2c[2, :3] + w2c[2, 3])
+    px = max(K[0, 0], K[1, 1]) * spacing / max(z, 1e-9) * np.sqrt(max(n_surface, 1) / max(n_points, 1))
+    return int(np.ceil(max(px - 1.0, 0.0) / 2))
+
+
+class SilhouetteScore:
+    """Median over views of IoU(silhouette of ``points`` moved by dT, mask).
+
+    Args: points (N, 3) in the frame the grid was built in; Ks (V, 3, 3), w2cs (V, 4, 4) the
+    views; masks (V, H, W) bool target masks; radii (V,) footprint half-sides.
+    """
+
+    def __init__(self, points, Ks, w2cs, masks, radii):
+        self.points = np.asarray(points, np.float64)
+        self.Ks, self.w2cs = np.asarray(Ks, np.float64), np.asarray(w2cs, np.float64)
+        self.masks = np.asarray(masks, bool)
+        self.radii = [int(r) for r in radii]
+        assert self.masks.ndim == 3 and len(self.masks) == len(self.Ks) == len(self.w2cs) == len(self.radii)
+        self.calls = 0
+
+    def per_view(self, dT: np.ndarray) -> np.ndarray:
+        """(V,) IoU per view."""
+        self.calls += 1
+        pts = self.points @ dT[:3, :3].T + dT[:3, 3]
+        H, W = self.masks.shape[1:]
+        out = np.zeros(len(self.masks))
+        for v in range(len(self.masks)):
+            s = silhouette(pts, self.Ks[v], self.w2cs[v], H, W, self.radii[v])
+            out[v] = (s & self.masks[v]).sum() / max((s | self.masks[v]).sum(), 1)
+        return out
+
+    def __call__(self, dT: np.ndarray) -> float:
+        return float(np.median(self.per_view(dT)))
+
+
+def _about(R: np.ndarray, c: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """dT rotating by R about point c, then translating by t: X -> R (X - c) + c + t."""
+    dT = np.eye(4)
+    dT[:3, :3] = R
+    dT[:3, 3] = c - R @ c + t
+    return dT
+
+
+def _descend(score: SilhouetteScore, R: np.ndarray, t: np.ndarray, c: np.ndarray, size: float, steps,
+             max_iter: int):
+    """Coordinate descent of the translation t (rotation R about c fixed), shrinking steps."""
+    best = score(_about(R, c, t))
+    for frac in steps:
+        step = frac * size
+        for _ in range(max_iter):
+            improved = False
+            for m in (a * s for a in np.eye(3) for s in (step, -step)):
+                val = score(_about(R, c, t + m))
+                if val > best + 1e-6:
+                    best, t, improved = val, t + m, True
+            if not improved:
+                break
+    return best, R, t
+
+
+def ray_center(masks: np.ndarray, Ks: np.ndarray, w2cs: np.ndarray) -> np.ndarray:
+    """(3,) least-squares closest point to the rays through the centroids of (V, H, W) masks
+    seen by cameras Ks (V, 3, 3), w2cs (V, 4, 4): where the object is, from its masks alone
+    (an inserted object's voted grid may be empty when its masks disagree). Needs V >= 2."""
+    A, b = np.zeros((3, 3)), np.zeros(3)
+    for m, K, w2c in zip(masks, Ks, w2cs):
+        ys, xs = np.nonzero(m)
+        if not len(xs):
+            continue
+        uv1 = np.array([xs.mean() + 0.5, ys.mean() + 0.5, 1.0])
+        R, t = w2c[:3, :3], w2c[:3, 3]
+        d = R.T @ np.linalg.solve(K, uv1)
+        d /= np.linalg.norm(d)
+        o = -R.T @ t
+        P = np.eye(3) - np.outer(d, d)
+        A += P
+        b += P @ o
+    if np.linalg.matrix_rank(A) < 3:
+        raise ValueError("ray_center: needs masks in at least two views with non-parallel rays")
+    return np.linalg.solve(A, b)
+
+
+def yaw_candidates(points: np.ndarray, target_center: np.ndarray, score: SilhouetteScore, up: np.ndarray,
+                   params: AlignParams = AlignParams()) -> list[tuple[np.ndarray, float]]:
+    """One pose change per yaw about ``up`` (``params.yaw_steps`` of them), its translation
+    descended on the silhouette score at every step size. Silhouettes from a few views fit many
+    yaws about equally well (a box's faces look alike in outline), so the caller ranks these by
+    appearance. Returns [(dT (4, 4), silhouette score)] in yaw order."""
+    pts = np.asarray(points, np.float64)
+    c = pts.mean(0)
+    size = float(np.linalg.norm(pts.max(0) - pts.min(0)))
+    assert size > 0, "yaw_candidates: degenerate point set"
+    out = []
+    for k in range(params.yaw_steps):
+        R = rotation(up, 2 * np.pi * k / params.yaw_steps)
+        val, R, t = _descend(score, R, np.asarray(target_center, np.float64) - c, c, size, params.step_fractions,
+                             params.max_iterations)
+        out.append((_about(R, c, t), float(val)))
+    return out
+
+
+class AppearanceScore:
+    """How much better an object placed by dT explains the captures inside its move-in masks
+    than the pre-change model without it: err(with) / err(without), mean absolute RGB error over
+    the mask pixels the placed object covers (alpha > 0.5), pooled over the views. About 0.4-0.5
+    for the right object at the right pose, 0.8-1.0 for another object or a wrong pose.
+
+    Args:
+        render_fn: dT (4, 4) -> (rgb (V, H, W, 3) float 0-255 on black, alpha (V, H, W)) of the
+            object's Gaussians moved by dT at the views.
+        base: (V, H, W, 3) float renders of the model without the object; captures likewise;
+            masks (V, H, W) bool move-in masks.
+    """
+
+    def __init__(self, render_fn, base, captures, masks):
+        self.render_fn = render_fn
+        self.base = np.asarray(base, np.float32)
+        self.captures = np.asarray(captures, np.float32)
+        self.masks = np.asarray(masks, bool)
+        assert self.base.shape == self.captures.shape and self.base.shape[:3] == self.masks.shape
+        self.err_base = np.abs(self.base - self.captures).mean(-1)
+
+    def __call__(self, dT: np.ndarray) -> float:
+        rgb, alpha = self.render_fn(dT)
+        comp = rgb + (1 - alpha[..., None]) * self.base
+        sel = self.masks & (alpha > 0.5)
+        if sel.sum() == 0:
+            return float("inf")
+        err = np.abs(comp - self.captures).mean(-1)
+        return float(err[sel].mean() / max(self.err_base[sel].mean(), 1e-6))
+
+
+@dataclass
+class PairParams:
+    """When a removed and an inserted object are one object moved."""
+
+    min_silhouette_iou: float = 0.5
+    """The pose must give a median silhouette IoU with the move-in masks of at least this."""
+    max_appearance_ratio: float = 0.65
+    """... and explain the captures inside them this much better than the model without it
+    (`AppearanceScore`; measured on mix seed 1: right object and pose 0.46, others 0.81-1.02)."""
+    polish_steps: tuple[tuple[float, float], ...] = ((0.04, 4.0), (0.02, 2.0), (0.01, 1.0))
+    """Appearance descent from the best yaw candidate: (translation step as a fraction of the
+    object's size, turn step in degrees) per stage (the refine stage polishes further)."""
+    align: AlignParams = None  # type: ignore[assignment]
+    """Search parameters (default AlignParams())."""
+
+    def __post_init__(self):
+        if self.align is None:
+            self.align = AlignParams()
+
+
+@dataclass
+class PairResult:
+    """The best pose of one removed / inserted pair."""
+
+    removed: int
+    inserted: int
+    dT: np.ndarray
+    silhouette: float
+    appearance: float
+    accepted: bool = False
+
+
+def best_pose(points, target_center, silhouette_score: SilhouetteScore, appearance_score, up,
+              params: PairParams) -> tuple[np.ndarray, float, float]:
+    """The yaw candidate with the lowest appearance ratio among those whose silhouette score is
+    at least ``params.min_silhouette_iou`` (all of them if none is). Returns (dT, sil, app)."""
+    cands = yaw_candidates(points, target_center, silhouette_score, up, params.align)
+    ok = [c for c in cands if c[1] >= params.min_silhouette_iou] or cands
+    scored = [(appearance_score(dT), dT, s) for dT, s in ok]
+    app, dT, sil = min(scored, key=lambda x: x[0])
+    dT, app = polish(appearance_score, dT, app, np.asarray(points, np.float64), up, params.polish_steps)
+    return dT, float(silhouette_score(dT)), float(app)
+
+
+def polish(appearance_score, dT: np.ndarray, value: float, points: np.ndarray, up: np.ndarray,
+           steps: tuple[tuple[float, float], ...]) -> tuple[np.ndarray, float]:
+    """Coordinate descent of the appearance ratio from dT: translations along the world axes by
+    a fraction of the object's size and turns about ``up`` through its moved centre, one
+    (fraction, degrees) pair per step size. Returns (dT, ratio)."""
+    size = float(np.linalg.norm(points.max(0) - points.min(0)))
+    c_old = points.mean(0)
+    for frac, deg in steps:
+        improved = True
+        while improved:
+            improved = False
+            c = dT[:3, :3] @ c_old + dT[:3, 3]
+            moves = [_about(np.eye(3), c, a * s * frac * size) for a in np.eye(3) for s in (1, -1)]
+            moves += [_about(rotation(up, np.radians(s * deg)), c, np.zeros(3)) for s in (1, -1)]
+            for m in moves:
+                cand = m @ dT
+                val = appearance_score(cand)
+                if val < value - 1e-4:
+                    dT, value, improved = cand, val, True
+                    break
+    return dT, value
+
+
+def greedy_pairs(results: list[PairResult], params: PairParams) -> list[PairResult]:
+    """Accept pairs that pass both tests, best appearance first, each object at most once."""
+    used_r, used_i = set(), set()
+    for r in sorted(results, key=lambda r: r.appearance):
+        if (r.silhouette >= params.min_silhouette_iou and r.appearance <= params.max_appearance_ratio
+                and r.removed not in used_r and r.inserted not in used_i):
+            r.accepted = True
+            used_r.add(r.removed)
+            used_i.add(r.inserted)
+    return results
+
+
+def support_normal(points: np.ndarray, up_hint: np.ndarray, max_angle_deg: float = 30.0, iterations: int = 500,
+                   rel_tolerance: float = 0.01, seed: int = 0) -> np.ndarray:
+    """(3,) unit normal of the dominant plane of (N, 3) scene points among planes within
+    ``max_angle_deg`` of ``up_hint``, oriented along it: the surface objects are moved on.
+    RANSAC on 3-point samples; inlier distance ``rel_tolerance`` times the points' spread.
+    Falls back to ``up_hint`` (normalised) when fewer than 3 points or no plane qualifies."""
+    hint = np.asarray(up_hint, np.float64) / np.linalg.norm(up_hint)
+    X = np.asarray(points, np.float64).reshape(-1, 3)
+    if len(X) < 3:
+        return hint
+    tol = rel_tolerance * float(np.linalg.norm(X.std(0)))
+    cos_max = np.cos(np.radians(max_angle_deg))
+    rng = np.random.default_rng(seed)
+    best_n, best_count = None, 0
+    for _ in range(iterations):
+        s = X[rng.choice(len(X), 3, replace=False)]
+        n = np.cross(s[1] - s[0], s[2] - s[0])
+        norm = np.linalg.norm(n)
+        if norm < 1e-12:
+            continue
+        n /= norm
+        if n @ hint < 0:
+            n = -n
+        if n @ hint < cos_max:
+            continue
+        count = int((np.abs((X - s[0]) @ n) < tol).sum())
+        if count > best_count:
+            best_n, best_count = n, count
+    return hint if best_n is None else best_n

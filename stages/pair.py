@@ -1,0 +1,209 @@
+"""Stage `pair`: a removed and an inserted object that are one object moved become one moved object.
+
+Classification calls an object moved only when its template features match the move-in
+features; a small or weakly textured object that moved comes out as *removed* at its old place
+and *inserted* at its new one. Here each such pair is tested by shape and appearance
+(`gscd.change.pairing`): the removed object's voxel grid is turned about the support-plane
+normal and slid until its silhouettes cover the inserted object's move-in masks, and its
+Gaussians, moved there, must explain the captures inside those masks much better than the model
+without them. An accepted pair becomes a moved object (the removed row, with the pose change
+found and the inserted row's move-in group); the inserted row goes. The 3DGS-CD paper has no
+such step (method notes step 6): ``enabled = false`` passes classify's table through unchanged.
+
+Outputs: ``objects`` (the `gscd.objects` schema of `classify.objects`, ids kept), ``pairs`` (one
+row per pair tried), ``stats``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from gscd.engine import Ctx, InputError, stage
+
+
+@dataclass
+class PairStageParams:
+    enabled: bool = True
+    """Test removed / inserted pairs (False: classify's objects pass through, as the authors)."""
+    min_silhouette_iou: float = 0.5
+    """Median IoU of the moved grid's silhouettes with the inserted object's move-in masks."""
+    max_appearance_ratio: float = 0.65
+    """Mask-pixel colour error with the moved object over the error without it (lower = better
+    explained). Measured on mix seed 1: the right object at the right pose 0.46-0.53, another
+    object or pose 0.78-0.93."""
+    yaw_steps: int = 24
+    """Turns about the support-plane normal tried from scratch."""
+    max_points: int = 4000
+    """Surface nodes of a grid projected per silhouette."""
+    backend: str = "auto"
+    """Renderer backend (gscd.splat.render.rasterize)."""
+
+
+@stage(
+    name="pair",
+    version="1",
+    params=PairStageParams,
+    inputs={
+        "objects": "classify.objects", "grids": "segment3d.grids", "gaussians": "segment3d.gaussians",
+        "move_in_groups": "associate.move_in_groups", "move_in": "change2d.move_in", "masks": "change2d.masks",
+        "post_cameras": "localize.cameras", "post_images": "ingest.post_images", "model": "train.model",
+        "pre_cameras": "sfm.cameras", "points": "sfm.points",
+    },
+    outputs={"objects": "table", "pairs": "table", "stats": "json"},
+    env=("torch_threads", "renderer"),
+)
+def pair(ctx: Ctx, params: PairStageParams, objects, grids, gaussians, move_in_groups, move_in, masks,
+         post_cameras, post_images, model, pre_cameras, points) -> dict:
+    import pyarrow as pa
+
+    from gscd.cameras import CameraSet
+    from gscd.change import pairing as pg
+    from gscd.change.classify import ChangedObject, objects_table, read_objects
+    from gscd.runtime import configure_threads
+    from stages.associate import masks_per_view
+    from stages.segment3d import read_grids
+
+    configure_threads(import_torch=True)
+    if not 0 < params.min_silhouette_iou <= 1 or params.max_appearance_ratio <= 0:
+        raise InputError(f"pair: min_silhouette_iou {params.min_silhouette_iou} must be in (0, 1] and "
+                         f"max_appearance_ratio {params.max_appearance_ratio} > 0")
+    if params.yaw_steps < 1 or params.max_points < 8:
+        raise InputError(f"pair: yaw_steps {params.yaw_steps} must be >= 1 and max_points {params.max_points} >= 8")
+    try:
+        objs = read_objects(objects)
+    except ValueError as e:
+        raise InputError(f"classify.objects: {e}") from None
+    ids = [int(i) for i in objects.column("id").to_pylist()]
+    removed = [k for k, o in enumerate(objs) if o.cls == "removed" and f"o{ids[k]}" in gaussians]
+    inserted = [k for k, o in enumerate(objs) if o.cls == "inserted"]
+    results = []
+    if params.enabled and removed and inserted:
+        cams = CameraSet.from_table(post_cameras)
+        det = [k for k, s in enumerate(cams.split) if s == "det"]
+        if len(post_images) != len(cams):
+            raise InputError(f"ingest.post_images has {len(post_images)} frames, localize.cameras {len(cams)} rows")
+        per_view = masks_per_view(move_in, masks, "move_in", len(det))
+        gr = read_grids(grids, ids)
+        pre = CameraSet.from_table(pre_cameras)
+        xyz = np.stack([points.column(c).to_numpy() for c in "xyz"], 1).astype(np.float64)
+        up = pg.support_normal(xyz, pg.up_axis(pre.w2c[pre.has_pose]))
+        scene = _Scene(model, cams, det, post_images, params.backend)
+        lib = pg.PairParams(params.min_silhouette_iou, params.max_appearance_ratio,
+                            align=pg.AlignParams(yaw_steps=params.yaw_steps, max_points=params.max_points))
+        for kr in ctx.progress(removed, total=len(removed), desc="pair"):
+            if ids[kr] not in gr:
+                continue
+            g = gr[ids[kr]]
+            surf = pg.surface_points(g.occupancy, g.bbox_min, g.spacing, 10**9)
+            pts = pg.surface_points(g.occupancy, g.bbox_min, g.spacing, params.max_points)
+            obj = scene.object_gaussians(np.asarray(gaussians[f"o{ids[kr]}"], np.int64))
+            for ki in inserted:
+                gid = objs[ki].move_in_group
+                if f"g{gid}.views" not in move_in_groups:
+                    raise InputError(f"associate.move_in_groups: no g{gid}.views for inserted object {ids[ki]}")
+                views = np.asarray(move_in_groups[f"g{gid}.views"]).astype(int)
+                midx = np.asarray(move_in_groups[f"g{gid}.mask_index"]).astype(int)
+                if len(views) < 1 or len(pts) == 0:
+                    continue
+                ms = np.stack([per_view[v][j] > 0 for v, j in zip(views, midx)])
+                Ks, w2cs = cams.K[[det[v] for v in views]], cams.w2c[[det[v] for v in views]]
+                radii = [pg.footprint_radius(pts, g.spacing.max(), K, w, len(pts), len(surf)) for K, w in zip(Ks, w2cs)]
+                sil = pg.SilhouetteScore(pts, Ks, w2cs, ms, radii)
+                try:
+                    center = pg.ray_center(ms, Ks, w2cs) if len(views) >= 2 else _one_view_center(pts, ms[0], Ks[0], w2cs[0])
+                except ValueError:
+                    continue
+                app = scene.appearance(obj, np.asarray(gaussians[f"o{ids[kr]}"], np.int64), views, ms)
+                dT, s, a = pg.best_pose(pts, center, sil, app, up, lib)
+                results.append(pg.PairResult(kr, ki, dT, s, a))
+                ctx.log(f"removed {ids[kr]} + inserted {ids[ki]}: silhouette IoU {s:.3f}, appearance ratio {a:.3f}")
+        pg.greedy_pairs(results, lib)
+
+    out = list(objs)
+    drop = set()
+    for r in results:
+        if r.accepted:
+            o, i = objs[r.removed], objs[r.inserted]
+            out[r.removed] = ChangedObject("moved", r.dT, 0, sorted(set(o.views) | set(i.views)), o.template,
+                                           i.move_in_group, -1)
+            drop.add(r.inserted)
+            ctx.log(f"objects {ids[r.removed]} (removed) and {ids[r.inserted]} (inserted): one object, moved")
+    keep = [k for k in range(len(out)) if k not in drop]
+    table = objects_table([out[k] for k in keep])
+    table = table.set_column(0, "id", pa.array([ids[k] for k in keep], pa.int64()))
+    pairs = pa.table({
+        "removed": pa.array([ids[r.removed] for r in results], pa.int64()),
+        "inserted": pa.array([ids[r.inserted] for r in results], pa.int64()),
+        "silhouette_iou": pa.array([r.silhouette for r in results], pa.float64()),
+        "appearance_ratio": pa.array([r.appearance for r in results], pa.float64()),
+        "accepted": pa.array([r.accepted for r in results], pa.bool_()),
+        "dT": pa.FixedSizeListArray.from_arrays(
+            pa.array(np.stack([r.dT for r in results]).reshape(-1) if results else np.zeros(0), pa.float64()), 16),
+    })
+    return {"objects": table, "pairs": pairs,
+            "stats": {"enabled": params.enabled, "tried": len(results), "accepted": int(sum(r.accepted for r in results))}}
+
+
+def _one_view_center(points, mask, K, w2c):
+    """With one view, the new centre is on the mask centroid's ray at the object's old depth."""
+    ys, xs = np.nonzero(mask)
+    if not len(xs):
+        raise ValueError("empty mask")
+    z = float(np.median(points @ w2c[2, :3] + w2c[2, 3]))
+    xc = np.linalg.solve(K, [xs.mean() + 0.5, ys.mean() + 0.5, 1.0]) * z
+    return w2c[:3, :3].T @ (xc - w2c[:3, 3])
+
+
+class _Scene:
+    """Renders for the appearance test: the model without an object, and the object alone."""
+
+    def __init__(self, model, cams, det, post_images, backend):
+        from gscd.splat.model import Gaussians
+
+        self.g = Gaussians.from_arrays(model)
+        self.cams, self.det, self.backend = cams, det, backend
+        self.images = post_images
+        self.W, self.H = int(cams.width[det[0]]), int(cams.height[det[0]])
+
+    def object_gaussians(self, idx):
+        import torch
+
+        from gscd.splat.model import Gaussians
+
+        t = torch.from_numpy(idx)
+        g = self.g
+        return Gaussians(g.means[t], g.quats[t], g.log_scales[t], g.logit_opacities[t], g.sh[t])
+
+    def _render(self, g, views):
+        import torch
+
+        from gscd.splat.model import render
+
+        f = [self.det[v] for v in views]
+        with torch.no_grad():
+            out, alpha, _ = render(g, torch.as_tensor(self.cams.w2c[f], dtype=torch.float32),
+                                   torch.as_tensor(self.cams.K[f], dtype=torch.float32), self.W, self.H,
+                                   backgrounds=torch.zeros(len(f), 3), render_mode="RGB", backend=self.backend)
+        return out[..., :3].clamp(0, 1).numpy() * 255.0, alpha[..., 0].numpy()
+
+    def appearance(self, obj, idx, views, masks):
+        import torch
+
+        from gscd.change.pairing import AppearanceScore
+        from gscd.change.refine import move_gaussians
+        from gscd.splat.model import Gaussians
+
+        keep = np.ones(len(self.g), bool)
+        keep[idx] = False
+        t = torch.from_numpy(np.flatnonzero(keep))
+        g = self.g
+        base, _ = self._render(Gaussians(g.means[t], g.quats[t], g.log_scales[t], g.logit_opacities[t], g.sh[t]), views)
+        caps = np.stack([np.asarray(self.images[self.det[v]]) for v in views]).astype(np.float32)
+        everything = [torch.ones(len(obj), dtype=torch.bool)]
+
+        def render_fn(dT):
+            return self._render(move_gaussians(obj, everything, torch.as_tensor(dT[None], dtype=torch.float32)), views)
+
+        return AppearanceScore(render_fn, base, caps, masks)

@@ -1,0 +1,130 @@
+"""The `pair` stage on a small Gaussian scene with a known move: a box of Gaussians, classified as
+removed at its old place and inserted at its new one, is found to be one moved object."""
+
+import numpy as np
+import pyarrow as pa
+import pytest
+import torch
+
+from cd2_geometry import look_at_w2c, orbit_cameras
+from gscd.cameras import CameraSet, make_K
+from gscd.change.classify import ChangedObject, objects_table
+from gscd.change.metrics import pose_error
+from gscd.change.pairing import rotation
+from gscd.change.voxels import expand_box, grid_nodes
+from gscd.splat.model import Gaussians, render, rgb_to_sh_dc
+
+torch.set_num_threads(1)
+W, H = 96, 72
+LO, HI = np.array([-0.15, -0.075, 0.0]), np.array([0.15, 0.075, 0.2])
+
+
+class _Ctx:
+    def progress(self, it, total=None, desc=""):
+        return it
+
+    def log(self, msg):
+        pass
+
+
+def _box_surface(n_side=7):
+    u = np.linspace(0, 1, n_side)
+    pts = []
+    for a in range(3):
+        for side in (0, 1):
+            b, c = [i for i in range(3) if i != a]
+            uu, vv = np.meshgrid(u, u)
+            p = np.zeros((uu.size, 3))
+            p[:, a] = LO[a] if side == 0 else HI[a]
+            p[:, b] = LO[b] + uu.ravel() * (HI[b] - LO[b])
+            p[:, c] = LO[c] + vv.ravel() * (HI[c] - LO[c])
+            pts.append(p)
+    return np.unique(np.round(np.concatenate(pts), 6), axis=0)
+
+
+def _gaussians(means, scale, rgb):
+    N = len(means)
+    return Gaussians(torch.tensor(means, dtype=torch.float32), torch.tensor(np.tile([1.0, 0, 0, 0], (N, 1)), dtype=torch.float32),
+                     torch.full((N, 3), float(np.log(scale))), torch.full((N,), 4.0),
+                     rgb_to_sh_dc(torch.tensor(rgb, dtype=torch.float32))[:, None, :])
+
+
+def _cat(a, b):
+    return Gaussians(*(torch.cat([getattr(a, k), getattr(b, k)]) for k in ("means", "quats", "log_scales", "logit_opacities", "sh")))
+
+
+def _render(g, w2cs, Ks):
+    with torch.no_grad():
+        out, alpha, _ = render(g, torch.tensor(w2cs, dtype=torch.float32), torch.tensor(Ks, dtype=torch.float32), W, H,
+                               backgrounds=torch.zeros(len(w2cs), 3), backend="torch")
+    return out[..., :3].clamp(0, 1).numpy(), alpha[..., 0].numpy()
+
+
+def _inputs(same_object=True):
+    rng = np.random.default_rng(0)
+    gx, gy = np.meshgrid(np.linspace(-1, 1, 18), np.linspace(-1, 1, 18))
+    floor = np.stack([gx.ravel(), gy.ravel(), np.zeros(gx.size)], 1)
+    box = _box_surface()
+    g_floor = _gaussians(floor, 0.07, rng.uniform(0.1, 0.9, (len(floor), 3)))
+    box_rgb = rng.uniform(0.0, 1.0, (len(box), 3))
+    g_box = _gaussians(box, 0.025, box_rgb)
+    model = _cat(g_floor, g_box)
+    dT = np.eye(4)
+    dT[:3, :3] = rotation([0, 0, 1], np.radians(40.0))
+    dT[:3, 3] = [0.45, -0.3, 0.0]
+    new_rgb = box_rgb if same_object else rng.uniform(0.0, 1.0, (len(box), 3))
+    moved_box = _gaussians(box @ dT[:3, :3].T + dT[:3, 3], 0.025, new_rgb)
+    # Three detection views around the new place, one evaluation view.
+    eyes = [(1.5, -0.5, 1.0), (0.2, -1.5, 1.1), (0.9, 0.8, 1.0), (-0.5, -1.0, 1.2)]
+    w2cs = np.stack([look_at_w2c(e, dT[:3, 3] + [0, 0, 0.1]) for e in eyes])
+    Ks = np.repeat(make_K(80.0, 80.0, W / 2, H / 2)[None], len(eyes), 0)
+    post_rgb, _ = _render(_cat(g_floor, moved_box), w2cs, Ks)
+    _, alpha = _render(moved_box, w2cs, Ks)
+    post = np.round(post_rgb * 255).astype(np.uint8)
+    cams = CameraSet([f"rgb_new/frame_{i:05d}.png" for i in range(4)], [W] * 4, [H] * 4, list(Ks), list(w2cs),
+                     [True] * 4, split=["det", "det", "det", "eval"])
+    move_in = (alpha[:3] > 0.5).astype(np.uint8)
+    masks = pa.table({"index": [0, 1, 2], "view": [0, 1, 2], "kind": ["move_in"] * 3})
+    objects = objects_table([ChangedObject("removed", np.eye(4), 0, [0, 1, 2], 0, -1, -1),
+                             ChangedObject("inserted", np.eye(4), 0, [0, 1, 2], -1, 0, -1)])
+    blo, bhi = expand_box(LO, HI, 1.8)
+    nodes = grid_nodes(blo, bhi, 30)
+    grids = {"o0.grid": np.all((nodes >= LO) & (nodes <= HI), -1).astype(np.uint8), "o0.box": np.stack([blo, bhi])}
+    pre_K, pre_w2c = orbit_cameras(8, 1.8, [1.0], W=W, H=H)
+    pre = CameraSet([f"rgb/{i}.png" for i in range(8)], [W] * 8, [H] * 8, list(pre_K), list(pre_w2c), [True] * 8)
+    points = pa.table({"x": floor[:, 0], "y": floor[:, 1], "z": floor[:, 2]})
+    return dict(objects=objects, grids=grids, gaussians={"o0": np.arange(len(floor), len(floor) + len(box))},
+                move_in_groups={"g0.views": np.array([0, 1, 2]), "g0.mask_index": np.array([0, 0, 0])},
+                move_in=move_in, masks=masks, post_cameras=cams.to_table(), post_images=post,
+                model=model.to_arrays(), pre_cameras=pre.to_table(), points=points), dT
+
+
+@pytest.mark.parametrize("same_object", [True, False])
+def test_pair_stage_joins_a_removed_and_an_inserted_object_only_when_it_is_the_same(same_object):
+    from stages.pair import PairStageParams, pair
+
+    inputs, dT_true = _inputs(same_object)
+    out = pair(_Ctx(), PairStageParams(), **inputs)
+    t, pairs = out["objects"].to_pydict(), out["pairs"].to_pydict()
+    assert len(pairs["removed"]) == 1 and out["stats"]["tried"] == 1
+    if not same_object:
+        # Same shape, other colours: the silhouettes fit, the appearance does not.
+        assert pairs["silhouette_iou"][0] > 0.5 and pairs["appearance_ratio"][0] > 0.65
+        assert t["class"] == ["removed", "inserted"] and t["id"] == [0, 1]
+        return
+    assert pairs["accepted"] == [True] and pairs["appearance_ratio"][0] < 0.5
+    assert t["id"] == [0] and t["class"] == ["moved"] and t["move_in_group"] == [0]
+    dT = np.asarray(t["dT"][0]).reshape(4, 4)
+    # The box's shape is symmetric under a half turn about z: compare with both.
+    flip = np.eye(4)
+    flip[:3, :3] = rotation([0, 0, 1], np.pi)
+    e = min((pose_error(dT, dT_true @ f, (LO + HI) / 2) for f in (np.eye(4), flip)), key=lambda e: e.rotation_deg)
+    assert e.rotation_deg < 4.0 and e.center_displacement < 0.02, e
+
+
+def test_pair_stage_passes_objects_through_when_disabled():
+    from stages.pair import PairStageParams, pair
+
+    inputs, _ = _inputs()
+    out = pair(_Ctx(), PairStageParams(enabled=False), **inputs)
+    assert out["objects"].to_pydict()["class"] == ["removed", "inserted"] and out["stats"]["tried"] == 0

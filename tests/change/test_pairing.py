@@ -1,0 +1,135 @@
+import numpy as np
+import pytest
+from scipy.spatial import ConvexHull
+
+from cd2_geometry import box_corners, orbit_cameras
+from gscd.change import pairing as pg
+from gscd.change.voxels import expand_box, grid_nodes
+
+W, H = 96, 72
+LO, HI = np.array([-0.2, -0.1, 0.0]), np.array([0.2, 0.1, 0.1])  # a 0.4 x 0.2 x 0.1 box on z = 0
+
+
+def _hull_mask(points, K, w2c):
+    Xc = points @ w2c[:3, :3].T + w2c[:3, 3]
+    uv = Xc[:, :2] / Xc[:, 2:] * [K[0, 0], K[1, 1]] + [K[0, 2], K[1, 2]]
+    eq = ConvexHull(uv).equations
+    u, v = np.meshgrid(np.arange(W) + 0.5, np.arange(H) + 0.5)
+    p = np.stack([u.ravel(), v.ravel()], 1)
+    return np.all(p @ eq[:, :2].T + eq[:, 2] <= 1e-9, axis=1).reshape(H, W)
+
+
+def _box_points(res=40):
+    blo, bhi = expand_box(LO, HI, 1.8)
+    nodes = grid_nodes(blo, bhi, res)
+    occ = np.all((nodes >= LO) & (nodes <= HI), axis=-1)
+    spacing = (bhi - blo) / (res - 1)
+    return pg.surface_points(occ, blo, spacing, 3000), spacing.max(), int(occ.sum())
+
+
+def _dT(yaw_deg, t):
+    dT = np.eye(4)
+    dT[:3, :3] = pg.rotation([0, 0, 1], np.radians(yaw_deg))
+    dT[:3, 3] = t
+    return dT
+
+
+def _setup(dT_true, target_lo=LO, target_hi=HI):
+    Ks, w2cs = orbit_cameras(4, 1.6, [1.0], target=dT_true[:3, 3], W=W, H=H, f=70.0)
+    corners = box_corners(target_lo, target_hi) @ dT_true[:3, :3].T + dT_true[:3, 3]
+    masks = np.stack([_hull_mask(corners, K, w) for K, w in zip(Ks, w2cs)])
+    pts, spacing, _ = _box_points()
+    radii = [pg.footprint_radius(pts, spacing, K, w, len(pts), len(pts)) for K, w in zip(Ks, w2cs)]
+    return Ks, w2cs, masks, pts, pg.SilhouetteScore(pts, Ks, w2cs, masks, radii)
+
+
+def test_up_axis_of_upright_cameras_is_world_z():
+    _, w2cs = orbit_cameras(6, 2.0, [0.5, 1.5])
+    np.testing.assert_allclose(pg.up_axis(w2cs), [0, 0, 1], atol=1e-9)
+
+
+def test_ray_center_finds_the_object_from_its_masks():
+    dT = _dT(0, [0.3, -0.2, 0.0])
+    Ks, w2cs, masks, _, _ = _setup(dT)
+    c = pg.ray_center(masks, Ks, w2cs)
+    # The masks' centroids are the projections of (about) the box centre.
+    assert np.linalg.norm(c - (dT[:3, 3] + (LO + HI) / 2)) < 0.03
+    with pytest.raises(ValueError, match="two views"):
+        pg.ray_center(masks[:1], Ks[:1], w2cs[:1])
+
+
+def test_silhouette_alignment_recovers_a_moved_box():
+    dT = _dT(50.0, [0.35, -0.25, 0.0])
+    Ks, w2cs, masks, pts, score = _setup(dT)
+    c = pg.ray_center(masks, Ks, w2cs) + [0.04, -0.03, 0.02]  # a rough guess of the new centre
+    cands = pg.yaw_candidates(pts, c, score, pg.up_axis(w2cs))
+    assert len(cands) == pg.AlignParams().yaw_steps
+    est, val = max(cands, key=lambda c: c[1])
+    assert val > 0.8
+    # The box is symmetric under a half turn: compare corner sets, not matrices.
+    true_c = box_corners(LO, HI) @ dT[:3, :3].T + dT[:3, 3]
+    est_c = box_corners(LO, HI) @ est[:3, :3].T + est[:3, 3]
+    err = np.linalg.norm(true_c[:, None] - est_c[None], axis=-1).min(1)
+    # 1 px is 2.7 cm here and the yaws are 15 deg apart: the fit is coarse (appearance and the
+    # refine stage polish it).
+    assert err.max() < 0.05, err
+
+
+def test_silhouette_alignment_of_a_different_shape_scores_low():
+    # The masks show a 0.2 x 0.2 x 0.3 tower, the grid is the flat box: no pose explains them.
+    dT = _dT(0.0, [0.3, -0.2, 0.0])
+    Ks, w2cs, masks, pts, score = _setup(dT, np.array([-0.1, -0.1, 0.0]), np.array([0.1, 0.1, 0.3]))
+    cands = pg.yaw_candidates(pts, pg.ray_center(masks, Ks, w2cs), score, pg.up_axis(w2cs))
+    assert max(v for _, v in cands) < 0.6
+
+
+def test_support_normal_finds_the_table_not_a_wall():
+    rng = np.random.default_rng(0)
+    table = np.c_[rng.uniform(-1, 1, (400, 2)), np.zeros(400)]           # z = 0 plane
+    wall = np.c_[rng.uniform(-1, 1, 600), np.full(600, 1.5), rng.uniform(0, 2, 600)]  # bigger, vertical
+    n = pg.support_normal(np.r_[table, wall], up_hint=[0.2, 0.0, 1.0])
+    np.testing.assert_allclose(n, [0, 0, 1], atol=1e-6)
+    # No plane near the hint: the hint itself.
+    np.testing.assert_allclose(pg.support_normal(wall, [0, 0, 2.0]), [0, 0, 1])
+
+
+def _toy_appearance(true_dT, colour=200.0, base_colour=40.0):
+    """One view: the object is a 10 x 10 px square, its left half ``colour``, its right half
+    100; its place follows dT's x translation."""
+    Hh, Ww = 20, 40
+    cap = np.full((1, Hh, Ww, 3), base_colour, np.float32)
+    x0 = int(round(true_dT[0, 3]))
+    cap[0, 5:15, x0:x0 + 5], cap[0, 5:15, x0 + 5:x0 + 10] = colour, 100.0
+    masks = np.zeros((1, Hh, Ww), bool)
+    masks[0, 5:15, x0:x0 + 10] = True
+    base = np.full((1, Hh, Ww, 3), base_colour, np.float32)
+
+    def render_fn(dT, c=colour):
+        rgb, alpha = np.zeros((1, Hh, Ww, 3), np.float32), np.zeros((1, Hh, Ww), np.float32)
+        x = int(round(dT[0, 3]))
+        rgb[0, 5:15, x:x + 5], rgb[0, 5:15, x + 5:x + 10], alpha[0, 5:15, x:x + 10] = c, 100.0, 1.0
+        return rgb, alpha
+
+    return render_fn, base, cap, masks
+
+
+def test_appearance_ratio_is_low_only_for_the_right_object_at_the_right_place():
+    render_fn, base, cap, masks = _toy_appearance(_dT(0, [20, 0, 0]))
+    score = pg.AppearanceScore(render_fn, base, cap, masks)
+    assert score(_dT(0, [20, 0, 0])) == pytest.approx(0.0)
+    # Shifted by half its width: its left half lies on the capture's right half (error 100,
+    # against 60 without the object there).
+    assert score(_dT(0, [25, 0, 0])) == pytest.approx(100 / 60)
+    assert score(_dT(0, [0, 0, 0])) == float("inf")               # nowhere near the mask
+    other = pg.AppearanceScore(lambda dT: render_fn(dT, c=120.0), base, cap, masks)
+    # Another object (left half 120): error 80 on half the pixels, against 160 / 60 without it.
+    assert other(_dT(0, [20, 0, 0])) == pytest.approx((80 * 50) / (160 * 50 + 60 * 50))
+
+
+def test_greedy_pairs_uses_each_object_once_and_needs_both_tests():
+    P = pg.PairParams(min_silhouette_iou=0.5, max_appearance_ratio=0.65)
+    eye = np.eye(4)
+    res = pg.greedy_pairs([pg.PairResult(0, 5, eye, 0.8, 0.50), pg.PairResult(0, 6, eye, 0.9, 0.40),
+                           pg.PairResult(1, 6, eye, 0.8, 0.45), pg.PairResult(1, 5, eye, 0.3, 0.30),
+                           pg.PairResult(2, 7, eye, 0.9, 0.70)], P)
+    assert [(r.removed, r.inserted) for r in res if r.accepted] == [(0, 6)]
