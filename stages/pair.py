@@ -10,8 +10,11 @@ without them. An accepted pair becomes a moved object (the removed row, with the
 found and the inserted row's move-in group); the inserted row goes. The 3DGS-CD paper has no
 such step (method notes step 6): ``enabled = false`` passes classify's table through unchanged.
 
+Each moved object's PnP pose change is checked the same way (``check_moved``): a fresh search
+from where PnP puts the object replaces it when it explains the captures clearly better.
+
 Outputs: ``objects`` (the `gscd.objects` schema of `classify.objects`, ids kept), ``pairs`` (one
-row per pair tried), ``stats``.
+row per pair tried), ``pose_checks`` (one row per moved object checked), ``stats``.
 """
 
 from __future__ import annotations
@@ -33,6 +36,12 @@ class PairStageParams:
     """Mask-pixel colour error with the moved object over the error without it (lower = better
     explained). Measured on mix seed 1: the right object at the right pose 0.46-0.53, another
     object or pose 0.78-0.93."""
+    check_moved: bool = True
+    """Also test each moved object's PnP pose change against a fresh search from its new centre
+    and keep the search's pose when it explains the captures clearly better (multi_move seed 1:
+    a 38 deg / 50 mm PnP pose, ratio 0.80, becomes 1 deg / 12 mm, ratio 0.51)."""
+    min_improvement: float = 0.1
+    """... by at least this much lower appearance ratio (and within max_appearance_ratio)."""
     yaw_steps: int = 24
     """Turns about the support-plane normal tried from scratch."""
     max_points: int = 4000
@@ -51,7 +60,7 @@ class PairStageParams:
         "post_cameras": "localize.cameras", "post_images": "ingest.post_images", "model": "train.model",
         "pre_cameras": "sfm.cameras", "points": "sfm.points",
     },
-    outputs={"objects": "table", "pairs": "table", "stats": "json"},
+    outputs={"objects": "table", "pairs": "table", "pose_checks": "table", "stats": "json"},
     env=("torch_threads", "renderer"),
 )
 def pair(ctx: Ctx, params: PairStageParams, objects, grids, gaussians, move_in_groups, move_in, masks,
@@ -78,8 +87,11 @@ def pair(ctx: Ctx, params: PairStageParams, objects, grids, gaussians, move_in_g
     ids = [int(i) for i in objects.column("id").to_pylist()]
     removed = [k for k, o in enumerate(objs) if o.cls == "removed" and f"o{ids[k]}" in gaussians]
     inserted = [k for k, o in enumerate(objs) if o.cls == "inserted"]
-    results = []
-    if params.enabled and removed and inserted:
+    moved = [k for k, o in enumerate(objs) if o.cls == "moved" and f"o{ids[k]}" in gaussians and o.move_in_group >= 0]
+    results, checks = [], []
+    lib = pg.PairParams(params.min_silhouette_iou, params.max_appearance_ratio,
+                        align=pg.AlignParams(yaw_steps=params.yaw_steps, max_points=params.max_points))
+    if params.enabled and ((removed and inserted) or (params.check_moved and moved)):
         cams = CameraSet.from_table(post_cameras)
         det = [k for k, s in enumerate(cams.split) if s == "det"]
         if len(post_images) != len(cams):
@@ -90,36 +102,56 @@ def pair(ctx: Ctx, params: PairStageParams, objects, grids, gaussians, move_in_g
         xyz = np.stack([points.column(c).to_numpy() for c in "xyz"], 1).astype(np.float64)
         up = pg.support_normal(xyz, pg.up_axis(pre.w2c[pre.has_pose]))
         scene = _Scene(model, cams, det, post_images, params.backend)
-        lib = pg.PairParams(params.min_silhouette_iou, params.max_appearance_ratio,
-                            align=pg.AlignParams(yaw_steps=params.yaw_steps, max_points=params.max_points))
-        for kr in ctx.progress(removed, total=len(removed), desc="pair"):
-            if ids[kr] not in gr:
-                continue
-            g = gr[ids[kr]]
+
+        def scores(k_obj, group):
+            """(points, silhouette score, appearance score, move-in masks' centre) of object row
+            k_obj against move-in group ``group``; None when there is nothing to compare."""
+            g = gr.get(ids[k_obj])
+            if g is None:
+                return None
             surf = pg.surface_points(g.occupancy, g.bbox_min, g.spacing, 10**9)
             pts = pg.surface_points(g.occupancy, g.bbox_min, g.spacing, params.max_points)
-            obj = scene.object_gaussians(np.asarray(gaussians[f"o{ids[kr]}"], np.int64))
+            if f"g{group}.views" not in move_in_groups:
+                raise InputError(f"associate.move_in_groups: no g{group}.views (object {ids[k_obj]})")
+            views = np.asarray(move_in_groups[f"g{group}.views"]).astype(int)
+            midx = np.asarray(move_in_groups[f"g{group}.mask_index"]).astype(int)
+            if len(views) < 1 or len(pts) == 0:
+                return None
+            ms = np.stack([per_view[v][j] > 0 for v, j in zip(views, midx)])
+            Ks, w2cs = cams.K[[det[v] for v in views]], cams.w2c[[det[v] for v in views]]
+            radii = [pg.footprint_radius(pts, g.spacing.max(), K, w, len(pts), len(surf)) for K, w in zip(Ks, w2cs)]
+            try:
+                center = pg.ray_center(ms, Ks, w2cs) if len(views) >= 2 else _one_view_center(pts, ms[0], Ks[0], w2cs[0])
+            except ValueError:
+                return None
+            idx = np.asarray(gaussians[f"o{ids[k_obj]}"], np.int64)
+            app = scene.appearance(scene.object_gaussians(idx), idx, views, ms)
+            return pts, pg.SilhouetteScore(pts, Ks, w2cs, ms, radii), app, center
+
+        for kr in ctx.progress(removed if inserted else [], total=len(removed) if inserted else 0, desc="pair"):
             for ki in inserted:
-                gid = objs[ki].move_in_group
-                if f"g{gid}.views" not in move_in_groups:
-                    raise InputError(f"associate.move_in_groups: no g{gid}.views for inserted object {ids[ki]}")
-                views = np.asarray(move_in_groups[f"g{gid}.views"]).astype(int)
-                midx = np.asarray(move_in_groups[f"g{gid}.mask_index"]).astype(int)
-                if len(views) < 1 or len(pts) == 0:
+                sc = scores(kr, objs[ki].move_in_group)
+                if sc is None:
                     continue
-                ms = np.stack([per_view[v][j] > 0 for v, j in zip(views, midx)])
-                Ks, w2cs = cams.K[[det[v] for v in views]], cams.w2c[[det[v] for v in views]]
-                radii = [pg.footprint_radius(pts, g.spacing.max(), K, w, len(pts), len(surf)) for K, w in zip(Ks, w2cs)]
-                sil = pg.SilhouetteScore(pts, Ks, w2cs, ms, radii)
-                try:
-                    center = pg.ray_center(ms, Ks, w2cs) if len(views) >= 2 else _one_view_center(pts, ms[0], Ks[0], w2cs[0])
-                except ValueError:
-                    continue
-                app = scene.appearance(obj, np.asarray(gaussians[f"o{ids[kr]}"], np.int64), views, ms)
+                pts, sil, app, center = sc
                 dT, s, a = pg.best_pose(pts, center, sil, app, up, lib)
                 results.append(pg.PairResult(kr, ki, dT, s, a))
                 ctx.log(f"removed {ids[kr]} + inserted {ids[ki]}: silhouette IoU {s:.3f}, appearance ratio {a:.3f}")
         pg.greedy_pairs(results, lib)
+        for km in (moved if params.check_moved else []):
+            sc = scores(km, objs[km].move_in_group)
+            if sc is None:
+                continue
+            pts, sil, app, _ = sc
+            dT0 = objs[km].dT
+            a0 = app(dT0)
+            # Search from where the PnP pose puts the object.
+            center = dT0[:3, :3] @ pts.mean(0) + dT0[:3, 3]
+            dT, s, a = pg.best_pose(pts, center, sil, app, up, lib)
+            better = a <= params.max_appearance_ratio and a < a0 - params.min_improvement
+            checks.append((km, a0, a, s, better, dT))
+            ctx.log(f"moved {ids[km]}: PnP pose appearance ratio {a0:.3f}, search {a:.3f}"
+                    + (" -> the search's pose" if better else ""))
 
     out = list(objs)
     drop = set()
@@ -130,6 +162,10 @@ def pair(ctx: Ctx, params: PairStageParams, objects, grids, gaussians, move_in_g
                                            i.move_in_group, -1)
             drop.add(r.inserted)
             ctx.log(f"objects {ids[r.removed]} (removed) and {ids[r.inserted]} (inserted): one object, moved")
+    for km, _, _, _, better, dT in checks:
+        if better:
+            o = objs[km]
+            out[km] = ChangedObject("moved", dT, o.inliers, o.views, o.template, o.move_in_group, o.best_view)
     keep = [k for k in range(len(out)) if k not in drop]
     table = objects_table([out[k] for k in keep])
     table = table.set_column(0, "id", pa.array([ids[k] for k in keep], pa.int64()))
@@ -142,8 +178,16 @@ def pair(ctx: Ctx, params: PairStageParams, objects, grids, gaussians, move_in_g
         "dT": pa.FixedSizeListArray.from_arrays(
             pa.array(np.stack([r.dT for r in results]).reshape(-1) if results else np.zeros(0), pa.float64()), 16),
     })
-    return {"objects": table, "pairs": pairs,
-            "stats": {"enabled": params.enabled, "tried": len(results), "accepted": int(sum(r.accepted for r in results))}}
+    pose_checks = pa.table({
+        "id": pa.array([ids[c[0]] for c in checks], pa.int64()),
+        "appearance_pnp": pa.array([c[1] for c in checks], pa.float64()),
+        "appearance_search": pa.array([c[2] for c in checks], pa.float64()),
+        "silhouette_iou_search": pa.array([c[3] for c in checks], pa.float64()),
+        "replaced": pa.array([c[4] for c in checks], pa.bool_()),
+    })
+    return {"objects": table, "pairs": pairs, "pose_checks": pose_checks,
+            "stats": {"enabled": params.enabled, "tried": len(results), "accepted": int(sum(r.accepted for r in results)),
+                      "poses_replaced": int(sum(c[4] for c in checks))}}
 
 
 def _one_view_center(points, mask, K, w2c):

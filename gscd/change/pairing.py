@@ -235,6 +235,9 @@ class PairParams:
     polish_steps: tuple[tuple[float, float], ...] = ((0.04, 4.0), (0.02, 2.0), (0.01, 1.0))
     """Appearance descent from the best yaw candidate: (translation step as a fraction of the
     object's size, turn step in degrees) per stage (the refine stage polishes further)."""
+    polish_best: int = 3
+    """Candidates polished: with masks that mix two objects the silhouette fit puts the right
+    turn a little off, where it can rank below a wrong one before polishing."""
     align: AlignParams = None  # type: ignore[assignment]
     """Search parameters (default AlignParams())."""
 
@@ -257,14 +260,17 @@ class PairResult:
 
 def best_pose(points, target_center, silhouette_score: SilhouetteScore, appearance_score, up,
               params: PairParams) -> tuple[np.ndarray, float, float]:
-    """The yaw candidate with the lowest appearance ratio among those whose silhouette score is
-    at least ``params.min_silhouette_iou`` (all of them if none is). Returns (dT, sil, app)."""
+    """Yaw candidates (`yaw_candidates`) whose silhouette score is at least
+    ``params.min_silhouette_iou`` (all of them if none is), ranked by appearance ratio; the
+    ``params.polish_best`` best are polished on it (`polish`). Returns (dT, sil, app) of the
+    lowest ratio."""
     cands = yaw_candidates(points, target_center, silhouette_score, up, params.align)
     ok = [c for c in cands if c[1] >= params.min_silhouette_iou] or cands
-    scored = [(appearance_score(dT), dT, s) for dT, s in ok]
-    app, dT, sil = min(scored, key=lambda x: x[0])
-    dT, app = polish(appearance_score, dT, app, np.asarray(points, np.float64), up, params.polish_steps)
-    return dT, float(silhouette_score(dT)), float(app)
+    scored = sorted(((appearance_score(dT), dT) for dT, _ in ok), key=lambda x: x[0])
+    pts = np.asarray(points, np.float64)
+    best = min((polish(appearance_score, dT, app, pts, up, params.polish_steps) for app, dT in scored[:params.polish_best]),
+               key=lambda x: x[1])
+    return best[0], float(silhouette_score(best[0])), float(best[1])
 
 
 def polish(appearance_score, dT: np.ndarray, value: float, points: np.ndarray, up: np.ndarray,

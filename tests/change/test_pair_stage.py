@@ -128,3 +128,27 @@ def test_pair_stage_passes_objects_through_when_disabled():
     inputs, _ = _inputs()
     out = pair(_Ctx(), PairStageParams(enabled=False), **inputs)
     assert out["objects"].to_pydict()["class"] == ["removed", "inserted"] and out["stats"]["tried"] == 0
+
+
+@pytest.mark.parametrize("pnp_is_wrong", [True, False])
+def test_pair_stage_replaces_a_wrong_pnp_pose_only(pnp_is_wrong):
+    from stages.pair import PairStageParams, pair
+
+    inputs, dT_true = _inputs()
+    off = np.eye(4)
+    if pnp_is_wrong:  # 70 deg and 5 cm off, as a chance PnP pose between look-alike faces
+        off[:3, :3] = rotation([0, 0, 1], np.radians(70.0))
+        off[:3, 3] = [0.05, 0.0, 0.0]
+    dT_pnp = dT_true @ off
+    inputs["objects"] = objects_table([ChangedObject("moved", dT_pnp, 12, [0, 1, 2], 0, 0, 1)])
+    out = pair(_Ctx(), PairStageParams(), **inputs)
+    checks = out["pose_checks"].to_pydict()
+    assert checks["id"] == [0] and checks["replaced"] == [pnp_is_wrong]
+    dT = np.asarray(out["objects"].to_pydict()["dT"][0]).reshape(4, 4)
+    if not pnp_is_wrong:
+        np.testing.assert_array_equal(dT, dT_pnp)
+        return
+    flip = np.eye(4)
+    flip[:3, :3] = rotation([0, 0, 1], np.pi)
+    e = min((pose_error(dT, dT_true @ f, (LO + HI) / 2) for f in (np.eye(4), flip)), key=lambda e: e.rotation_deg)
+    assert e.rotation_deg < 4.0 and e.center_displacement < 0.02, e
