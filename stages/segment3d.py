@@ -43,7 +43,10 @@ class Segment3dStageParams:
     dilation: int = 1
     """Dilation passes (26-neighbourhood) of the fused grid."""
     inserted_samples: int = 200_000
-    """Inserted objects: points sampled in the scene box for the first vote."""
+    """Inserted objects: points sampled for the first vote."""
+    inserted_sampling: str = "rays"
+    """Inserted objects: 'rays' samples along the move-in mask pixels' rays inside the scene box
+    (an object of a few litres gets ~10 of 200,000 uniform samples); 'uniform' = the scene box (authors)."""
     inserted_vote: float = 0.99
     """Inserted objects: a sample is kept when inside the move-in mask in this fraction of the views seeing it."""
     inserted_min_views: int = 3
@@ -93,7 +96,7 @@ def scene_box(points, percentile: float) -> tuple[np.ndarray, np.ndarray]:
 
 @stage(
     name="segment3d",
-    version="3",
+    version="4",
     params=Segment3dStageParams,
     inputs={
         "objects": "classify.objects", "templates": "associate.templates",
@@ -121,6 +124,8 @@ def segment3d(ctx: Ctx, params: Segment3dStageParams, objects, templates, move_i
         raise InputError(f"segment3d.resolution: {params.resolution}; expected >= 2 nodes per axis")
     if params.inserted_depth_margin is not None and params.inserted_depth_margin < 0:
         raise InputError(f"segment3d.inserted_depth_margin: {params.inserted_depth_margin}; expected >= 0 or None")
+    if params.inserted_sampling not in ("rays", "uniform"):
+        raise InputError(f"segment3d.inserted_sampling: {params.inserted_sampling!r}; expected 'rays' or 'uniform'")
     if not 0 < params.vote_threshold <= 1:
         raise InputError(f"segment3d.vote_threshold: {params.vote_threshold}; expected in (0, 1]")
     try:

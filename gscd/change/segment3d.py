@@ -47,7 +47,13 @@ class Segment3DParams:
     dilation: int = 1
     """Dilation passes (26-neighbourhood) applied to the fused grid."""
     inserted_samples: int = 200_000
-    """Inserted objects: points sampled uniformly in the scene box for the first vote (code: 1e6)."""
+    """Inserted objects: points sampled for the first vote (code: 1e6)."""
+    inserted_sampling: str = "rays"
+    """Inserted objects: 'rays' samples along the rays of the move-in mask pixels, inside the
+    scene box; 'uniform' samples the scene box (authors). Why: an object of a few litres in a
+    scene box of several cubic metres receives ~10 of 200,000 uniform samples (demo: 2 passed
+    the vote, no hull); on mask rays every sample is in one mask already and a few per cent
+    fall in the object."""
     inserted_vote: float = 0.99
     """Inserted objects: a sample is kept when inside the move-in mask in this fraction of the views seeing it."""
     inserted_min_views: int = 3
@@ -205,7 +211,8 @@ def segment_inserted(
 ) -> Segment3DResult:
     """3D segmentation of an inserted object from its post-change move-in masks (world frame).
 
-    1. Sample ``inserted_samples`` points uniformly in the scene box; keep those seen by at least
+    1. Sample ``inserted_samples`` points (along mask rays or uniformly in the scene box, see
+       ``params.inserted_sampling``); keep those seen by at least
        ``inserted_min_views`` views and inside the mask in >= ``inserted_vote`` of them.
     2. Keep the kept points within the ``inserted_percentile`` of distance to their median (drops
        stray carvings far from the object).
@@ -225,7 +232,12 @@ def segment_inserted(
         raise ValueError(f"segment_inserted: scene box max {hi} must exceed min {lo}")
     masks = [np.asarray(m, bool) for m in masks]
     rng = np.random.default_rng(params.seed)
-    pts = lo + rng.random((params.inserted_samples, 3)) * (hi - lo)
+    if params.inserted_sampling == "rays":
+        pts = mask_ray_samples(masks, Ks, w2cs, lo, hi, params.inserted_samples, rng)
+    elif params.inserted_sampling == "uniform":
+        pts = lo + rng.random((params.inserted_samples, 3)) * (hi - lo)
+    else:
+        raise ValueError(f"inserted_sampling: expected 'rays' or 'uniform', got {params.inserted_sampling!r}")
     seen, inside = mask_votes(pts, masks, Ks, w2cs)
     need = max(1, min(params.inserted_min_views, V))
     sel = (seen >= need) & (inside >= params.inserted_vote * seen - 1e-9)
@@ -248,6 +260,34 @@ def segment_inserted(
         occ[occ] = ~behind_surface(nodes[occ], depths, Ks, w2cs, params.inserted_depth_margin)
         grid = VoxelGrid(occ.reshape(grid.resolution), grid.bbox_min, grid.bbox_max)
     return Segment3DResult(grid, np.arange(V), masks, None)
+
+
+def mask_ray_samples(masks: Sequence[np.ndarray], Ks: np.ndarray, w2cs: np.ndarray, lo: np.ndarray, hi: np.ndarray,
+                     n: int, rng: np.random.Generator) -> np.ndarray:
+    """About ``n`` (M, 3) points on the rays of random mask pixels (random sub-pixel position),
+    uniform in depth over each ray's segment inside the box [lo, hi]; split evenly over the views.
+
+    Args: masks V (H, W) bool; Ks (V, 3, 3); w2cs (V, 4, 4) (`gscd.cameras` conventions).
+    """
+    out = []
+    per_view = max(1, n // max(len(masks), 1))
+    for m, K, w2c in zip(masks, Ks, w2cs):
+        rows, cols = np.nonzero(m)
+        if not len(rows):
+            continue
+        k = rng.integers(0, len(rows), per_view)
+        uv1 = np.stack([cols[k] + rng.random(per_view), rows[k] + rng.random(per_view), np.ones(per_view)], 1)
+        R, t = w2c[:3, :3], w2c[:3, 3]
+        d = np.linalg.solve(K, uv1.T).T @ R  # world directions (R^T d_cam), unnormalised
+        o = -R.T @ t
+        with np.errstate(divide="ignore", invalid="ignore"):
+            t0, t1 = (lo - o) / d, (hi - o) / d
+        near = np.nanmax(np.minimum(t0, t1), 1).clip(min=0)
+        far = np.nanmin(np.maximum(t0, t1), 1)
+        ok = far > near
+        s = near[ok] + rng.random(int(ok.sum())) * (far[ok] - near[ok])
+        out.append(o + d[ok] * s[:, None])
+    return np.concatenate(out) if out else np.zeros((0, 3))
 
 
 def gaussians_inside(grid: VoxelGrid, means: np.ndarray) -> np.ndarray:

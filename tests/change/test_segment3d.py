@@ -156,3 +156,31 @@ def test_segment_inserted_drops_points_behind_the_pre_change_surface():
     assert below_floor(carved) == 0
     inside = lambda g: np.all((g.occupied_points() >= lo - 0.02) & (g.occupied_points() <= hi + 0.02), 1).sum()
     assert inside(carved) > 0.9 * inside(plain)  # the cube itself is kept
+
+
+def test_mask_ray_samples_lie_on_mask_rays_inside_the_box():
+    from gscd.change.segment3d import mask_ray_samples
+    from gscd.change.voxels import mask_votes
+
+    Ks, w2cs = _views()
+    masks = [box_mask(*CUBE, K, T, W, H) for K, T in zip(Ks, w2cs)]
+    lo, hi = np.array([-1.0, -1, -1]), np.array([1.0, 1, 1])
+    pts = mask_ray_samples(masks, Ks, w2cs, lo, hi, 4000, np.random.default_rng(0))
+    assert len(pts) > 3500 and np.all((pts >= lo - 1e-9) & (pts <= hi + 1e-9))
+    per_view = len(pts) // len(masks)
+    for v in range(len(masks)):  # each view's share projects into that view's mask
+        _, inside = mask_votes(pts[v * per_view:(v + 1) * per_view], masks[v:v + 1], Ks[v:v + 1], w2cs[v:v + 1])
+        assert inside.mean() > 0.99
+
+
+def test_segment_inserted_finds_a_small_object_in_a_large_scene_box():
+    """A 0.4 m cube in a 10 m box: uniform samples almost never land in it, mask-ray samples do."""
+    Ks, w2cs = _views()
+    masks = [box_mask(*CUBE, K, T, W, H) for K, T in zip(Ks, w2cs)]
+    big = (np.array([-5.0, -5, -5]), np.array([5.0, 5, 5]))
+    uniform = Segment3DParams(resolution=40, dilation=0, inserted_samples=20_000, seed=1, inserted_sampling="uniform")
+    assert segment_inserted(masks, Ks, w2cs, *big, uniform).grid is None
+    rays = Segment3DParams(resolution=40, dilation=0, inserted_samples=20_000, seed=1)
+    g = segment_inserted(masks, Ks, w2cs, *big, rays).grid
+    truth = np.all((g.node_points() >= CUBE[0]) & (g.node_points() <= CUBE[1]), axis=-1)
+    assert _iou(g.occupancy, truth) > 0.85
