@@ -152,3 +152,21 @@ def test_pair_stage_replaces_a_wrong_pnp_pose_only(pnp_is_wrong):
     flip[:3, :3] = rotation([0, 0, 1], np.pi)
     e = min((pose_error(dT, dT_true @ f, (LO + HI) / 2) for f in (np.eye(4), flip)), key=lambda e: e.rotation_deg)
     assert e.rotation_deg < 4.0 and e.center_displacement < 0.02, e
+
+
+def test_pair_stage_with_a_single_detection_view():
+    """One view: the new centre starts on the mask centroid's ray at the old depth; silhouette
+    and appearance still pair and turn the box, but its depth along the ray is loose (6 cm of
+    the 1.5 m to the camera here, against < 2 cm with three views)."""
+    from stages.pair import PairStageParams, pair
+
+    inputs, dT_true = _inputs()
+    inputs["move_in_groups"] = {"g0.views": np.array([1]), "g0.mask_index": np.array([0])}
+    out = pair(_Ctx(), PairStageParams(), **inputs)
+    t = out["objects"].to_pydict()
+    assert t["class"] == ["moved"]
+    dT = np.asarray(t["dT"][0]).reshape(4, 4)
+    flip = np.eye(4)
+    flip[:3, :3] = rotation([0, 0, 1], np.pi)
+    e = min((pose_error(dT, dT_true @ f, (LO + HI) / 2) for f in (np.eye(4), flip)), key=lambda e: e.rotation_deg)
+    assert e.rotation_deg < 4.0 and e.center_displacement < 0.1, e
