@@ -12,7 +12,8 @@ from __future__ import annotations
 import argparse
 import time
 
-DETECT = ("localize", "render_post", "change2d", "associate", "classify", "segment3d", "refine", "project", "evaluate")
+DETECT = ("localize", "render_post", "change2d", "associate", "classify", "segment3d", "pair", "refine", "project",
+          "evaluate")
 
 
 def main() -> None:

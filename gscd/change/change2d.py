@@ -20,6 +20,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
+# The box and mask helpers live in gscd.change.prompts; re-exported here, where callers know them.
 from gscd.change.prompts import (ColorRef, box_iou, color_change, mask_box, prompt_boxes, residual_changes,  # noqa: F401
                                  split_components, transform_boxes)
 
@@ -72,9 +73,9 @@ class Change2dParams:
     changed objects 0.75-1.00 of their pixels changed, masks of partly covered unchanged
     objects 0.55-0.65."""
     reprompt_rounds: int = 1
-    """Rounds of re-prompting: changed pixels that no kept mask covers, grown by the blur
-    kernel and opened by it, are split into parts >= min_area_frac
-    H W whose boxes prompt the segmenter again. Why: one contour often spans a moved-in object
+    """Rounds of re-prompting: the changed pixels no kept mask covers (the masks grown by the
+    blur kernel, the rest opened by it) are split into parts >= min_area_frac H W whose boxes
+    prompt the segmenter again. Why: one contour often spans a moved-in object
     and its neighbour, or an old and a new place; its box gives one mask, and the other object
     is lost. 0 = the authors' single pass."""
     max_duplicate_overlap: float = 0.5

@@ -215,12 +215,13 @@ class AppearanceScore:
 
     def __call__(self, dT: np.ndarray) -> float:
         rgb, alpha = self.render_fn(dT)
-        comp = rgb + (1 - alpha[..., None]) * self.base
         sel = self.masks & (alpha > 0.5)
-        if sel.sum() == 0:
+        if not sel.any():
             return float("inf")
-        err = np.abs(comp - self.captures).mean(-1)
-        return float(err[sel].mean() / max(self.err_base[sel].mean(), 1e-6))
+        a = alpha[sel][:, None]
+        comp = rgb[sel] + (1 - a) * self.base[sel]  # the object over the model without it
+        err = np.abs(comp - self.captures[sel]).mean(-1)
+        return float(err.mean() / max(self.err_base[sel].mean(), 1e-6))
 
 
 @dataclass

@@ -11,10 +11,6 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-_SHIFT = np.array([[1.0, 0, 0.5], [0, 1.0, 0.5], [0, 0, 1.0]])
-_UNSHIFT = np.array([[1.0, 0, -0.5], [0, 1.0, -0.5], [0, 0, 1.0]])
-
-
 def transform_boxes(boxes: np.ndarray, Hm: np.ndarray, H: int, W: int) -> np.ndarray:
     """Axis-aligned boxes of the corners of xyxy boxes mapped by homography Hm, clipped.
 
