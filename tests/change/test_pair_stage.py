@@ -99,6 +99,15 @@ def _inputs(same_object=True):
                 model=model.to_arrays(), pre_cameras=pre.to_table(), points=points), dT
 
 
+def _error(dT, dT_true):
+    """Pose error of a found dT; the box's shape is symmetric under a half turn about z, so the
+    smaller of the errors against dT_true and dT_true after that half turn."""
+    dT = np.asarray(dT, np.float64).reshape(4, 4)
+    flip = np.eye(4)
+    flip[:3, :3] = rotation([0, 0, 1], np.pi)
+    return min((pose_error(dT, dT_true @ f, (LO + HI) / 2) for f in (np.eye(4), flip)), key=lambda e: e.rotation_deg)
+
+
 @pytest.mark.parametrize("same_object", [True, False])
 def test_pair_stage_joins_a_removed_and_an_inserted_object_only_when_it_is_the_same(same_object):
     from stages.pair import PairStageParams, pair
@@ -114,11 +123,7 @@ def test_pair_stage_joins_a_removed_and_an_inserted_object_only_when_it_is_the_s
         return
     assert pairs["accepted"] == [True] and pairs["appearance_ratio"][0] < 0.5
     assert t["id"] == [0] and t["class"] == ["moved"] and t["move_in_group"] == [0]
-    dT = np.asarray(t["dT"][0]).reshape(4, 4)
-    # The box's shape is symmetric under a half turn about z: compare with both.
-    flip = np.eye(4)
-    flip[:3, :3] = rotation([0, 0, 1], np.pi)
-    e = min((pose_error(dT, dT_true @ f, (LO + HI) / 2) for f in (np.eye(4), flip)), key=lambda e: e.rotation_deg)
+    e = _error(t["dT"][0], dT_true)
     assert e.rotation_deg < 4.0 and e.center_displacement < 0.02, e
 
 
@@ -148,9 +153,7 @@ def test_pair_stage_replaces_a_wrong_pnp_pose_only(pnp_is_wrong):
     if not pnp_is_wrong:
         np.testing.assert_array_equal(dT, dT_pnp)
         return
-    flip = np.eye(4)
-    flip[:3, :3] = rotation([0, 0, 1], np.pi)
-    e = min((pose_error(dT, dT_true @ f, (LO + HI) / 2) for f in (np.eye(4), flip)), key=lambda e: e.rotation_deg)
+    e = _error(dT, dT_true)
     assert e.rotation_deg < 4.0 and e.center_displacement < 0.02, e
 
 
@@ -165,8 +168,5 @@ def test_pair_stage_with_a_single_detection_view():
     out = pair(_Ctx(), PairStageParams(), **inputs)
     t = out["objects"].to_pydict()
     assert t["class"] == ["moved"]
-    dT = np.asarray(t["dT"][0]).reshape(4, 4)
-    flip = np.eye(4)
-    flip[:3, :3] = rotation([0, 0, 1], np.pi)
-    e = min((pose_error(dT, dT_true @ f, (LO + HI) / 2) for f in (np.eye(4), flip)), key=lambda e: e.rotation_deg)
+    e = _error(t["dT"][0], dT_true)
     assert e.rotation_deg < 4.0 and e.center_displacement < 0.1, e
