@@ -20,7 +20,7 @@ Conventions: `gscd.cameras` (OpenCV axes, world-to-camera 4x4, +0.5 pixel centre
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import cv2
 import numpy as np
@@ -232,19 +232,15 @@ class PairParams:
     """The pose must give a median silhouette IoU with the move-in masks of at least this."""
     max_appearance_ratio: float = 0.65
     """... and explain the captures inside them this much better than the model without it
-    (`AppearanceScore`; measured on mix seed 1: right object and pose 0.46, others 0.81-1.02)."""
+    (`AppearanceScore`; measured on mix seed 1: right object and pose 0.46-0.53, others 0.78-0.93)."""
     polish_steps: tuple[tuple[float, float], ...] = ((0.04, 4.0), (0.02, 2.0), (0.01, 1.0))
-    """Appearance descent from the best yaw candidate: (translation step as a fraction of the
+    """Appearance descent of each polished candidate: (translation step as a fraction of the
     object's size, turn step in degrees) per stage (the refine stage polishes further)."""
     polish_best: int = 3
     """Candidates polished: with masks that mix two objects the silhouette fit puts the right
     turn a little off, where it can rank below a wrong one before polishing."""
-    align: AlignParams = None  # type: ignore[assignment]
-    """Search parameters (default AlignParams())."""
-
-    def __post_init__(self):
-        if self.align is None:
-            self.align = AlignParams()
+    align: AlignParams = field(default_factory=AlignParams)
+    """Parameters of the silhouette search."""
 
 
 @dataclass
