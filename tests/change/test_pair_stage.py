@@ -170,3 +170,15 @@ def test_pair_stage_with_a_single_detection_view():
     assert t["class"] == ["moved"]
     e = _error(t["dT"][0], dT_true)
     assert e.rotation_deg < 4.0 and e.center_displacement < 0.1, e
+
+
+@pytest.mark.parametrize("bad, match", [({"min_silhouette_iou": 0.0}, "min_silhouette_iou"),
+                                        ({"max_appearance_ratio": -1.0}, "max_appearance_ratio"),
+                                        ({"yaw_steps": 0}, "yaw_steps")])
+def test_pair_stage_names_a_bad_param(bad, match):
+    from gscd.engine import InputError
+    from stages.pair import PairStageParams, pair
+
+    inputs, _ = _inputs()
+    with pytest.raises(InputError, match=match):
+        pair(_Ctx(), PairStageParams(**bad), **inputs)
