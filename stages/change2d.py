@@ -103,6 +103,7 @@ def change2d(ctx: Ctx, params: Change2dStageParams, rgb, post_images, cameras) -
 
     from gscd.cameras import CameraSet
     from gscd.change.change2d import Change2dParams, detect_changes
+    from gscd.change.prompts import mask_box
     from gscd.models.features import get_matcher
     from stages.embed_pre import load_segmenter
 
@@ -144,13 +145,12 @@ def change2d(ctx: Ctx, params: Change2dStageParams, rgb, post_images, cameras) -
         for kind, stack, masks, scores, bidx in (("move_out", outs, r.move_out_masks, r.move_out_scores, r.move_out_box),
                                                  ("move_in", ins, r.move_in_masks, r.move_in_scores, r.move_in_box)):
             for m, s, b in zip(masks, scores, bidx):
-                ys, xs = np.nonzero(m)
                 for key, val in zip(("index", "view", "frame", "name", "kind", "score", "box_index"),
                                     (len(stack), v, f, cams.names[f], kind, float(s), int(b))):
                     mrows[key].append(val)
                 # Tight box of the mask in pixel edges of its own image (render or capture).
-                for key, val in zip(("x1", "y1", "x2", "y2"), (xs.min(), ys.min(), xs.max() + 1, ys.max() + 1)):
-                    mrows[key].append(float(val))
+                for key, val in zip(("x1", "y1", "x2", "y2"), mask_box(m)):
+                    mrows[key].append(val)
                 mrows["area"].append(int(m.sum()))
                 stack.append(m.astype(np.uint8))
         stats.append({"view": v, "frame": f, "name": cams.names[f], "homography": r.homography.tolist(),

@@ -103,14 +103,18 @@ def pair(ctx: Ctx, params: PairStageParams, objects, grids, gaussians, move_in_g
         up = pg.support_normal(xyz, pg.up_axis(pre.w2c[pre.has_pose]))
         scene = _Scene(model, cams, det, post_images, params.backend)
 
+        surfaces: dict[int, tuple] = {}
+
         def scores(k_obj, group):
             """(points, silhouette score, appearance score, move-in masks' centre) of object row
             k_obj against move-in group ``group``; None when there is nothing to compare."""
             g = gr.get(ids[k_obj])
             if g is None:
                 return None
-            surf = pg.surface_points(g.occupancy, g.bbox_min, g.spacing, 10**9)
-            pts = pg.surface_points(g.occupancy, g.bbox_min, g.spacing, params.max_points)
+            if k_obj not in surfaces:  # (subset projected, count of all surface nodes)
+                surfaces[k_obj] = (pg.surface_points(g.occupancy, g.bbox_min, g.spacing, params.max_points),
+                                   len(pg.surface_points(g.occupancy, g.bbox_min, g.spacing, 10**9)))
+            pts, n_surf = surfaces[k_obj]
             if f"g{group}.views" not in move_in_groups:
                 raise InputError(f"associate.move_in_groups: no g{group}.views (object {ids[k_obj]})")
             views = np.asarray(move_in_groups[f"g{group}.views"]).astype(int)
@@ -119,13 +123,12 @@ def pair(ctx: Ctx, params: PairStageParams, objects, grids, gaussians, move_in_g
                 return None
             ms = np.stack([per_view[v][j] > 0 for v, j in zip(views, midx)])
             Ks, w2cs = cams.K[[det[v] for v in views]], cams.w2c[[det[v] for v in views]]
-            radii = [pg.footprint_radius(pts, g.spacing.max(), K, w, len(pts), len(surf)) for K, w in zip(Ks, w2cs)]
+            radii = [pg.footprint_radius(pts, g.spacing.max(), K, w, len(pts), n_surf) for K, w in zip(Ks, w2cs)]
             try:
                 center = pg.ray_center(ms, Ks, w2cs) if len(views) >= 2 else _one_view_center(pts, ms[0], Ks[0], w2cs[0])
             except ValueError:
                 return None
-            idx = np.asarray(gaussians[f"o{ids[k_obj]}"], np.int64)
-            app = scene.appearance(scene.object_gaussians(idx), idx, views, ms)
+            app = scene.appearance(ids[k_obj], np.asarray(gaussians[f"o{ids[k_obj]}"], np.int64), views, ms)
             return pts, pg.SilhouetteScore(pts, Ks, w2cs, ms, radii), app, center
 
         for kr in ctx.progress(removed if inserted else [], total=len(removed) if inserted else 0, desc="pair"):
@@ -201,7 +204,8 @@ def _one_view_center(points, mask, K, w2c):
 
 
 class _Scene:
-    """Renders for the appearance test: the model without an object, and the object alone."""
+    """Renders for the appearance test, cached per object: the object's Gaussians alone and the
+    model without them at every detection view (computed once, whichever groups it is tried on)."""
 
     def __init__(self, model, cams, det, post_images, backend):
         from gscd.splat.model import Gaussians
@@ -210,15 +214,7 @@ class _Scene:
         self.cams, self.det, self.backend = cams, det, backend
         self.images = post_images
         self.W, self.H = int(cams.width[det[0]]), int(cams.height[det[0]])
-
-    def object_gaussians(self, idx):
-        import torch
-
-        from gscd.splat.model import Gaussians
-
-        t = torch.from_numpy(idx)
-        g = self.g
-        return Gaussians(g.means[t], g.quats[t], g.log_scales[t], g.logit_opacities[t], g.sh[t])
+        self._objects: dict[int, tuple] = {}
 
     def _render(self, g, views):
         import torch
@@ -232,22 +228,27 @@ class _Scene:
                                    backgrounds=torch.zeros(len(f), 3), render_mode="RGB", backend=self.backend)
         return out[..., :3].clamp(0, 1).numpy() * 255.0, alpha[..., 0].numpy()
 
-    def appearance(self, obj, idx, views, masks):
+    def _object(self, oid: int, idx: np.ndarray):
+        """(object Gaussians, renders of the model without them at every detection view)."""
+        if oid not in self._objects:
+            keep = np.ones(len(self.g), bool)
+            keep[idx] = False
+            base, _ = self._render(self.g.subset(np.flatnonzero(keep)), range(len(self.det)))
+            self._objects[oid] = (self.g.subset(idx), base)
+        return self._objects[oid]
+
+    def appearance(self, oid: int, idx: np.ndarray, views, masks):
+        """`AppearanceScore` of object ``oid`` (Gaussians ``idx``) against ``masks`` at ``views``."""
         import torch
 
         from gscd.change.pairing import AppearanceScore
         from gscd.change.refine import move_gaussians
-        from gscd.splat.model import Gaussians
 
-        keep = np.ones(len(self.g), bool)
-        keep[idx] = False
-        t = torch.from_numpy(np.flatnonzero(keep))
-        g = self.g
-        base, _ = self._render(Gaussians(g.means[t], g.quats[t], g.log_scales[t], g.logit_opacities[t], g.sh[t]), views)
+        obj, base = self._object(oid, idx)
         caps = np.stack([np.asarray(self.images[self.det[v]]) for v in views]).astype(np.float32)
         everything = [torch.ones(len(obj), dtype=torch.bool)]
 
         def render_fn(dT):
             return self._render(move_gaussians(obj, everything, torch.as_tensor(dT[None], dtype=torch.float32)), views)
 
-        return AppearanceScore(render_fn, base, caps, masks)
+        return AppearanceScore(render_fn, base[list(views)], caps, masks)

@@ -25,6 +25,8 @@ from dataclasses import dataclass, field
 import cv2
 import numpy as np
 
+from gscd.cameras import camera_center
+
 
 @dataclass
 class AlignParams:
@@ -161,10 +163,9 @@ def ray_center(masks: np.ndarray, Ks: np.ndarray, w2cs: np.ndarray) -> np.ndarra
         if not len(xs):
             continue
         uv1 = np.array([xs.mean() + 0.5, ys.mean() + 0.5, 1.0])
-        R, t = w2c[:3, :3], w2c[:3, 3]
-        d = R.T @ np.linalg.solve(K, uv1)
+        d = w2c[:3, :3].T @ np.linalg.solve(K, uv1)
         d /= np.linalg.norm(d)
-        o = -R.T @ t
+        o = camera_center(w2c)
         P = np.eye(3) - np.outer(d, d)
         A += P
         b += P @ o

@@ -18,6 +18,7 @@ from typing import Callable, Sequence
 
 import numpy as np
 
+from gscd.cameras import camera_center
 from gscd.change.voxels import VoxelGrid, behind_surface, expand_box, mask_votes, pixel_index, vote_grid
 
 SegmentFn = Callable[[int, np.ndarray], tuple[np.ndarray, np.ndarray]]
@@ -277,9 +278,8 @@ def mask_ray_samples(masks: Sequence[np.ndarray], Ks: np.ndarray, w2cs: np.ndarr
             continue
         k = rng.integers(0, len(rows), per_view)
         uv1 = np.stack([cols[k] + rng.random(per_view), rows[k] + rng.random(per_view), np.ones(per_view)], 1)
-        R, t = w2c[:3, :3], w2c[:3, 3]
-        d = np.linalg.solve(K, uv1.T).T @ R  # world directions (R^T d_cam), unnormalised
-        o = -R.T @ t
+        d = np.linalg.solve(K, uv1.T).T @ w2c[:3, :3]  # world directions (R^T d_cam), unnormalised
+        o = camera_center(w2c)
         with np.errstate(divide="ignore", invalid="ignore"):
             t0, t1 = (lo - o) / d, (hi - o) / d
         near = np.nanmax(np.minimum(t0, t1), 1).clip(min=0)
