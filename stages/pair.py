@@ -90,7 +90,7 @@ def pair(ctx: Ctx, params: PairStageParams, objects, grids, gaussians, move_in_g
     moved = [k for k, o in enumerate(objs) if o.cls == "moved" and f"o{ids[k]}" in gaussians and o.move_in_group >= 0]
     results, checks = [], []
     lib = pg.PairParams(params.min_silhouette_iou, params.max_appearance_ratio,
-                        align=pg.AlignParams(yaw_steps=params.yaw_steps, max_points=params.max_points))
+                        align=pg.AlignParams(yaw_steps=params.yaw_steps))
     if params.enabled and ((removed and inserted) or (params.check_moved and moved)):
         cams = CameraSet.from_table(post_cameras)
         det = [k for k, s in enumerate(cams.split) if s == "det"]

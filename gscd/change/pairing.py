@@ -36,8 +36,6 @@ class AlignParams:
     """Rotations about the up axis tried from scratch (360 / yaw_steps degrees apart)."""
     step_fractions: tuple[float, ...] = (0.2, 0.1, 0.05, 0.02)
     """Translation steps of the descent, as fractions of the object's size (its node-box diagonal)."""
-    max_points: int = 4000
-    """Surface nodes of the grid projected per silhouette (a fixed random subset beyond this)."""
     max_iterations: int = 20
     """Descent passes per step size."""
 
