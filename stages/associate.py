@@ -50,6 +50,20 @@ class AssociateParams:
     """Keypoints detected per image."""
     seed: int = 0
     """Seed of the embedding sampling."""
+    move_in_grouping: Literal["geometry", "embedding"] = "geometry"
+    """'geometry': group move-in masks by the 3D consistency of their viewing cones
+    (`gscd.change.grouping`), the masks it leaves by embedding; 'embedding': by embedding
+    similarity alone (authors)."""
+    group_min_hit_fraction: float = 0.75
+    """geometry: fraction of the views seeing a point whose move-in masks it must fall in."""
+    group_depth_tolerance: float = 0.03
+    """geometry: a point beyond (1 + this) x the pre-change depth of its pixel is hidden."""
+    group_min_signature_fraction: float = 0.05
+    """geometry: mask combinations holding fewer points than this fraction of the largest are
+    ignored."""
+    group_min_visible_share: float = 0.3
+    """geometry: a mask two groups share stays in one only where that group is in front on at
+    least this share of the pixels it reaches."""
 
 
 def masks_per_view(stack, table, kind: str, n_views: int) -> list[np.ndarray]:
@@ -86,9 +100,34 @@ def detection_cameras(cameras_table, n_views: int, what: str):
     return cams, det
 
 
+def geometric_groups(obs_in, ins, render_depth, render_alpha, cams, params: AssociateParams):
+    """Move-in observations grouped by `gscd.change.grouping.group_move_in` -> Templates.
+
+    obs_in: per view its observations (row j is mask j); ins: per view (K, H, W) masks. The
+    pre-change depth counts only where the render's alpha exceeds min_alpha (else unbounded).
+    """
+    from gscd.change.associate import Template
+    from gscd.change.grouping import GroupingParams, ViewData, group_move_in
+
+    for name in ("group_min_hit_fraction", "group_min_visible_share", "group_min_signature_fraction"):
+        if not 0.0 <= getattr(params, name) <= 1.0:
+            raise InputError(f"associate.{name}: {getattr(params, name)} must be in [0, 1]")
+    if params.group_depth_tolerance < 0:
+        raise InputError(f"associate.group_depth_tolerance: {params.group_depth_tolerance} must be >= 0")
+    gp = GroupingParams(min_hit_fraction=params.group_min_hit_fraction, depth_tolerance=params.group_depth_tolerance,
+                        min_signature_fraction=params.group_min_signature_fraction,
+                        min_visible_share=params.group_min_visible_share)
+    views = []
+    for v in range(len(ins)):
+        d = np.asarray(render_depth[v], np.float64).copy()
+        d[np.asarray(render_alpha[v]) <= params.min_alpha] = np.inf
+        views.append(ViewData(ins[v], d, cams.K[v], cams.w2c[v]))
+    return [Template([obs_in[v][j] for v, j in members]) for members in group_move_in(views, gp)]
+
+
 @stage(
     name="associate",
-    version="3",
+    version="4",
     params=AssociateParams,
     inputs={
         "move_out": "change2d.move_out",
@@ -168,7 +207,16 @@ def associate(ctx: Ctx, params: AssociateParams, move_out, move_in, masks, rende
         obs_in.append(row)
 
     kept, every = associate_move_out(obs_out, lib)
-    groups = associate_move_in(obs_in, lib)
+    n_geometric = 0
+    if params.move_in_grouping == "geometry":
+        groups = geometric_groups(obs_in, ins, render_depth, render_alpha, cams, params)
+        n_geometric = len(groups)
+        grouped = {(o.view, o.mask_index) for g in groups for o in g.observations}
+        groups += associate_move_in([[o for o in row if (o.view, o.mask_index) not in grouped] for row in obs_in], lib)
+    elif params.move_in_grouping == "embedding":
+        groups = associate_move_in(obs_in, lib)
+    else:
+        raise InputError(f"associate.move_in_grouping: {params.move_in_grouping!r} is not 'geometry' or 'embedding'")
     rows = {"kind": [], "index": [], "view": [], "mask_index": [], "n_points": [], "n_features": []}
     for kind, ts in (("template", kept), ("move_in", groups)):
         for k, t in enumerate(ts):
@@ -179,9 +227,11 @@ def associate(ctx: Ctx, params: AssociateParams, move_out, move_in, masks, rende
                 rows["mask_index"].append(o.mask_index)
                 rows["n_points"].append(0 if o.cloud is None else len(o.cloud))
                 rows["n_features"].append(len(o.keypoints))
-    ctx.log(f"{len(kept)} templates kept of {len(every)}, {len(groups)} move-in groups over {n} views")
+    ctx.log(f"{len(kept)} templates kept of {len(every)}, {len(groups)} move-in groups "
+            f"({n_geometric} by geometry) over {n} views")
     stats = {"n_views": n, "templates_before_filter": len(every), "templates": len(kept),
-             "dropped_views": [t.views for t in every if not any(t is k for k in kept)], "move_in_groups": len(groups)}
+             "dropped_views": [t.views for t in every if not any(t is k for k in kept)], "move_in_groups": len(groups),
+             "geometric_groups": n_geometric}
     return {
         "templates": templates_to_arrays(kept, "t"),
         "move_in_groups": templates_to_arrays(groups, "g"),
