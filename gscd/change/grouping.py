@@ -18,6 +18,9 @@ intersected instead:
    group has (a phantom's masks all belong to the objects it is made of). A mask spanning
    two objects is in both their signatures, so it joins both groups. Masks in no kept
    signature are left to the caller.
+5. A mask that two kept groups share stays only in the groups whose points are the nearest on
+   at least ``min_visible_share`` of the pixels they reach in it: an object hidden behind
+   another in a view falls inside the other's mask there without being seen in it.
 """
 
 from __future__ import annotations
