@@ -66,7 +66,8 @@ class Segmenter(ABC):
 
     @abstractmethod
     def _decode(self, embedding: torch.Tensor, boxes: np.ndarray, H: int, W: int) -> tuple[torch.Tensor, torch.Tensor]:
-        """Box prompts (K, 4) -> mask logits (K, 3, H, W) and predicted IoU (K, 3)."""
+        """Box prompts (K, 4) -> mask logits (K, M, H, W) and predicted IoU (K, M) of M <= 3
+        candidate masks per prompt (a backend may return only its best one, M = 1)."""
 
     def dense_embedding(self, image_or_embedding: np.ndarray | torch.Tensor, H: int, W: int) -> torch.Tensor:
         """Per-pixel embedding of an H x W image, bilinear in the map's valid region.
@@ -177,9 +178,12 @@ class MobileSamSegmenter(Segmenter):
             dense_prompt_embeddings=dense,
             multimask_output=True,
         )
-        res = SegmentationResults(logits, iou)
-        full = res.original_res_logits((h, w), (H, W), (size, size))
-        return full, iou
+        # Only the output `segment` keeps is brought to full resolution: the upsampling is per
+        # channel, so the kept mask is the same, at a third of the cost.
+        best = iou.argmax(dim=1)
+        k = torch.arange(len(iou))
+        res = SegmentationResults(logits[k, best][:, None], iou[k, best][:, None])
+        return res.original_res_logits((h, w), (H, W), (size, size)), iou[k, best][:, None]
 
 
 EFFICIENTSAM_FILES = ("efficient_sam_vitt_encoder.onnx", "efficient_sam_vitt_decoder.onnx")
