@@ -100,6 +100,29 @@ def test_cpu_extension_builds(cpu_ready):
     assert resolve_backend("auto", "cpu") == "cpu"
 
 
+def test_cpu_extension_falls_back_to_a_build_without_openmp(monkeypatch):
+    # A compiler without OpenMP must still give the (single-threaded) compiled backend.
+    from torch.utils import cpp_extension
+
+    from gscd.splat._cpu import fused
+
+    calls = []
+
+    def fake_load(**kw):
+        calls.append(kw["extra_cflags"])
+        if "-fopenmp" in kw["extra_cflags"]:
+            raise RuntimeError("error: unsupported option '-fopenmp'")
+        return "module"
+
+    monkeypatch.setattr(cpp_extension, "load", fake_load)
+    fused.load_extension.cache_clear()
+    try:
+        assert fused.load_extension() == "module" and fused.build_error() is None
+        assert ["-fopenmp" in f for f in calls] == [True, False]
+    finally:
+        fused.load_extension.cache_clear()
+
+
 def _skip_if_no_cpu(backend, cpu_ready):
     if backend == "cpu" and not cpu_ready:
         pytest.skip("C++ extension unavailable")

@@ -45,12 +45,18 @@ def _cflags() -> list[str]:
 
 @functools.lru_cache(maxsize=1)
 def load_extension():
-    """The compiled module, or None when it cannot be built on this machine."""
-    global _build_error
-    try:
-        from torch.utils import cpp_extension
+    """The compiled module, or None when it cannot be built on this machine.
 
-        flags = _cflags()
+    Built with OpenMP when the compiler has it: without it ATen's parallel_for in the kernels
+    runs on one thread whatever torch.get_num_threads() is (with it, 2 threads render about 2x
+    faster; 1 thread gives bit-identical results either way). A compiler without OpenMP gets
+    the single-threaded build.
+    """
+    global _build_error
+    from torch.utils import cpp_extension
+
+    for openmp in (True, False):
+        flags = _cflags() + (["-fopenmp"] if openmp else [])
         h = hashlib.blake2s(" ".join(flags).encode(), digest_size=6)
         for src in _SOURCES:
             h.update(src.read_bytes())
@@ -59,17 +65,21 @@ def load_extension():
         if build_dir:
             build_dir = str(Path(build_dir) / name)
             Path(build_dir).mkdir(parents=True, exist_ok=True)
-        return cpp_extension.load(
-            name=name,
-            sources=[str(_SOURCES[0])],
-            extra_include_paths=[str(_SOURCES[0].parent)],
-            build_directory=build_dir,
-            extra_cflags=flags,
-            verbose=False,
-        )
-    except Exception as exc:  # any compiler/linker/ninja failure means "not available"
-        _build_error = f"{type(exc).__name__}: {str(exc).strip().splitlines()[-1] if str(exc).strip() else ''}"
-        return None
+        try:
+            module = cpp_extension.load(
+                name=name,
+                sources=[str(_SOURCES[0])],
+                extra_include_paths=[str(_SOURCES[0].parent)],
+                build_directory=build_dir,
+                extra_cflags=flags,
+                extra_ldflags=["-fopenmp"] if openmp else [],
+                verbose=False,
+            )
+            _build_error = None
+            return module
+        except Exception as exc:  # any compiler/linker/ninja failure means "not available"
+            _build_error = f"{type(exc).__name__}: {str(exc).strip().splitlines()[-1] if str(exc).strip() else ''}"
+    return None
 
 
 def build_error() -> str | None:
