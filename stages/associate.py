@@ -100,6 +100,16 @@ def detection_cameras(cameras_table, n_views: int, what: str):
     return cams, det
 
 
+def check_grouping(params: AssociateParams) -> None:
+    if params.move_in_grouping not in ("geometry", "embedding"):
+        raise InputError(f"associate.move_in_grouping: {params.move_in_grouping!r} is not 'geometry' or 'embedding'")
+    for name in ("group_min_hit_fraction", "group_min_visible_share", "group_min_signature_fraction"):
+        if not 0.0 <= getattr(params, name) <= 1.0:
+            raise InputError(f"associate.{name}: {getattr(params, name)} must be in [0, 1]")
+    if params.group_depth_tolerance < 0:
+        raise InputError(f"associate.group_depth_tolerance: {params.group_depth_tolerance} must be >= 0")
+
+
 def geometric_groups(obs_in, ins, render_depth, render_alpha, cams, params: AssociateParams):
     """Move-in observations grouped by `gscd.change.grouping.group_move_in` -> Templates.
 
@@ -109,11 +119,7 @@ def geometric_groups(obs_in, ins, render_depth, render_alpha, cams, params: Asso
     from gscd.change.associate import Template
     from gscd.change.grouping import GroupingParams, ViewData, group_move_in
 
-    for name in ("group_min_hit_fraction", "group_min_visible_share", "group_min_signature_fraction"):
-        if not 0.0 <= getattr(params, name) <= 1.0:
-            raise InputError(f"associate.{name}: {getattr(params, name)} must be in [0, 1]")
-    if params.group_depth_tolerance < 0:
-        raise InputError(f"associate.group_depth_tolerance: {params.group_depth_tolerance} must be >= 0")
+    check_grouping(params)
     gp = GroupingParams(min_hit_fraction=params.group_min_hit_fraction, depth_tolerance=params.group_depth_tolerance,
                         min_signature_fraction=params.group_min_signature_fraction,
                         min_visible_share=params.group_min_visible_share)
@@ -166,6 +172,7 @@ def associate(ctx: Ctx, params: AssociateParams, move_out, move_in, masks, rende
     ins = masks_per_view(move_in, masks, "move_in", n)
     if params.depth_mad_k is not None and params.depth_mad_k <= 0:
         raise InputError(f"associate.depth_mad_k: {params.depth_mad_k} must be > 0 or None")
+    check_grouping(params)
     lib = library_params(params, AssociationParams)
     seg = get_segmenter(params.segmenter, params.segmenter_checkpoint, params.efficientsam_encoder,
                         params.efficientsam_decoder)
@@ -213,10 +220,8 @@ def associate(ctx: Ctx, params: AssociateParams, move_out, move_in, masks, rende
         n_geometric = len(groups)
         grouped = {(o.view, o.mask_index) for g in groups for o in g.observations}
         groups += associate_move_in([[o for o in row if (o.view, o.mask_index) not in grouped] for row in obs_in], lib)
-    elif params.move_in_grouping == "embedding":
-        groups = associate_move_in(obs_in, lib)
     else:
-        raise InputError(f"associate.move_in_grouping: {params.move_in_grouping!r} is not 'geometry' or 'embedding'")
+        groups = associate_move_in(obs_in, lib)
     rows = {"kind": [], "index": [], "view": [], "mask_index": [], "n_points": [], "n_features": []}
     for kind, ts in (("template", kept), ("move_in", groups)):
         for k, t in enumerate(ts):

@@ -119,7 +119,7 @@ def test_stage_helper_builds_templates_and_checks_params():
 
     from gscd.change.associate import MaskObservation
     from gscd.engine import InputError
-    from stages.associate import AssociateParams, geometric_groups
+    from stages.associate import AssociateParams, check_grouping, geometric_groups
 
     w2cs = cameras(np.deg2rad([0, 70, 150, 230]))
     views = views_of([A, B], w2cs)
@@ -134,3 +134,5 @@ def test_stage_helper_builds_templates_and_checks_params():
         [(v, 0) for v in range(4)], [(v, 1) for v in range(4)]]
     with pytest.raises(InputError, match="group_min_hit_fraction"):
         geometric_groups(obs, ins, depth, alpha, cams, AssociateParams(group_min_hit_fraction=1.5))
+    with pytest.raises(InputError, match="move_in_grouping"):
+        check_grouping(AssociateParams(move_in_grouping="nearest"))
