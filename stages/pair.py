@@ -112,8 +112,7 @@ def pair(ctx: Ctx, params: PairStageParams, objects, grids, gaussians, move_in_g
             if g is None:
                 return None
             if k_obj not in surfaces:  # (subset projected, count of all surface nodes)
-                surfaces[k_obj] = (pg.surface_points(g.occupancy, g.bbox_min, g.spacing, params.max_points),
-                                   len(pg.surface_points(g.occupancy, g.bbox_min, g.spacing, 10**9)))
+                surfaces[k_obj] = pg.surface_points(g.occupancy, g.bbox_min, g.spacing, params.max_points)
             pts, n_surf = surfaces[k_obj]
             if f"g{group}.views" not in move_in_groups:
                 raise InputError(f"associate.move_in_groups: no g{group}.views (object {ids[k_obj]})")

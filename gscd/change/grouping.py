@@ -96,18 +96,23 @@ def _ray_points(mask: np.ndarray, view: ViewData, step: float, p: GroupingParams
     return camera_center(view.w2c) + dirs[ray] * (t_min[ray] + step * k)[:, None]
 
 
+def _project(points: np.ndarray, view: ViewData):
+    """(M, 3) world points -> flat pixel index (M,), in-image flag (M,), z-depth (M,) in the view."""
+    H, W = view.depth.shape
+    rows, cols, ok = pixel_index(points, view.K, view.w2c, W, H)
+    return rows * W + cols, ok, points @ view.w2c[2, :3] + view.w2c[2, 3]
+
+
 def signatures(points: np.ndarray, views: Sequence[ViewData], grown: Sequence[np.ndarray], tol: float) -> np.ndarray:
     """(M, V) int: per point and view the index of the (grown) move-in mask it falls in, UNSEEN
     (outside the image, behind the camera or behind the pre-change surface) or MISSED."""
     out = np.full((len(points), len(views)), UNSEEN, np.int64)
     for v, (view, masks) in enumerate(zip(views, grown)):
-        H, W = view.depth.shape
-        rows, cols, ok = pixel_index(points, view.K, view.w2c, W, H)
-        z = points @ view.w2c[2, :3] + view.w2c[2, 3]
-        seen = ok & (z <= (1.0 + tol) * view.depth[rows, cols])
+        pix, ok, z = _project(points, view)
+        seen = ok & (z <= (1.0 + tol) * view.depth.ravel()[pix])
         out[seen, v] = MISSED
         for j in range(len(masks) - 1, -1, -1):  # the first mask wins where grown masks overlap
-            out[seen & masks[j][rows, cols], v] = j
+            out[seen & masks[j].ravel()[pix], v] = j
     return out
 
 
@@ -173,13 +178,11 @@ def _visible_shares(points: np.ndarray, sigs: np.ndarray, kept: list[np.ndarray]
     pts, owner = points[owner >= 0], owner[owner >= 0]
     share = np.ones((len(kept), len(views)))
     for v, view in enumerate(views):
-        H, W = view.depth.shape
-        rows, cols, ok = pixel_index(pts, view.K, view.w2c, W, H)
-        z = pts @ view.w2c[2, :3] + view.w2c[2, 3]
-        pix, z, own = (rows * W + cols)[ok], z[ok], owner[ok]
+        pix, ok, z = _project(pts, view)
+        pix, z, own = pix[ok], z[ok], owner[ok]
         order = np.lexsort((z, pix))
         first = np.unique(pix[order], return_index=True)[1]
-        winner = np.full(H * W, -1)
+        winner = np.full(view.depth.size, -1)
         winner[pix[order][first]] = own[order][first]
         for g in range(len(kept)):
             reached = np.unique(pix[own == g])

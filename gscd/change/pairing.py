@@ -59,17 +59,19 @@ def up_axis(w2c: np.ndarray) -> np.ndarray:
 
 
 def surface_points(occupancy: np.ndarray, bbox_min: np.ndarray, spacing: np.ndarray, max_points: int,
-                   seed: int = 0) -> np.ndarray:
+                   seed: int = 0) -> tuple[np.ndarray, int]:
     """(M, 3) world coordinates of occupied nodes with an empty 6-neighbour (the silhouette of a
-    solid is that of its surface), at most ``max_points`` of them (a fixed random subset)."""
+    solid is that of its surface), at most ``max_points`` of them (a fixed random subset), and the
+    number of all surface nodes (`footprint_radius` scales by it)."""
     from scipy.ndimage import binary_erosion
 
     occ = np.asarray(occupancy, bool)
     surf = occ & ~binary_erosion(occ, border_value=0)
     idx = np.argwhere(surf)
-    if len(idx) > max_points:
-        idx = idx[np.random.default_rng(seed).choice(len(idx), max_points, replace=False)]
-    return np.asarray(bbox_min, np.float64) + idx * np.asarray(spacing, np.float64)
+    n_surface = len(idx)
+    if n_surface > max_points:
+        idx = idx[np.random.default_rng(seed).choice(n_surface, max_points, replace=False)]
+    return np.asarray(bbox_min, np.float64) + idx * np.asarray(spacing, np.float64), n_surface
 
 
 def silhouette(points: np.ndarray, K: np.ndarray, w2c: np.ndarray, H: int, W: int, radius: int) -> np.ndarray:

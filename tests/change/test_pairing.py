@@ -24,7 +24,7 @@ def _box_points(res=40):
     nodes = grid_nodes(blo, bhi, res)
     occ = np.all((nodes >= LO) & (nodes <= HI), axis=-1)
     spacing = (bhi - blo) / (res - 1)
-    return pg.surface_points(occ, blo, spacing, 3000), spacing.max(), int(occ.sum())
+    return pg.surface_points(occ, blo, spacing, 3000)[0], spacing.max(), int(occ.sum())
 
 
 def _dT(yaw_deg, t):
