@@ -133,7 +133,7 @@ def geometric_groups(obs_in, ins, render_depth, render_alpha, cams, params: Asso
 
 @stage(
     name="associate",
-    version="4",
+    version="5",
     params=AssociateParams,
     inputs={
         "move_out": "change2d.move_out",

@@ -63,6 +63,16 @@ class Change2dStageParams:
     """Re-prompting: drop a new mask with more than this fraction inside an earlier one."""
     same_box_iou: float = 0.9
     """Re-prompting: do not retry a box with at least this IoU with a box already tried."""
+    max_point_prompts: int = 6
+    """Single-point prompts per view at the changed parts the boxes left unexplained (0 = off)."""
+    point_score_threshold: float = 0.8
+    """Point prompts: keep a candidate mask only above this predicted IoU."""
+    point_inside_change: float = 0.8
+    """Point prompts: ... and with at least this fraction inside the (grown) change mask."""
+    point_min_area_frac: float = 0.005
+    """Point prompts: smallest kept mask, as a fraction of H W."""
+    point_refinements: int = 2
+    """Point prompts: background points added where a candidate merged unchanged pixels."""
 
 
 def _check(p: Change2dStageParams) -> None:
@@ -84,13 +94,23 @@ def _check(p: Change2dStageParams) -> None:
         raise InputError(f"change2d.max_duplicate_overlap: expected in (0, 1], got {p.max_duplicate_overlap}")
     if not 0 < p.same_box_iou <= 1:
         raise InputError(f"change2d.same_box_iou: expected in (0, 1], got {p.same_box_iou}")
+    if p.max_point_prompts < 0:
+        raise InputError(f"change2d.max_point_prompts: expected >= 0, got {p.max_point_prompts}")
+    if not 0 < p.point_min_area_frac < 1:
+        raise InputError(f"change2d.point_min_area_frac: expected in (0, 1), got {p.point_min_area_frac}")
+    if p.point_refinements < 0:
+        raise InputError(f"change2d.point_refinements: expected >= 0, got {p.point_refinements}")
+    if not 0 <= p.point_score_threshold < 1:
+        raise InputError(f"change2d.point_score_threshold: expected in [0, 1), got {p.point_score_threshold}")
+    if not 0 < p.point_inside_change <= 1:
+        raise InputError(f"change2d.point_inside_change: expected in (0, 1], got {p.point_inside_change}")
     if p.box_expand < 0:
         raise InputError(f"change2d.box_expand: expected >= 0, got {p.box_expand}")
 
 
 @stage(
     name="change2d",
-    version="5",
+    version="7",
     params=Change2dStageParams,
     inputs={"rgb": "render_post.rgb", "post_images": "ingest.post_images", "cameras": "localize.cameras"},
     outputs={"similarity": "array", "valid": "array", "change_mask": "array", "move_out": "array",
@@ -123,7 +143,8 @@ def change2d(ctx: Ctx, params: Change2dStageParams, rgb, post_images, cameras) -
 
     sims, valids, changes, outs, ins, emb_r, emb_c = [], [], [], [], [], [], []
     mrows = {k: [] for k in ("index", "view", "frame", "name", "kind", "score", "box_index", "x1", "y1", "x2", "y2", "area")}
-    brows = {k: [] for k in ("view", "frame", "name", "box_index", "x1", "y1", "x2", "y2", "score_render", "score_capture")}
+    brows = {k: [] for k in ("view", "frame", "name", "box_index", "prompt", "x1", "y1", "x2", "y2", "score_render",
+                             "score_capture")}
     stats = []
     for v in ctx.progress(range(len(det)), total=len(det), desc="change2d"):
         f = det[v]
@@ -136,9 +157,11 @@ def change2d(ctx: Ctx, params: Change2dStageParams, rgb, post_images, cameras) -
         emb_c.append(r.capture_embedding.astype(np.float16))
         valids.append(r.valid.astype(np.uint8))
         changes.append(r.change_mask.astype(np.uint8))
-        for k, b in enumerate(r.boxes):
-            for key, val in zip(("view", "frame", "name", "box_index", "x1", "y1", "x2", "y2"),
-                                (v, f, cams.names[f], k, *map(float, b))):
+        # Point prompts are rows too (a zero-size box at the point), after the boxes.
+        prompts = [("box", b) for b in r.boxes] + [("point", np.concatenate([q, q])) for q in r.points]
+        for k, (kind, b) in enumerate(prompts):
+            for key, val in zip(("view", "frame", "name", "box_index", "prompt", "x1", "y1", "x2", "y2"),
+                                (v, f, cams.names[f], k, kind, *map(float, b))):
                 brows[key].append(val)
             brows["score_render"].append(float(r.stats["box_scores_render"][k]))
             brows["score_capture"].append(float(r.stats["box_scores_capture"][k]))
@@ -156,7 +179,7 @@ def change2d(ctx: Ctx, params: Change2dStageParams, rgb, post_images, cameras) -
         stats.append({"view": v, "frame": f, "name": cams.names[f], "homography": r.homography.tolist(),
                       **{k: r.stats[k] for k in ("homography_inliers", "otsu_threshold", "n_boxes", "n_move_out", "n_move_in",
                                              "dropped_color_out", "dropped_color_in")}})
-        ctx.log(f"{cams.names[f]}: {len(r.boxes)} boxes, {len(r.move_out_masks)} move-out, {len(r.move_in_masks)} move-in "
+        ctx.log(f"{cams.names[f]}: {len(r.boxes)} boxes, {len(r.points)} points, {len(r.move_out_masks)} move-out, {len(r.move_in_masks)} move-in "
                 f"({r.stats['dropped_color_out']} + {r.stats['dropped_color_in']} dropped as colour-unchanged)")
     H, W = rgb.shape[1:3]
     empty = np.zeros((0, H, W), np.uint8)
@@ -179,7 +202,7 @@ def change2d(ctx: Ctx, params: Change2dStageParams, rgb, post_images, cameras) -
 def _type(col: str):
     import pyarrow as pa
 
-    if col in ("name", "kind"):
+    if col in ("name", "kind", "prompt"):
         return pa.string()
     if col in ("index", "view", "frame", "box_index", "area"):
         return pa.int64()

@@ -21,8 +21,9 @@ import torch
 import torch.nn.functional as F
 
 # The box and mask helpers live in gscd.change.prompts; re-exported here, where callers know them.
-from gscd.change.prompts import (ColorRef, box_iou, color_change, mask_box, prompt_boxes, residual_changes,  # noqa: F401
-                                 split_components, transform_boxes)
+from gscd.change.prompts import (ColorRef, PointContext, box_iou, changed_pixels, color_change, mask_box,  # noqa: F401
+                                 prompt_boxes,
+                                 prompt_points, residual_changes, split_components, transform_boxes)
 
 # +0.5 convention <-> OpenCV's integer pixel centres.
 _SHIFT = np.array([[1.0, 0, 0.5], [0, 1.0, 0.5], [0, 0, 1.0]])
@@ -84,6 +85,26 @@ class Change2dParams:
     same_box_iou: float = 0.9
     """A re-prompt box with at least this IoU with a box already tried is not tried again (the
     segmenter would answer the same, e.g. with a mask dropped as colour-unchanged)."""
+    max_point_prompts: int = 6
+    """After the box rounds, up to this many single-point prompts per view, each at the most
+    interior pixel of the largest changed part still unexplained (see
+    `gscd.change.prompts.prompt_points`). Why: a contour around a changed object and an
+    unchanged neighbour gives a box whose mask covers both and fails the colour test, and the
+    changed object is lost; a point asks for one object. 0 = boxes only (authors)."""
+    point_score_threshold: float = 0.8
+    """A point-prompted candidate is kept only above this predicted IoU. Points score lower than
+    boxes (SAM's automatic mask generator keeps single points above 0.88), and lower again with
+    a background point added; the inside-change and colour tests do the filtering."""
+    point_min_area_frac: float = 0.005
+    """Smallest point-prompted mask (and part of one), as a fraction of H W. Why lower than
+    ``min_area_frac``: that bound rejects the contours of noise, while a point mask is a whole
+    object that passed the colour test, and the far objects of a 320x240 view cover 0.5-1 %."""
+    point_inside_change: float = 0.8
+    """... and only with at least this fraction of it inside the change mask grown by the blur
+    kernel (a point on a changed object's neighbour returns the neighbour, or the table)."""
+    point_refinements: int = 2
+    """Times a point-prompted mask that merged pixels of unchanged colour is asked again with a
+    background point added on them (SAM's interactive correction)."""
 
 
 @dataclass
@@ -99,7 +120,8 @@ class ChangeResult:
     homography: np.ndarray
     """(3, 3) float64 capture -> render pixel map (+0.5 convention); identity if not aligned."""
     boxes: np.ndarray
-    """(K, 4) float32 prompt boxes on the render."""
+    """(K, 4) float32 prompt boxes on the render. Prompt indices >= K are point prompts:
+    index K + i is ``points[i]``."""
     move_out_masks: np.ndarray
     """(L, H, W) bool masks on the render (old locations)."""
     move_out_scores: np.ndarray
@@ -118,6 +140,8 @@ class ChangeResult:
     """(C, h, w) float32 segmenter embedding of the sharp render (association reuses it)."""
     capture_embedding: np.ndarray | None = None
     """(C, h, w) float32 segmenter embedding of the sharp capture."""
+    points: np.ndarray = field(default_factory=lambda: np.zeros((0, 2), np.float32))
+    """(P, 2) float32 point prompts on the render (xy, +0.5 convention)."""
 
 
 def _check_rgb(img: np.ndarray, what: str) -> np.ndarray:
@@ -328,12 +352,25 @@ def detect_changes(render_rgb: np.ndarray, capture_rgb: np.ndarray, segmenter, m
         all_boxes.append(new), box_s_r.append(more.scores_r), box_s_c.append(more.scores_c)
         n_reprompt += len(new)
     boxes = np.concatenate(all_boxes).astype(np.float32)
+    points = np.zeros((0, 2), np.float32)
+    if p.max_point_prompts:
+        kb = blur_kernel_size(W, p.blur_frac)
+        residual = residual_changes(change, parts.explained_render(Hcv, H, W), kb)
+        grown = cv2.dilate(change.astype(np.uint8), np.ones((kb, kb), np.uint8))
+        grown_c = cv2.warpPerspective(grown, Hcv_inv, (W, H), flags=cv2.INTER_NEAREST, borderValue=0) > 0
+        thr = 0.0 if p.min_color_change is None else p.min_color_change
+        ctx = PointContext(grown > 0, grown_c, changed_pixels(ref.render_b, ref.warped_b, ref.valid_r, thr),
+                           changed_pixels(ref.capture_b, ref.render_in_cap_b, ref.valid_c, thr), Hcv)
+        more, points = prompt_points(segmenter, residual, seg_r, emb_r, seg_c, emb_c, Hm, ctx,
+                                     parts.seen_out, parts.seen_in, p, kb, len(boxes))
+        parts.extend(more)
+        box_s_r.append(more.scores_r), box_s_c.append(more.scores_c)
     s_out, s_in = np.concatenate(box_s_r), np.concatenate(box_s_c)
     mo, so, bo, mi, si, bi = parts.out_m, parts.out_s, parts.out_b, parts.in_m, parts.in_s, parts.in_b
     n_dropped = parts.dropped
     stats = {"dropped_color_out": n_dropped[0], "dropped_color_in": n_dropped[1], "homography_inliers": n_inl,
-             "otsu_threshold": t, "n_boxes": len(boxes), "n_reprompt_boxes": n_reprompt,
+             "otsu_threshold": t, "n_boxes": len(boxes), "n_reprompt_boxes": n_reprompt, "n_points": len(points),
              "n_move_out": len(mo), "n_move_in": len(mi),
              "box_scores_render": s_out.tolist(), "box_scores_capture": s_in.tolist()}
     return ChangeResult(sim, valid, change, Hm, boxes, mo, so, bo, mi, si, bi, stats,
-                        np.asarray(emb_render, np.float32), np.asarray(emb_capture, np.float32))
+                        np.asarray(emb_render, np.float32), np.asarray(emb_capture, np.float32), points)

@@ -13,8 +13,9 @@ intersected instead:
 3. Each consistent point has a *signature*: per view, the mask it falls in (or unseen / no
    mask). One object's hull fills one signature; where the cones of different objects cross
    (a phantom), the signature mixes their masks and misses a mask in some view that sees it.
-4. Signatures become groups greedily: first those that hit a mask in every view that sees
-   them, then the rest, each by point count; one is kept only when it brings a mask no kept
+4. Signatures become groups greedily: those that hit masks in more views first; among equals
+   those that hit a mask in every view that sees them, then the rest, each by point count; one
+   is kept only when it brings a mask no kept
    group has (a phantom's masks all belong to the objects it is made of). A mask spanning
    two objects is in both their signatures, so it joins both groups. Masks in no kept
    signature are left to the caller.
@@ -149,8 +150,10 @@ def group_signatures(sigs: np.ndarray, min_fraction: float):
     """(N, V) signatures of consistent points -> groups (lists of (view, mask index)) in the
     order kept, and the kept signatures (V,) each.
 
-    Signatures with no MISSED view come first, then the rest, each by point count (largest
-    first); a signature is kept when it holds a mask no kept group holds yet.
+    Signatures that hit masks in more views come first (two cones always cross somewhere; a
+    third view's mask rarely passes through the same crossing), and among equals those with no
+    MISSED view, then by point count (largest first); a signature is kept when it holds a mask
+    no kept group holds yet.
     """
     if not len(sigs):
         return [], []
@@ -158,7 +161,8 @@ def group_signatures(sigs: np.ndarray, min_fraction: float):
     keep = counts >= min_fraction * counts.max()
     uniq, counts = uniq[keep], counts[keep]
     missed = (uniq == MISSED).any(1)
-    order = np.lexsort((-counts, missed))
+    n_hit = (uniq >= 0).sum(1)
+    order = np.lexsort((-counts, missed, -n_hit))
     groups, kept, taken = [], [], set()
     for i in order:
         members = [(v, int(j)) for v, j in enumerate(uniq[i]) if j >= 0]

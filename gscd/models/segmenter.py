@@ -1,5 +1,5 @@
 """Promptable segmenters behind one small interface: image embedding, dense upsampled
-embedding, and box-prompted masks with a confidence per mask.
+embedding, box-prompted masks with a confidence per mask, and point-prompted candidate masks.
 
 Backends:
 - ``mobilesam`` (default): kornia's pure-PyTorch SAM with the MobileSAM (ViT-T) checkpoint.
@@ -47,6 +47,22 @@ def _check_boxes(boxes: np.ndarray, H: int, W: int) -> np.ndarray:
     return boxes
 
 
+def _check_points(points: np.ndarray, labels: np.ndarray | None, H: int, W: int) -> tuple[np.ndarray, np.ndarray]:
+    points = np.asarray(points, dtype=np.float32)
+    if points.ndim == 2:
+        points = points[:, None]
+    if points.ndim != 3 or points.shape[2] != 2 or (points.size and points.shape[1] < 1):
+        raise ValueError(f"points: expected (K, 2) or (K, N, 2) xy, got shape {points.shape}")
+    labels = np.ones(points.shape[:2], np.float32) if labels is None else np.asarray(labels, np.float32)
+    if labels.shape != points.shape[:2] or not np.isin(labels, (0.0, 1.0)).all():
+        raise ValueError(f"labels: expected (K, N) of 1 (foreground) / 0 (background) for points {points.shape}")
+    if not np.all(np.isfinite(points)):
+        raise ValueError("points: non-finite coordinates")
+    if np.any(points < 0) or np.any(points[..., 0] > W) or np.any(points[..., 1] > H):
+        raise ValueError(f"points: expected (x, y) inside the {W}x{H} image, got {points.tolist()}")
+    return points, labels
+
+
 class Segmenter(ABC):
     """A promptable segmenter. Subclasses implement `embed`, `_valid_cells` and `_decode`."""
 
@@ -68,6 +84,13 @@ class Segmenter(ABC):
     def _decode(self, embedding: torch.Tensor, boxes: np.ndarray, H: int, W: int) -> tuple[torch.Tensor, torch.Tensor]:
         """Box prompts (K, 4) -> mask logits (K, M, H, W) and predicted IoU (K, M) of M <= 3
         candidate masks per prompt (a backend may return only its best one, M = 1)."""
+
+    @abstractmethod
+    def _decode_points(self, embedding: torch.Tensor, points: np.ndarray, labels: np.ndarray, H: int,
+                       W: int) -> tuple[torch.Tensor, torch.Tensor]:
+        """Point prompts, (K, N, 2) xy with (K, N) labels (1 foreground, 0 background) -> mask
+        logits (K, 3, H, W) and predicted IoU (K, 3): all three candidates (points are
+        ambiguous: part, object, group)."""
 
     def dense_embedding(self, image_or_embedding: np.ndarray | torch.Tensor, H: int, W: int) -> torch.Tensor:
         """Per-pixel embedding of an H x W image, bilinear in the map's valid region.
@@ -125,6 +148,33 @@ class Segmenter(ABC):
         k = torch.arange(len(boxes))
         masks = (logits[k, best] > 0).cpu().numpy()
         return masks, iou[k, best].float().cpu().numpy()
+
+
+    @torch.no_grad()
+    def segment_points(
+        self, image: np.ndarray, points: np.ndarray, labels: np.ndarray | None = None,
+        embedding: torch.Tensor | None = None
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Point-prompted masks, every multimask candidate.
+
+        Args:
+            image: uint8 (H, W, 3) RGB.
+            points: (K, 2) one point per prompt, or (K, N, 2) N points per prompt: float xy in
+                continuous pixel coordinates (pixel centres at +0.5).
+            labels: (K, N) 1 = on the object, 0 = not on it (None = all 1).
+            embedding: optional (256, 64, 64) precomputed `embed(image)`.
+        Returns: masks (K, 3, H, W) bool, scores (K, 3) float32; the caller picks a candidate.
+        """
+        image = _check_image(image)
+        H, W = image.shape[:2]
+        points, labels = _check_points(points, labels, H, W)
+        if len(points) == 0:
+            return np.zeros((0, 3, H, W), bool), np.zeros((0, 3), np.float32)
+        emb = self.embed(image) if embedding is None else torch.as_tensor(embedding).float()
+        if tuple(emb.shape) != (EMBED_DIM, EMBED_GRID, EMBED_GRID):
+            raise ValueError(f"embedding: expected (256, 64, 64), got {tuple(emb.shape)}")
+        logits, iou = self._decode_points(emb, points, labels, H, W)
+        return (logits > 0).cpu().numpy(), iou.float().cpu().numpy()
 
 
 class MobileSamSegmenter(Segmenter):
@@ -186,6 +236,28 @@ class MobileSamSegmenter(Segmenter):
         return res.original_res_logits((h, w), (H, W), (size, size)), iou[k, best][:, None]
 
 
+    def _decode_points(self, embedding, points, labels, H, W):
+        from kornia.models.structures import SegmentationResults
+
+        h, w = self._resized(H, W)
+        size = self._model.image_encoder.img_size
+        # SAM adds half a pixel to the integer pixel a user clicks; ours are continuous already.
+        scale = torch.tensor([w / W, h / H], dtype=torch.float32)
+        coords = torch.from_numpy(points) * scale - 0.5
+        sparse, dense = self._model.prompt_encoder(points=(coords, torch.from_numpy(labels)), boxes=None, masks=None)
+        logits, iou = self._model.mask_decoder(
+            image_embeddings=embedding[None],
+            image_pe=self._model.prompt_encoder.get_dense_pe(),
+            sparse_prompt_embeddings=sparse,
+            dense_prompt_embeddings=dense,
+            multimask_output=True,
+        )
+        K, M = iou.shape
+        res = SegmentationResults(logits.reshape(K * M, 1, *logits.shape[2:]), iou.reshape(K * M, 1))
+        full = res.original_res_logits((h, w), (H, W), (size, size))
+        return full.reshape(K, M, H, W), iou
+
+
 EFFICIENTSAM_FILES = ("efficient_sam_vitt_encoder.onnx", "efficient_sam_vitt_decoder.onnx")
 
 
@@ -242,6 +314,27 @@ class EfficientSamOnnxSegmenter(Segmenter):
         K = len(boxes)
         coords = boxes.reshape(1, K, 2, 2).astype(np.float32)
         labels = np.tile(np.array([2.0, 3.0], np.float32), (1, K, 1))
+        masks, iou = self._dec.run(
+            ["output_masks", "iou_predictions"],
+            {
+                "image_embeddings": embedding[None].numpy().astype(np.float32),
+                "batched_point_coords": coords,
+                "batched_point_labels": labels,
+                "orig_im_size": np.array([H, W], np.int64),
+            },
+        )
+        if masks.shape != (1, K, 3, H, W) or iou.shape != (1, K, 3):
+            raise ValueError(f"efficientsam decoder: outputs {masks.shape}, {iou.shape}; expected "
+                             f"(1, {K}, 3, {H}, {W}) and (1, {K}, 3)")
+        return torch.from_numpy(masks[0]), torch.from_numpy(iou[0])
+
+    def _decode_points(self, embedding, points, labels, H, W):
+        # A padding point (label -1, which EfficientSAM ignores) ends every prompt, as SAM's
+        # prompt encoder does for prompts without a box; one point then has a box's input shape.
+        K, N = points.shape[:2]
+        coords = np.zeros((1, K, N + 1, 2), np.float32)
+        coords[0, :, :N] = points
+        labels = np.concatenate([labels, -np.ones((K, 1), np.float32)], 1)[None]
         masks, iou = self._dec.run(
             ["output_masks", "iou_predictions"],
             {

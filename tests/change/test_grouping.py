@@ -114,6 +114,20 @@ def test_signature_rules():
     assert group_signatures(np.zeros((0, 3), np.int64), 0.05) == ([], [])
 
 
+def test_signatures_seen_by_more_views_come_first():
+    # 4 views. Views 0 and 1 have one mask over two touching objects A and B (mask 0); view 2
+    # has one mask each (A: 0, B: 1); view 3 sees A (mask 0) and misses B. Where B's cone in
+    # view 2 crosses A's in view 3, behind what views 0 and 1 see, lies a full-looking phantom
+    # with the most points. Two masks agree there, four on A and three on B.
+    a, b, phantom = [0, 0, 0, 0], [0, 0, 1, MISSED], [UNSEEN, UNSEEN, 1, 0]
+    sigs = np.array([a] * 100 + [b] * 150 + [phantom] * 120)
+    groups, kept = group_signatures(sigs, min_fraction=0.05)
+    # Had the phantom come first (it hits a mask in every view that sees it), it would take
+    # view 2's mask 1, and B's signature would bring nothing new: B lost.
+    assert groups == [[(0, 0), (1, 0), (2, 0), (3, 0)], [(0, 0), (1, 0), (2, 1)]]
+    assert [k.tolist() for k in kept] == [a, b]
+
+
 def test_stage_helper_builds_templates_and_checks_params():
     import pytest
 

@@ -33,6 +33,9 @@ class _ColourSegmenter(Segmenter):
     def _decode(self, embedding, boxes, H, W):  # unused: segment is overridden
         raise NotImplementedError
 
+    def _decode_points(self, embedding, points, labels, H, W):  # no point answers: no candidates
+        return torch.full((len(points), 3, H, W), -1.0), torch.zeros(len(points), 3)
+
     def segment(self, image, boxes, embedding=None):
         masks, scores = np.zeros((len(boxes), H, W), bool), np.zeros(len(boxes), np.float32)
         cols = np.unique(image.reshape(-1, 3), axis=0)
@@ -94,3 +97,72 @@ def test_residual_drops_the_blur_halo_of_an_explained_object():
     change[36:74, 84:110] = True                    # plus an unexplained neighbour
     res = c2.residual_changes(change, explained, 5)
     assert res[50, 95] and not res[50, 60]
+
+
+class _TouchingSegmenter(_ColourSegmenter):
+    """Toy segmenter that merges touching objects, as SAM does with look-alike neighbours: a box
+    returns the connected non-background region with the most pixels in it (score 0.99). A
+    point returns three candidates: a 3x3 patch (part, 0.85), the connected region of the same
+    kind at the point, without the colour regions that hold a background point (object or
+    group, 0.97), and the whole image (0.5)."""
+
+    @staticmethod
+    def _regions(image):
+        import cv2
+        fg = ~np.all(image == GRAY, -1)
+        _, lab = cv2.connectedComponents(fg.astype(np.uint8), connectivity=4)
+        return fg, lab
+
+    def segment(self, image, boxes, embedding=None):
+        fg, lab = self._regions(image)
+        masks, scores = np.zeros((len(boxes), H, W), bool), np.zeros(len(boxes), np.float32)
+        for k, (x1, y1, x2, y2) in enumerate(np.asarray(boxes, int)):
+            ids, n = np.unique(lab[y1:y2, x1:x2][fg[y1:y2, x1:x2]], return_counts=True)
+            if len(ids):
+                masks[k], scores[k] = lab == ids[np.argmax(n)], 0.99
+        return masks, scores
+
+    def segment_points(self, image, points, labels=None, embedding=None):
+        fg, lab = self._regions(image)
+        pts = np.asarray(points, np.float32).reshape(len(points), -1, 2)
+        labels = np.ones(pts.shape[:2]) if labels is None else np.asarray(labels)
+        masks = np.zeros((len(pts), 3, H, W), bool)
+        for k in range(len(pts)):
+            x, y = pts[k, 0].astype(int)
+            masks[k, 0, max(0, y - 1):y + 2, max(0, x - 1):x + 2] = True
+            region = (lab == lab[y, x]) if fg[y, x] else ~fg
+            for (bx, by), lbl in zip(pts[k, 1:].astype(int), labels[k, 1:]):
+                if lbl == 0:
+                    region &= ~np.all(image == image[by, bx], -1)
+            masks[k, 1], masks[k, 2] = region, True
+        return masks, np.tile(np.array([0.85, 0.97, 0.5], np.float32), (len(pts), 1))
+
+
+def _arrival_beside_unchanged(monkeypatch):
+    render = np.full((H, W, 3), GRAY, np.uint8)
+    render[40:70, 40:70] = (40, 40, 220)      # a blue object that stays
+    capture = render.copy()
+    capture[40:70, 70:100] = (220, 40, 40)    # a red one arrives, touching it
+    blob = np.zeros((H, W), bool)
+    blob[37:73, 37:103] = True                # the coarse change spans both
+    monkeypatch.setattr(c2, "otsu_change_mask", lambda sim, valid, ceiling: (blob & valid, 0.5))
+    return render, capture
+
+
+def test_point_prompts_find_an_arrival_merged_with_an_unchanged_neighbour(monkeypatch):
+    render, capture = _arrival_beside_unchanged(monkeypatch)
+    seg = _TouchingSegmenter()
+    red = np.zeros((H, W), bool)
+    red[40:70, 70:100] = True
+    # Boxes alone: the box's mask merges blue and red, half of it kept its colour: dropped.
+    r = c2.detect_changes(render, capture, seg, None, c2.Change2dParams(prealign=False, max_point_prompts=0))
+    assert len(r.move_in_masks) == 0 and r.stats["dropped_color_in"] == 1
+    # A point on the red object asks again with a background point on the blue one.
+    r = c2.detect_changes(render, capture, seg, None, c2.Change2dParams(prealign=False))
+    assert len(r.move_in_masks) == 1 and (r.move_in_masks[0] == red).all()
+    assert len(r.move_out_masks) == 0  # on the render the point is on the background
+    assert len(r.points) >= 1 and red[int(r.points[0, 1]), int(r.points[0, 0])]
+    assert r.move_in_box[0] == len(r.boxes)  # the first point prompt
+    # Without the correction the point's candidates are the merged region or a 3x3 part.
+    r = c2.detect_changes(render, capture, seg, None, c2.Change2dParams(prealign=False, point_refinements=0))
+    assert len(r.move_in_masks) == 0

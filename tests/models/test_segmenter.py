@@ -157,3 +157,69 @@ def test_mobilesam_box_prompt_segments_object():
     assert iou > 0.95 and scores[0] > 0.9
     empty_m, empty_s = seg.segment(img, np.zeros((0, 4)), embedding=emb)
     assert empty_m.shape == (0, 240, 320) and empty_s.shape == (0,)
+
+
+def test_mobilesam_point_prompt_segments_object():
+    seg = segm.get_segmenter("mobilesam")
+    img, obj = _ellipse_image()
+    emb = seg.embed(img)
+    masks, scores = seg.segment_points(img, np.array([[200.5, 120.5]], np.float32), embedding=emb)
+    assert masks.shape == (1, 3, 240, 320) and scores.shape == (1, 3)
+    iou = [(m & obj).sum() / (m | obj).sum() for m in masks[0]]
+    assert max(iou) > 0.95
+    # A background point outside the object, added to the foreground one, keeps the object.
+    m2, _ = seg.segment_points(img, np.array([[[200.5, 120.5], [40.5, 40.5]]], np.float32),
+                               np.array([[1.0, 0.0]]), embedding=emb)
+    assert max((m & obj).sum() / (m | obj).sum() for m in m2[0]) > 0.95
+    with pytest.raises(ValueError, match="inside the 320x240 image"):
+        seg.segment_points(img, np.array([[400.0, 10.0]]), embedding=emb)
+    with pytest.raises(ValueError, match="labels"):
+        seg.segment_points(img, np.array([[10.0, 10.0]]), np.array([[2.0]]), embedding=emb)
+
+
+class _PointDec(torch.nn.Module):
+    # Known answer for point prompts: mask 0 = a 5 px square around the first point, mask 1 =
+    # all but the squares around background (label 0) points, mask 2 = nothing; predicted IoU
+    # (0.9, 0.6, 0.1) + 0.01 per padding point (label -1), which shows the padding arrives.
+    def forward(self, image_embeddings, batched_point_coords, batched_point_labels, orig_im_size):
+        h, w = orig_im_size[0], orig_im_size[1]
+        ys = (torch.arange(h).to(torch.float32) + 0.5)[None, None, None, :, None]
+        xs = (torch.arange(w).to(torch.float32) + 0.5)[None, None, None, None, :]
+        px = batched_point_coords[..., 0, None, None]  # (1, K, N, 1, 1)
+        py = batched_point_coords[..., 1, None, None]
+        near = ((xs - px).abs() < 2.5) & ((ys - py).abs() < 2.5)  # (1, K, N, H, W)
+        first = near[:, :, 0].to(torch.float32) * 2 - 1
+        bg = (near & (batched_point_labels == 0)[..., None, None]).any(2)
+        rest = 1 - 2 * bg.to(torch.float32)
+        masks = torch.stack([first, rest, -torch.ones_like(first)], 2) + 0 * image_embeddings.mean()
+        pad = (batched_point_labels == -1).to(torch.float32).sum(2, keepdim=True)  # (1, K, 1)
+        iou = torch.tensor([0.9, 0.6, 0.1])[None, None] + 0.01 * pad
+        return masks, iou
+
+
+def test_efficientsam_onnx_point_prompts(tmp_path):
+    enc, _ = _export_onnx(tmp_path)
+    dec = tmp_path / "points_decoder.onnx"
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        args = (torch.rand(1, 256, 64, 64), torch.tensor([[[[3.0, 4.0], [20.0, 30.0]]]]),
+                torch.tensor([[[1.0, -1.0]]]), torch.tensor([40, 56]))
+        torch.onnx.export(_PointDec(), args, str(dec),
+                          input_names=["image_embeddings", "batched_point_coords", "batched_point_labels",
+                                       "orig_im_size"],
+                          output_names=["output_masks", "iou_predictions"],
+                          dynamic_axes={"batched_point_coords": {1: "K", 2: "N"},
+                                        "batched_point_labels": {1: "K", 2: "N"}},
+                          dynamo=False)
+    seg = segm.EfficientSamOnnxSegmenter(str(enc), str(dec))
+    H, W = 48, 80
+    img = np.zeros((H, W, 3), np.uint8)
+    masks, scores = seg.segment_points(img, np.array([[10.5, 20.5], [60.5, 30.5]], np.float32))
+    assert masks.shape == (2, 3, H, W)
+    np.testing.assert_allclose(scores, [[0.91, 0.61, 0.11]] * 2, atol=1e-6)  # one padding point each
+    assert masks[0, 0].sum() == 25 and masks[0, 0][18:23, 8:13].all() and masks[1, 0][28:33, 58:63].all()
+    assert masks[0, 1].all() and not masks[0, 2].any()
+    # A background point: its square leaves mask 1; still one padding point after the two.
+    m2, s2 = seg.segment_points(img, np.array([[[10.5, 20.5], [40.5, 10.5]]], np.float32), np.array([[1.0, 0.0]]))
+    np.testing.assert_allclose(s2, [[0.91, 0.61, 0.11]], atol=1e-6)
+    assert not m2[0, 1][8:13, 38:43].any() and m2[0, 1].sum() == H * W - 25
