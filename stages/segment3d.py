@@ -42,6 +42,9 @@ class Segment3dStageParams:
     """A node must be seen by at least this many fused views to be occupied."""
     dilation: int = 1
     """Dilation passes (26-neighbourhood) of the fused grid."""
+    inserted_dilation: int | None = 0
+    """Dilation passes of an inserted object's grid (None = ``dilation``, authors; an inserted
+    grid is not trimmed by project's depth check, so a pass is a node of fringe)."""
     inserted_samples: int = 200_000
     """Inserted objects: points sampled for the first vote."""
     inserted_sampling: str = "rays"
@@ -124,6 +127,8 @@ def segment3d(ctx: Ctx, params: Segment3dStageParams, objects, templates, move_i
         raise InputError(f"segment3d.resolution: {params.resolution}; expected >= 2 nodes per axis")
     if params.inserted_depth_margin is not None and params.inserted_depth_margin < 0:
         raise InputError(f"segment3d.inserted_depth_margin: {params.inserted_depth_margin}; expected >= 0 or None")
+    if params.inserted_dilation is not None and params.inserted_dilation < 0:
+        raise InputError(f"segment3d.inserted_dilation: {params.inserted_dilation}; expected >= 0 or None")
     if params.inserted_sampling not in ("rays", "uniform"):
         raise InputError(f"segment3d.inserted_sampling: {params.inserted_sampling!r}; expected 'rays' or 'uniform'")
     if not 0 < params.vote_threshold <= 1:

@@ -111,6 +111,15 @@ def test_segment_inserted_votes_move_in_masks():
     assert _iou(g.occupancy, truth) > 0.85
     centre = (lo + hi) / 2
     assert np.linalg.norm((g.bbox_min + g.bbox_max) / 2 - centre) < 0.05
+    # An inserted grid takes its own dilation (moved / removed grids keep ``dilation``).
+    grown = segment_inserted(masks, Ks, w2cs, np.array([-1.0, -1, -1]), np.array([1.0, 1, 1]),
+                             Segment3DParams(resolution=48, dilation=0, inserted_dilation=1, inserted_samples=100_000,
+                                             seed=1)).grid
+    assert (grown.occupancy == g.dilated(1).occupancy).all() and grown.occupancy.sum() > g.occupancy.sum()
+    same = segment_inserted(masks, Ks, w2cs, np.array([-1.0, -1, -1]), np.array([1.0, 1, 1]),
+                            Segment3DParams(resolution=48, dilation=1, inserted_dilation=None, inserted_samples=100_000,
+                                            seed=1)).grid
+    assert (same.occupancy == grown.occupancy).all()
 
 
 def test_gaussians_inside():
