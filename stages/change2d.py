@@ -1,7 +1,9 @@
 """Stage change2d: 2D change masks at every post-change detection view (paper IV.C).
 
 Variable mask counts per view travel as stacks + a per-mask table: row ``index`` of the
-``masks`` table describes ``move_out[index]`` or ``move_in[index]`` (by ``kind``).
+``masks`` table describes ``move_out[index]`` or ``move_in[index]`` (by ``kind``). The
+``boxes`` table lists every prompt of a view (``prompt`` "box", or "point" with x1 = x2 and
+y1 = y2 at the point); a mask's ``box_index`` is its prompt's row there.
 """
 
 from __future__ import annotations
@@ -179,8 +181,9 @@ def change2d(ctx: Ctx, params: Change2dStageParams, rgb, post_images, cameras) -
         stats.append({"view": v, "frame": f, "name": cams.names[f], "homography": r.homography.tolist(),
                       **{k: r.stats[k] for k in ("homography_inliers", "otsu_threshold", "n_boxes", "n_move_out", "n_move_in",
                                              "dropped_color_out", "dropped_color_in")}})
-        ctx.log(f"{cams.names[f]}: {len(r.boxes)} boxes, {len(r.points)} points, {len(r.move_out_masks)} move-out, {len(r.move_in_masks)} move-in "
-                f"({r.stats['dropped_color_out']} + {r.stats['dropped_color_in']} dropped as colour-unchanged)")
+        ctx.log(f"{cams.names[f]}: {len(r.boxes)} boxes, {len(r.points)} points, {len(r.move_out_masks)} move-out, "
+                f"{len(r.move_in_masks)} move-in ({r.stats['dropped_color_out']} + {r.stats['dropped_color_in']} "
+                "dropped as colour-unchanged)")
     H, W = rgb.shape[1:3]
     empty = np.zeros((0, H, W), np.uint8)
     meta = {"gscd.schema": "gscd.change2d_masks", "gscd.schema_version": "1"}

@@ -22,8 +22,7 @@ import torch.nn.functional as F
 
 # The box and mask helpers live in gscd.change.prompts; re-exported here, where callers know them.
 from gscd.change.prompts import (ColorRef, PointContext, box_iou, changed_pixels, color_change, mask_box,  # noqa: F401
-                                 prompt_boxes,
-                                 prompt_points, residual_changes, split_components, transform_boxes)
+                                 prompt_boxes, prompt_points, residual_changes, split_components, transform_boxes)
 
 # +0.5 convention <-> OpenCV's integer pixel centres.
 _SHIFT = np.array([[1.0, 0, 0.5], [0, 1.0, 0.5], [0, 0, 1.0]])

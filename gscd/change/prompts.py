@@ -337,23 +337,20 @@ def prompt_points(segmenter, residual: np.ndarray, seg_r, emb_r, seg_c, emb_c, H
         idx = offset + len(seeds)
         seeds.append(seed)
         explained = np.zeros((H, W), bool)
-        got = _segment_one(segmenter, seg_r, emb_r, seed, ctx.change_r, ctx.changed_r, seen_out, p, k)
-        s_r.append(0.0 if got is None else got[1])
-        if got is not None:
+        sides = ((seed, seg_r, emb_r, ctx.change_r, ctx.changed_r, seen_out, (out_m, out_s, out_b), s_r, None),
+                 (seed_c, seg_c, emb_c, ctx.change_c, ctx.changed_c, seen_in, (in_m, in_s, in_b), s_c, ctx.Hcv))
+        for at, image, emb, change, changed, seen, kept, scores, to_render in sides:
+            got = None
+            if 0 <= at[0] < W and 0 <= at[1] < H:
+                got = _segment_one(segmenter, image, emb, at, change, changed, seen, p, k)
+            scores.append(0.0 if got is None else got[1])
+            if got is None:
+                continue
             for part in split_components(got[0], p.point_min_area_frac):
-                out_m.append(part), out_s.append(got[1]), out_b.append(idx)
-            seen_out |= got[0]
-            explained |= got[0]
-        got = None
-        if 0 <= seed_c[0] < W and 0 <= seed_c[1] < H:
-            got = _segment_one(segmenter, seg_c, emb_c, seed_c, ctx.change_c, ctx.changed_c, seen_in, p, k)
-        s_c.append(0.0 if got is None else got[1])
-        if got is not None:
-            for part in split_components(got[0], p.point_min_area_frac):
-                in_m.append(part), in_s.append(got[1]), in_b.append(idx)
-            seen_in |= got[0]
-            explained |= cv2.warpPerspective(got[0].astype(np.uint8), ctx.Hcv, (W, H), flags=cv2.INTER_NEAREST,
-                                             borderValue=0) > 0
+                kept[0].append(part), kept[1].append(got[1]), kept[2].append(idx)
+            seen |= got[0]  # in place: the copies made above
+            explained |= got[0] if to_render is None else cv2.warpPerspective(
+                got[0].astype(np.uint8), to_render, (W, H), flags=cv2.INTER_NEAREST, borderValue=0) > 0
         gone = cv2.dilate(explained.astype(np.uint8), np.ones((k, k), np.uint8)) > 0
         gone |= cv2.circle(np.zeros((H, W), np.uint8), (x, y), k, 1, -1) > 0
         todo = cv2.morphologyEx((todo & ~gone).astype(np.uint8), cv2.MORPH_OPEN, np.ones((k, k), np.uint8)) > 0

@@ -213,6 +213,16 @@ class MobileSamSegmenter(Segmenter):
         size = self._model.image_encoder.img_size
         return h / size * EMBED_GRID, w / size * EMBED_GRID
 
+    def _mask_decoder(self, embedding, sparse, dense):
+        """SAM's mask decoder, all 3 candidates: low-res logits (K, 3, 256, 256), IoU (K, 3)."""
+        return self._model.mask_decoder(
+            image_embeddings=embedding[None],
+            image_pe=self._model.prompt_encoder.get_dense_pe(),
+            sparse_prompt_embeddings=sparse,
+            dense_prompt_embeddings=dense,
+            multimask_output=True,
+        )
+
     def _decode(self, embedding, boxes, H, W):
         from kornia.models.structures import SegmentationResults
 
@@ -221,20 +231,13 @@ class MobileSamSegmenter(Segmenter):
         # Box corners are pixel edges: they scale by the resize factor per axis, as SAM's apply_boxes.
         scale = torch.tensor([w / W, h / H, w / W, h / H], dtype=torch.float32)
         sparse, dense = self._model.prompt_encoder(points=None, boxes=torch.from_numpy(boxes) * scale, masks=None)
-        logits, iou = self._model.mask_decoder(
-            image_embeddings=embedding[None],
-            image_pe=self._model.prompt_encoder.get_dense_pe(),
-            sparse_prompt_embeddings=sparse,
-            dense_prompt_embeddings=dense,
-            multimask_output=True,
-        )
+        logits, iou = self._mask_decoder(embedding, sparse, dense)
         # Only the output `segment` keeps is brought to full resolution: the upsampling is per
         # channel, so the kept mask is the same, at a third of the cost.
         best = iou.argmax(dim=1)
         k = torch.arange(len(iou))
         res = SegmentationResults(logits[k, best][:, None], iou[k, best][:, None])
         return res.original_res_logits((h, w), (H, W), (size, size)), iou[k, best][:, None]
-
 
     def _decode_points(self, embedding, points, labels, H, W):
         from kornia.models.structures import SegmentationResults
@@ -245,13 +248,7 @@ class MobileSamSegmenter(Segmenter):
         scale = torch.tensor([w / W, h / H], dtype=torch.float32)
         coords = torch.from_numpy(points) * scale - 0.5
         sparse, dense = self._model.prompt_encoder(points=(coords, torch.from_numpy(labels)), boxes=None, masks=None)
-        logits, iou = self._model.mask_decoder(
-            image_embeddings=embedding[None],
-            image_pe=self._model.prompt_encoder.get_dense_pe(),
-            sparse_prompt_embeddings=sparse,
-            dense_prompt_embeddings=dense,
-            multimask_output=True,
-        )
+        logits, iou = self._mask_decoder(embedding, sparse, dense)
         K, M = iou.shape
         res = SegmentationResults(logits.reshape(K * M, 1, *logits.shape[2:]), iou.reshape(K * M, 1))
         full = res.original_res_logits((h, w), (H, W), (size, size))
@@ -310,16 +307,15 @@ class EfficientSamOnnxSegmenter(Segmenter):
     def _valid_cells(self, H: int, W: int) -> tuple[float, float]:
         return float(EMBED_GRID), float(EMBED_GRID)
 
-    def _decode(self, embedding, boxes, H, W):
-        K = len(boxes)
-        coords = boxes.reshape(1, K, 2, 2).astype(np.float32)
-        labels = np.tile(np.array([2.0, 3.0], np.float32), (1, K, 1))
+    def _run_decoder(self, embedding, coords: np.ndarray, labels: np.ndarray, H: int, W: int):
+        """The decoder on (1, K, N, 2) prompt points with (1, K, N) labels -> (K, 3, H, W), (K, 3)."""
+        K = coords.shape[1]
         masks, iou = self._dec.run(
             ["output_masks", "iou_predictions"],
             {
                 "image_embeddings": embedding[None].numpy().astype(np.float32),
-                "batched_point_coords": coords,
-                "batched_point_labels": labels,
+                "batched_point_coords": coords.astype(np.float32),
+                "batched_point_labels": labels.astype(np.float32),
                 "orig_im_size": np.array([H, W], np.int64),
             },
         )
@@ -328,6 +324,11 @@ class EfficientSamOnnxSegmenter(Segmenter):
                              f"(1, {K}, 3, {H}, {W}) and (1, {K}, 3)")
         return torch.from_numpy(masks[0]), torch.from_numpy(iou[0])
 
+    def _decode(self, embedding, boxes, H, W):
+        K = len(boxes)
+        labels = np.tile(np.array([2.0, 3.0], np.float32), (1, K, 1))  # top-left, bottom-right corner
+        return self._run_decoder(embedding, boxes.reshape(1, K, 2, 2), labels, H, W)
+
     def _decode_points(self, embedding, points, labels, H, W):
         # A padding point (label -1, which EfficientSAM ignores) ends every prompt, as SAM's
         # prompt encoder does for prompts without a box; one point then has a box's input shape.
@@ -335,19 +336,7 @@ class EfficientSamOnnxSegmenter(Segmenter):
         coords = np.zeros((1, K, N + 1, 2), np.float32)
         coords[0, :, :N] = points
         labels = np.concatenate([labels, -np.ones((K, 1), np.float32)], 1)[None]
-        masks, iou = self._dec.run(
-            ["output_masks", "iou_predictions"],
-            {
-                "image_embeddings": embedding[None].numpy().astype(np.float32),
-                "batched_point_coords": coords,
-                "batched_point_labels": labels,
-                "orig_im_size": np.array([H, W], np.int64),
-            },
-        )
-        if masks.shape != (1, K, 3, H, W) or iou.shape != (1, K, 3):
-            raise ValueError(f"efficientsam decoder: outputs {masks.shape}, {iou.shape}; expected "
-                             f"(1, {K}, 3, {H}, {W}) and (1, {K}, 3)")
-        return torch.from_numpy(masks[0]), torch.from_numpy(iou[0])
+        return self._run_decoder(embedding, coords, labels, H, W)
 
 
 SEGMENTERS = ("mobilesam", "efficientsam")
