@@ -329,6 +329,7 @@ def detect_changes(render_rgb: np.ndarray, capture_rgb: np.ndarray, segmenter, m
     ref = ColorRef(render_b, warped_b, valid, blur(capture_rgb, p.blur_frac), blur(render_in_cap, p.blur_frac),
                     valid_in_cap)
     Hcv = _UNSHIFT @ Hm @ _SHIFT
+    kb = blur_kernel_size(W, p.blur_frac)  # the change mask's halo (it is computed on blurred images)
     parts = prompt_boxes(segmenter, boxes, seg_r, emb_r, seg_c, emb_c, Hm, ref, p, 0)
     all_boxes, box_s_r, box_s_c = [boxes], [parts.scores_r], [parts.scores_c]
     n_reprompt = 0
@@ -336,7 +337,7 @@ def detect_changes(render_rgb: np.ndarray, capture_rgb: np.ndarray, segmenter, m
         # Changed pixels no prompt explained yet: a contour that spans several objects gives a
         # box on which the segmenter returns one of them; the rest get their own prompt.
         explained = parts.explained_render(Hcv, H, W)
-        residual = residual_changes(change, explained, blur_kernel_size(W, p.blur_frac))
+        residual = residual_changes(change, explained, kb)
         new = np.array([mask_box(c) for c in split_components(residual, p.min_area_frac)], np.float32).reshape(-1, 4)
         # A prompt tried before gives the same answer again (e.g. a mask dropped as unchanged).
         tried = np.concatenate(all_boxes)
@@ -353,14 +354,13 @@ def detect_changes(render_rgb: np.ndarray, capture_rgb: np.ndarray, segmenter, m
     boxes = np.concatenate(all_boxes).astype(np.float32)
     points = np.zeros((0, 2), np.float32)
     if p.max_point_prompts:
-        kb = blur_kernel_size(W, p.blur_frac)
         residual = residual_changes(change, parts.explained_render(Hcv, H, W), kb)
         grown = cv2.dilate(change.astype(np.uint8), np.ones((kb, kb), np.uint8))
         grown_c = cv2.warpPerspective(grown, Hcv_inv, (W, H), flags=cv2.INTER_NEAREST, borderValue=0) > 0
         thr = 0.0 if p.min_color_change is None else p.min_color_change
         ctx = PointContext(grown > 0, grown_c, changed_pixels(ref.render_b, ref.warped_b, ref.valid_r, thr),
                            changed_pixels(ref.capture_b, ref.render_in_cap_b, ref.valid_c, thr), Hcv)
-        more, points = prompt_points(segmenter, residual, seg_r, emb_r, seg_c, emb_c, Hm, ctx,
+        more, points = prompt_points(segmenter, residual, seg_r, emb_r, seg_c, emb_c, ctx,
                                      parts.seen_out, parts.seen_in, p, kb, len(boxes))
         parts.extend(more)
         box_s_r.append(more.scores_r), box_s_c.append(more.scores_c)

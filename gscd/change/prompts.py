@@ -293,8 +293,7 @@ def _segment_one(segmenter, image, emb, seed, change, changed, seen, p, width):
     return None
 
 
-def prompt_points(segmenter, residual: np.ndarray, seg_r, emb_r, seg_c, emb_c, Hm: np.ndarray,
-                  ctx: PointContext, seen_out: np.ndarray, seen_in: np.ndarray, p, width: int, offset: int = 0):
+def prompt_points(segmenter, residual: np.ndarray, seg_r, emb_r, seg_c, emb_c, ctx: PointContext, seen_out: np.ndarray, seen_in: np.ndarray, p, width: int, offset: int = 0):
     """Point prompts, one object at a time, at the changed parts no mask explains yet.
 
     Why: a contour around a changed object and its neighbours gives one box, on which the
@@ -306,13 +305,13 @@ def prompt_points(segmenter, residual: np.ndarray, seg_r, emb_r, seg_c, emb_c, H
 
     Each seed is the most interior pixel of the largest unexplained part, on pixels whose
     colour changed where there are such. The render and the capture (the seed mapped by
-    ``inv(Hm)``) are prompted alike. After each seed the pixels it explained, grown by
+    ``inv(ctx.Hcv)``) are prompted alike. After each seed the pixels it explained, grown by
     ``width``, or a disk of radius ``width`` around it, leave the residual.
 
     Args:
         residual: (H, W) bool changed pixels no mask explains yet (render frame).
-        seg_r/emb_r, seg_c/emb_c: images to segment and their embeddings. Hm: (3, 3) capture ->
-            render (+0.5 convention). ctx: change references. seen_out / seen_in: (H, W) bool
+        seg_r/emb_r, seg_c/emb_c: images to segment and their embeddings. ctx: change references
+            and the capture -> render homography. seen_out / seen_in: (H, W) bool
             masks found before on the render / capture. p: `Change2dParams` (max_point_prompts,
             point_score_threshold, point_inside_change, point_refinements, point_min_area_frac,
             min_color_change, min_changed_fraction, max_duplicate_overlap).
@@ -323,7 +322,7 @@ def prompt_points(segmenter, residual: np.ndarray, seg_r, emb_r, seg_c, emb_c, H
     H, W = residual.shape
     k = max(1, int(width))
     todo = residual.copy()
-    Hinv = np.linalg.inv(Hm)
+    Hinv = np.linalg.inv(ctx.Hcv)  # OpenCV convention: integer pixel centres
     out_m, out_s, out_b, in_m, in_s, in_b, seeds, s_r, s_c = [], [], [], [], [], [], [], [], []
     seen_out, seen_in = seen_out.copy(), seen_in.copy()
     for _ in range(p.max_point_prompts):
@@ -332,8 +331,8 @@ def prompt_points(segmenter, residual: np.ndarray, seg_r, emb_r, seg_c, emb_c, H
             break
         y, x = interior_point(parts[0] & ctx.changed_r) or interior_point(parts[0])
         seed = (x + 0.5, y + 0.5)
-        ph = Hinv @ np.array([seed[0], seed[1], 1.0])
-        seed_c = (float(ph[0] / ph[2]), float(ph[1] / ph[2]))
+        ph = Hinv @ np.array([x, y, 1.0])
+        seed_c = (float(ph[0] / ph[2]) + 0.5, float(ph[1] / ph[2]) + 0.5)
         idx = offset + len(seeds)
         seeds.append(seed)
         explained = np.zeros((H, W), bool)
