@@ -21,7 +21,11 @@ from gscd.engine import Ctx, InputError, stage
 @dataclass
 class RefineStageParams:
     lr: float = 1e-3
-    """Adam learning rate of the twists."""
+    """Adam learning rate of the twists at the first epoch (the authors' rate)."""
+    lr_final: float | None = 1e-4
+    """Learning rate at the last epoch, decayed exponentially from `lr` (None: constant, the authors')."""
+    batch: bool = True
+    """One Adam step per epoch on all views at once (False: one step per view, the authors')."""
     epochs: int = 50
     """Largest number of epochs of the joint refinement."""
     patience: int = 20
@@ -95,7 +99,7 @@ def ignore_masks(grids: dict, objects_cls: dict, cams, dilation_px: int) -> np.n
 
 @stage(
     name="refine",
-    version="1",
+    version="2",
     params=RefineStageParams,
     inputs={
         "model": "train.model", "grids": "segment3d.grids", "gaussians": "segment3d.gaussians",
@@ -117,6 +121,8 @@ def refine(ctx: Ctx, params: RefineStageParams, model, grids, gaussians, objects
     if params.lr <= 0 or params.epochs < 0 or params.eval_epochs < 0 or params.patience < 1:
         raise InputError(f"refine: lr {params.lr} must be > 0, epochs {params.epochs}/{params.eval_epochs} >= 0, "
                          f"patience {params.patience} >= 1")
+    if params.lr_final is not None and not params.lr_final > 0:
+        raise InputError(f"refine.lr_final: expected > 0 or None, got {params.lr_final}")
     try:
         objs = read_objects(objects)
     except ValueError as e:
@@ -134,7 +140,7 @@ def refine(ctx: Ctx, params: RefineStageParams, model, grids, gaussians, objects
     gr = read_grids(grids, ids)
     det = [k for k, s in enumerate(cams.split) if s == "det"]
     ev = [k for k, s in enumerate(cams.split) if s == "eval"]
-    lib = RefineParams(lr=params.lr, epochs=params.epochs, patience=params.patience, ssim_lambda=params.ssim_lambda,
+    lib = RefineParams(lr=params.lr, lr_final=params.lr_final, batch=params.batch, epochs=params.epochs, patience=params.patience, ssim_lambda=params.ssim_lambda,
                        refine_objects=params.refine_objects, refine_cameras=params.refine_cameras,
                        backend=params.backend, seed=params.seed)
 

@@ -10,8 +10,14 @@ Parametrisation (gscd.splat.transforms twists ``xi = (v, w)``):
 - object k: ``dT_k = C_k exp(xi_k) C_k^-1 dT0_k`` with ``C_k`` the translation to the object's
   moved centroid, so rotation updates turn the object about itself instead of the world origin;
 - camera c: ``w2c_c = exp(xi_c) w2c0_c`` (a perturbation in the camera's own frame).
-One epoch is one Adam step per view (in a seeded random order); the epoch's loss is the mean
-of its per-view losses, and the parameters of the best epoch are returned.
+One epoch is one Adam step on the loss of all views at once (``batch``), or one step per view in
+a seeded random order; the epoch's loss is measured with the parameters it starts from, and the
+parameters of the best epoch are returned. Per-view steps leave the cameras not rendered in a
+step with a zero gradient that Adam's momentum still moves them by, hence ``batch``.
+
+The learning rate decays exponentially from ``lr`` to ``lr_final`` over ``epochs``: a twist step
+of 1e-3 (the authors' rate) moves a 320x240 image of an object 0.3 units away by about a pixel,
+more than the error of a well-localised start, so a constant rate never improves on epoch 0.
 """
 
 from __future__ import annotations
@@ -30,7 +36,11 @@ from gscd.splat.transforms import apply_rigid, se3_exp
 @dataclass
 class RefineParams:
     lr: float = 1e-3
-    """Adam learning rate of the twists (the authors' ``pose_refine_lr``)."""
+    """Adam learning rate of the twists at the first epoch (the authors' ``pose_refine_lr``)."""
+    lr_final: float | None = 1e-4
+    """Learning rate at the last epoch, reached by exponential decay (None: constant ``lr``, the authors')."""
+    batch: bool = True
+    """One Adam step per epoch on all views (True), or one per view in a seeded random order (False, the authors')."""
     epochs: int = 50
     """Largest number of epochs (``pose_refine_epochs``)."""
     patience: int = 20
@@ -164,12 +174,15 @@ def refine_poses(
         if progress is not None:
             epochs = progress(epochs, total=params.epochs, desc="pose refinement")
         for epoch in epochs:
+            if params.lr_final is not None and params.epochs > 1:
+                for group in opt.param_groups:
+                    group["lr"] = params.lr * (params.lr_final / params.lr) ** (epoch / (params.epochs - 1))
             snapshot = (xi_obj.detach().clone(), xi_cam.detach().clone())
             losses = []
-            for v in rng.permutation(C):
+            for views in ([list(range(C))] if params.batch else [[int(v)] for v in rng.permutation(C)]):
                 opt.zero_grad()
                 dT, w2c = current_poses()
-                loss = view_loss(dT, w2c, [int(v)])
+                loss = view_loss(dT, w2c, views)
                 loss.backward()
                 opt.step()
                 losses.append(float(loss.detach()))

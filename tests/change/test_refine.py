@@ -69,7 +69,7 @@ def test_refine_recovers_a_known_object_pose_change():
     images = _render(truth, w2cs, Ks)
     centre = (g.means[mask].double().mean(0)).numpy()
     start = pose_error(np.eye(4), dT, centre)
-    params = RefineParams(lr=2e-3, epochs=50, patience=20, refine_cameras=False, backend=BACKEND)
+    params = RefineParams(lr=5e-3, epochs=50, patience=20, refine_cameras=False, backend=BACKEND)
     res = refine_poses(g, [mask], np.eye(4)[None], w2cs, Ks, images, None, params)
     err = pose_error(res.dTs[0], dT, centre)
     assert start.rotation_deg > 2.5 and start.center_displacement > 0.03
@@ -87,7 +87,7 @@ def test_refine_cameras_recovers_a_perturbed_camera_and_respects_loss_masks():
     # Mask out a corner: the camera must still be recovered from the rest.
     lm = np.ones((1, H, W), bool)
     lm[0, :16, :16] = False
-    params = RefineParams(lr=2e-3, epochs=50, backend=BACKEND)
+    params = RefineParams(lr=5e-3, lr_final=5e-4, epochs=80, backend=BACKEND)
     res = refine_cameras(g, start[None], Ks[:1], images[:1], lm, params)
     e0 = pose_error(start, w2cs[0])
     e1 = pose_error(res.w2cs[0], w2cs[0])
