@@ -37,6 +37,9 @@ class ProjectStageParams:
     2 all equal or better."""
     occlusion_check: bool = True
     """Apply the depth check; False writes the voxel-projection masks."""
+    fill_holes: bool = True
+    """Fill the holes enclosed by each moved/removed object's checked mask (authors: no): they
+    are the object's own pixels whose rendered depth strayed from the carved grid."""
     footprint_scale: float = 1.0
     """Each projected node covers a square of this many projected voxel spacings."""
     inserted_depth_margin: float = 0.02
@@ -89,7 +92,7 @@ def inserted_mask(grid, K, w2c, W, H, depth, params: ProjectStageParams) -> np.n
 
 @stage(
     name="project",
-    version="1",
+    version="2",
     params=ProjectStageParams,
     inputs={"model": "train.model", "grids": "segment3d.grids", "gaussians": "segment3d.gaussians",
             "objects": "refine.objects", "cameras": "refine.cameras"},
@@ -123,7 +126,7 @@ def project(ctx: Ctx, params: ProjectStageParams, model, grids, gaussians, objec
     gm, _, _ = moved_model(model, cls, {i: dT[i] for i in ids if cls[i] == "moved"}, gaussians)
     arrays = {k: getattr(gm, k).numpy() for k in ("means", "quats", "log_scales", "logit_opacities", "sh")}
     _, depth_moved, _ = render_views(arrays, ecams, rp)
-    lib = ProjectParams(params.check_dilation, params.occlusion_check, params.footprint_scale)
+    lib = ProjectParams(params.check_dilation, params.occlusion_check, params.fill_holes, params.footprint_scale)
     out_ids = [i for i in ids if cls[i] in ("moved", "removed") and i in gr]
     in_ids = [i for i in ids if cls[i] == "moved" and i in gr]
     new_ids = [i for i in ids if cls[i] == "inserted" and i in gr]

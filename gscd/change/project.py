@@ -15,7 +15,7 @@ from dataclasses import dataclass
 from typing import Sequence
 
 import numpy as np
-from scipy.ndimage import binary_dilation
+from scipy.ndimage import binary_dilation, binary_fill_holes
 
 from gscd.cameras import check_rigid, invert_rigid
 from gscd.change.voxels import VoxelGrid, pixel_index
@@ -29,6 +29,11 @@ class ProjectParams:
     the object's outermost voxel nodes."""
     occlusion_check: bool = True
     """Apply the depth check; False returns the initial (voxel-projection) masks."""
+    fill_holes: bool = True
+    """Fill the holes of each object's final mask: a hole enclosed by an object's own kept pixels
+    is where the rendered depth of its surface strayed from the carved grid, not an occluder
+    (an occluder in front of an object reaches the mask's outline unless it is smaller than
+    the object and wholly inside its silhouette)."""
     footprint_scale: float = 1.0
     """Each projected node covers a square of this many projected voxel spacings (>= 1 closes the
     gaps between neighbouring nodes)."""
@@ -134,4 +139,6 @@ def project_masks(
     for k, (g, dT) in enumerate(zip(grids, dTs)):
         init[k] = initial_mask(g, dT, K, w2c, W, H, params.footprint_scale)
         final[k] = depth_check(g, dT, init[k], np.asarray(depth), K, w2c, params.check_dilation) if params.occlusion_check else init[k]
+        if params.fill_holes and final[k].any():
+            final[k] = binary_fill_holes(final[k])
     return ProjectedMasks(final.any(0) if len(grids) else np.zeros((H, W), bool), final, init)
