@@ -9,15 +9,27 @@ import os
 import sys
 
 
+def available_cores() -> int:
+    """CPU cores this process may run on (its affinity mask where the OS has one)."""
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except AttributeError:  # not on Linux
+        return max(1, os.cpu_count() or 1)
+
+
 def torch_threads() -> int:
-    """Torch intra-op thread count: env ``GSCD_TORCH_THREADS`` (default 1)."""
-    raw = os.environ.get("GSCD_TORCH_THREADS", "1")
+    """Torch intra-op thread count: env ``GSCD_TORCH_THREADS``, a positive int or ``auto``
+    (the default: every available core, at most 8; the renderer's kernels and the segmenter
+    gain little beyond that)."""
+    raw = os.environ.get("GSCD_TORCH_THREADS", "auto").strip()
+    if raw == "auto":
+        return min(8, available_cores())
     try:
         n = int(raw)
     except ValueError:
-        raise ValueError(f"GSCD_TORCH_THREADS: expected a positive int, got {raw!r}") from None
+        raise ValueError(f"GSCD_TORCH_THREADS: expected a positive int or 'auto', got {raw!r}") from None
     if n < 1:
-        raise ValueError(f"GSCD_TORCH_THREADS: expected a positive int, got {n}")
+        raise ValueError(f"GSCD_TORCH_THREADS: expected a positive int or 'auto', got {n}")
     return n
 
 

@@ -1,0 +1,19 @@
+import pytest
+
+from gscd.runtime import available_cores, torch_threads
+
+
+def test_torch_threads_reads_the_environment(monkeypatch):
+    monkeypatch.setenv("GSCD_TORCH_THREADS", "3")
+    assert torch_threads() == 3
+    monkeypatch.setenv("GSCD_TORCH_THREADS", "auto")
+    assert torch_threads() == min(8, available_cores())
+    monkeypatch.delenv("GSCD_TORCH_THREADS")
+    assert torch_threads() == min(8, available_cores())  # auto is the default
+
+
+@pytest.mark.parametrize("raw", ["0", "-2", "two", "1.5"])
+def test_torch_threads_rejects_bad_values(monkeypatch, raw):
+    monkeypatch.setenv("GSCD_TORCH_THREADS", raw)
+    with pytest.raises(ValueError, match="GSCD_TORCH_THREADS"):
+        torch_threads()
