@@ -91,3 +91,24 @@ def test_bad_inputs():
         project_masks([_grid(*CUBE)], [], K, W2C, W, H, None)
     with pytest.raises(ValueError, match="dT"):
         initial_mask(_grid(*CUBE), 2 * np.eye(4), K, W2C, W, H)
+
+
+def test_holes_inside_the_kept_mask_are_filled_but_not_an_occluder_at_the_outline():
+    # The rendered depth strays off the object in a patch inside its silhouette (a 3DGS depth
+    # error): without filling that patch is a hole; an occluder reaching the outline stays out.
+    plate = (np.array([-1.0, -1.01, -1.0]), np.array([0.0, -1.0, 1.0]))
+    visible, depth = _visible(CUBE, [CUBE, plate, WALL])
+    rows, cols = np.nonzero(visible)
+    r0, c0 = int(np.median(rows)), int(np.median(cols))
+    bad = depth.copy()
+    bad[r0 - 3:r0 + 4, c0 - 3:c0 + 4] = 1.5  # behind the cube, in front of the wall
+    patch = np.zeros_like(visible)
+    patch[r0 - 3:r0 + 4, c0 - 3:c0 + 4] = True
+    assert visible[patch].all()
+    holed = project_masks([_grid(*CUBE)], [None], K, W2C, W, H, bad, ProjectParams(fill_holes=False))
+    assert not holed.mask[patch].any()
+    filled = project_masks([_grid(*CUBE)], [None], K, W2C, W, H, bad)
+    assert filled.mask[patch].all()
+    assert _iou(filled.mask, visible) > 0.9
+    full = box_mask(*CUBE, K, W2C, W, H)
+    assert filled.mask[full & ~visible].mean() < 0.02  # the plate's half stays hidden
