@@ -52,7 +52,7 @@ class PairStageParams:
 
 @stage(
     name="pair",
-    version="2",
+    version="1",
     params=PairStageParams,
     inputs={
         "objects": "classify.objects", "grids": "segment3d.grids", "gaussians": "segment3d.gaussians",
@@ -215,40 +215,17 @@ class _Scene:
         self.W, self.H = int(cams.width[det[0]]), int(cams.height[det[0]])
         self._objects: dict[int, tuple] = {}
 
-    def _render(self, g, views, window=None):
-        """(rgb (V, h, w, 3) 0-255 on black, alpha (V, h, w)) at detection views ``views``; the
-        whole image, or ``window`` = (x0 (V,), y0 (V,), w, h): a w x h crop at each view's offset."""
+    def _render(self, g, views):
         import torch
 
         from gscd.splat.model import render
 
         f = [self.det[v] for v in views]
-        Ks = np.array(self.cams.K[f], np.float64)
-        W, H = self.W, self.H
-        if window is not None:
-            x0, y0, W, H = window
-            Ks[:, 0, 2] -= x0
-            Ks[:, 1, 2] -= y0
         with torch.no_grad():
             out, alpha, _ = render(g, torch.as_tensor(self.cams.w2c[f], dtype=torch.float32),
-                                   torch.as_tensor(Ks, dtype=torch.float32), W, H,
+                                   torch.as_tensor(self.cams.K[f], dtype=torch.float32), self.W, self.H,
                                    backgrounds=torch.zeros(len(f), 3), render_mode="RGB", backend=self.backend)
         return out[..., :3].clamp(0, 1).numpy() * 255.0, alpha[..., 0].numpy()
-
-    def window(self, masks: np.ndarray, margin: int = 2):
-        """The crop that holds every view's mask: (x0 (V,), y0 (V,), w, h), one size for all views
-        (one render call), each view's crop at its mask's box; the appearance test only reads
-        pixels inside the masks, and the crop renders ~10x fewer pixels."""
-        boxes = []
-        for m in masks:
-            ys, xs = np.nonzero(m)
-            boxes.append((xs.min(), ys.min(), xs.max() + 1, ys.max() + 1) if len(xs) else (0, 0, 1, 1))
-        b = np.asarray(boxes)
-        w = int(min(self.W, (b[:, 2] - b[:, 0]).max() + 2 * margin))
-        h = int(min(self.H, (b[:, 3] - b[:, 1]).max() + 2 * margin))
-        x0 = np.clip(b[:, 0] - margin, 0, self.W - w)
-        y0 = np.clip(b[:, 1] - margin, 0, self.H - h)
-        return x0, y0, w, h
 
     def _object(self, oid: int, idx: np.ndarray):
         """(object Gaussians, renders of the model without them at every detection view)."""
@@ -267,14 +244,10 @@ class _Scene:
         from gscd.change.refine import move_gaussians
 
         obj, base = self._object(oid, idx)
-        masks = np.asarray(masks, bool)
         caps = np.stack([np.asarray(self.images[self.det[v]]) for v in views]).astype(np.float32)
-        x0, y0, w, h = win = self.window(masks)
-        crop = lambda a: np.stack([a[k, y0[k]:y0[k] + h, x0[k]:x0[k] + w] for k in range(len(a))])  # noqa: E731
         everything = [torch.ones(len(obj), dtype=torch.bool)]
 
         def render_fn(dT):
-            moved = move_gaussians(obj, everything, torch.as_tensor(dT[None], dtype=torch.float32))
-            return self._render(moved, views, win)
+            return self._render(move_gaussians(obj, everything, torch.as_tensor(dT[None], dtype=torch.float32)), views)
 
-        return AppearanceScore(render_fn, crop(base[list(views)]), crop(caps), crop(masks))
+        return AppearanceScore(render_fn, base[list(views)], caps, masks)

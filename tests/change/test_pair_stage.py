@@ -182,31 +182,3 @@ def test_pair_stage_names_a_bad_param(bad, match):
     inputs, _ = _inputs()
     with pytest.raises(InputError, match=match):
         pair(_Ctx(), PairStageParams(**bad), **inputs)
-
-
-def test_appearance_score_on_crops_equals_the_whole_image():
-    """The appearance test renders only the crop holding the move-in masks; the ratio must be
-    the one the whole-image renders give, at the right pose and at a wrong one."""
-    from gscd.change.pairing import AppearanceScore
-    from gscd.change.refine import move_gaussians
-    from stages.pair import _Scene
-
-    inp, dT = _inputs()
-    cams = CameraSet.from_table(inp["post_cameras"])
-    scene = _Scene(inp["model"], cams, [0, 1, 2], inp["post_images"], "torch")
-    idx = inp["gaussians"]["o0"]
-    masks = inp["move_in"].astype(bool)
-    views = [0, 1, 2]
-    x0, y0, w, h = scene.window(masks)
-    assert w < W and h < H and all(masks[k].sum() == masks[k, y0[k]:y0[k] + h, x0[k]:x0[k] + w].sum() for k in views)
-    cropped = scene.appearance(0, idx, views, masks)
-    obj, base = scene._object(0, idx)
-    caps = np.stack([inp["post_images"][v] for v in views]).astype(np.float32)
-    every = [torch.ones(len(obj), dtype=torch.bool)]
-    whole = AppearanceScore(lambda T: scene._render(move_gaussians(obj, every, torch.as_tensor(T[None], dtype=torch.float32)), views),
-                            base, caps, masks)
-    wrong = dT.copy()
-    wrong[:3, 3] += [0.05, 0.03, 0.0]
-    for T in (dT, wrong):
-        assert cropped(T) == pytest.approx(whole(T), rel=1e-5, abs=1e-6)
-    assert cropped(dT) < 0.5 * cropped(wrong)
