@@ -20,19 +20,22 @@ from gscd.engine import Ctx, InputError, stage
 
 @dataclass
 class RefineStageParams:
-    lr: float = 1e-3
-    """Adam learning rate of the twists at the first epoch (the authors' rate)."""
-    lr_final: float | None = 1e-4
+    lr: float = 2e-4
+    """Adam learning rate of the twists at the first epoch (authors: 1e-3, constant). At 1e-3
+    Adam's first steps move a 320x240 image by about a pixel, more than a localised start is off:
+    the first epoch doubled the demo's loss."""
+    lr_final: float | None = 2e-5
     """Learning rate at the last epoch, decayed exponentially from `lr` (None: constant, the authors')."""
     batch: bool = True
     """One Adam step per epoch on all views at once (False: one step per view, the authors')."""
-    epochs: int = 50
-    """Largest number of epochs of the joint refinement."""
+    epochs: int = 20
+    """Largest number of epochs of the joint refinement (authors: 50; the decaying rate has
+    settled by 20: multi_move seed 1 loss 0.0317 -> 0.0310, as 50 epochs from 1e-3 reach)."""
     patience: int = 20
     """Stop after this many epochs without a lower epoch loss."""
     ssim_lambda: float = 0.2
     """Loss = (1 - l) L1 + l (1 - SSIM)."""
-    eval_epochs: int = 50
+    eval_epochs: int = 20
     """Largest number of epochs of the evaluation-camera refinement (0: keep localize's poses)."""
     refine_objects: bool = True
     """Optimise the moved objects' pose changes (False: keep classify's)."""

@@ -15,9 +15,11 @@ a seeded random order; the epoch's loss is measured with the parameters it start
 parameters of the best epoch are returned. Per-view steps leave the cameras not rendered in a
 step with a zero gradient that Adam's momentum still moves them by, hence ``batch``.
 
-The learning rate decays exponentially from ``lr`` to ``lr_final`` over ``epochs``: a twist step
-of 1e-3 (the authors' rate) moves a 320x240 image of an object 0.3 units away by about a pixel,
-more than the error of a well-localised start, so a constant rate never improves on epoch 0.
+The learning rate decays exponentially from ``lr`` to ``lr_final`` over ``epochs``. Adam's first
+steps are about ``lr`` in every coordinate whatever the gradient: at the authors' 1e-3 a twist
+step moves a 320x240 image of an object 0.3 units away by about a pixel, more than the error of
+a well-localised start (the first epoch doubled the demo's loss), and a constant rate never
+improved on epoch 0 there.
 """
 
 from __future__ import annotations
@@ -35,14 +37,14 @@ from gscd.splat.transforms import apply_rigid, se3_exp
 
 @dataclass
 class RefineParams:
-    lr: float = 1e-3
-    """Adam learning rate of the twists at the first epoch (the authors' ``pose_refine_lr``)."""
-    lr_final: float | None = 1e-4
+    lr: float = 2e-4
+    """Adam learning rate of the twists at the first epoch (the authors' ``pose_refine_lr`` is 1e-3)."""
+    lr_final: float | None = 2e-5
     """Learning rate at the last epoch, reached by exponential decay (None: constant ``lr``, the authors')."""
     batch: bool = True
     """One Adam step per epoch on all views (True), or one per view in a seeded random order (False, the authors')."""
-    epochs: int = 50
-    """Largest number of epochs (``pose_refine_epochs``)."""
+    epochs: int = 20
+    """Largest number of epochs (the authors' ``pose_refine_epochs`` is 50)."""
     patience: int = 20
     """Stop after this many epochs without a lower epoch loss (``pose_refine_patience``)."""
     ssim_lambda: float = 0.2

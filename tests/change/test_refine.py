@@ -69,7 +69,7 @@ def test_refine_recovers_a_known_object_pose_change():
     images = _render(truth, w2cs, Ks)
     centre = (g.means[mask].double().mean(0)).numpy()
     start = pose_error(np.eye(4), dT, centre)
-    params = RefineParams(lr=5e-3, epochs=50, patience=20, refine_cameras=False, backend=BACKEND)
+    params = RefineParams(lr=5e-3, lr_final=5e-4, epochs=50, patience=20, refine_cameras=False, backend=BACKEND)
     res = refine_poses(g, [mask], np.eye(4)[None], w2cs, Ks, images, None, params)
     err = pose_error(res.dTs[0], dT, centre)
     assert start.rotation_deg > 2.5 and start.center_displacement > 0.03
