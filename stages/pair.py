@@ -52,7 +52,7 @@ class PairStageParams:
 
 @stage(
     name="pair",
-    version="1",
+    version="3",
     params=PairStageParams,
     inputs={
         "objects": "classify.objects", "grids": "segment3d.grids", "gaussians": "segment3d.gaussians",

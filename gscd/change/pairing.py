@@ -103,6 +103,9 @@ class SilhouetteScore:
 
     Args: points (N, 3) in the frame the grid was built in; Ks (V, 3, 3), w2cs (V, 4, 4) the
     views; masks (V, H, W) bool target masks; radii (V,) footprint half-sides.
+
+    The search calls this thousands of times; each IoU is computed in the window holding the
+    mask and the projected footprint (the same value as on the whole image, a few times faster).
     """
 
     def __init__(self, points, Ks, w2cs, masks, radii):
@@ -111,18 +114,43 @@ class SilhouetteScore:
         self.masks = np.asarray(masks, bool)
         self.radii = [int(r) for r in radii]
         assert self.masks.ndim == 3 and len(self.masks) == len(self.Ks) == len(self.w2cs) == len(self.radii)
+        self.mask_area = self.masks.reshape(len(self.masks), -1).sum(1)
+        self.mask_box = []
+        for m in self.masks:
+            ys, xs = np.nonzero(m)
+            self.mask_box.append((ys.min(), ys.max() + 1, xs.min(), xs.max() + 1) if len(xs) else None)
         self.calls = 0
+
+    def _iou(self, v: int, pts: np.ndarray) -> float:
+        H, W = self.masks.shape[1:]
+        pc = pts @ self.w2cs[v, :3, :3].T + self.w2cs[v, :3, 3]
+        pc = pc[pc[:, 2] > 1e-6]
+        uv = pc[:, :2] / pc[:, 2:3] @ self.Ks[v, :2, :2].T + self.Ks[v, :2, 2]
+        c, r = np.floor(uv[:, 0]).astype(np.int64), np.floor(uv[:, 1]).astype(np.int64)
+        ok = (c >= 0) & (c < W) & (r >= 0) & (r < H)
+        c, r = c[ok], r[ok]
+        if not len(c):
+            return 0.0
+        rad = self.radii[v]
+        r0, r1, c0, c1 = max(r.min() - rad, 0), min(r.max() + rad + 1, H), max(c.min() - rad, 0), min(c.max() + rad + 1, W)
+        box = self.mask_box[v]
+        if box is not None:
+            r0, r1, c0, c1 = min(r0, box[0]), max(r1, box[1]), min(c0, box[2]), max(c1, box[3])
+        sil = np.zeros((r1 - r0, c1 - c0), np.uint8)
+        sil[r - r0, c - c0] = 1
+        if rad > 0:
+            # Dilating inside the window equals dilating the whole image: the window holds every
+            # footprint square, clipped where the image ends.
+            sil = cv2.dilate(sil, np.ones((2 * rad + 1, 2 * rad + 1), np.uint8))
+        sil = sil.astype(bool)
+        inter = int((sil & self.masks[v, r0:r1, c0:c1]).sum())
+        return inter / max(int(sil.sum()) + int(self.mask_area[v]) - inter, 1)
 
     def per_view(self, dT: np.ndarray) -> np.ndarray:
         """(V,) IoU per view."""
         self.calls += 1
         pts = self.points @ dT[:3, :3].T + dT[:3, 3]
-        H, W = self.masks.shape[1:]
-        out = np.zeros(len(self.masks))
-        for v in range(len(self.masks)):
-            s = silhouette(pts, self.Ks[v], self.w2cs[v], H, W, self.radii[v])
-            out[v] = (s & self.masks[v]).sum() / max((s | self.masks[v]).sum(), 1)
-        return out
+        return np.array([self._iou(v, pts) for v in range(len(self.masks))])
 
     def __call__(self, dT: np.ndarray) -> float:
         return float(np.median(self.per_view(dT)))

@@ -133,3 +133,19 @@ def test_greedy_pairs_uses_each_object_once_and_needs_both_tests():
                            pg.PairResult(1, 6, eye, 0.8, 0.45), pg.PairResult(1, 5, eye, 0.3, 0.30),
                            pg.PairResult(2, 7, eye, 0.9, 0.70)], P)
     assert [(r.removed, r.inserted) for r in res if r.accepted] == [(0, 6)]
+
+
+def test_windowed_silhouette_iou_equals_the_whole_image_one():
+    """SilhouetteScore computes each IoU in a window around the mask and the footprint; it must
+    equal the IoU of `silhouette` on the whole image, near, far and partly outside the image."""
+    dT = _dT(20, [0.3, -0.2, 0.0])
+    Ks, w2cs, masks, pts, score = _setup(dT)
+    H_, W_ = masks.shape[1:]
+    for cand in (dT, _dT(50, [0.35, -0.1, 0.02]), _dT(0, [1.5, 0.0, 0.0]), _dT(0, [9.0, 9.0, 0.0])):
+        moved = pts @ cand[:3, :3].T + cand[:3, 3]
+        whole = []
+        for v in range(len(masks)):
+            s = pg.silhouette(moved, Ks[v], w2cs[v], H_, W_, score.radii[v])
+            whole.append((s & masks[v]).sum() / max((s | masks[v]).sum(), 1))
+        np.testing.assert_allclose(score.per_view(cand), whole, atol=1e-12)
+    assert score.per_view(dT).min() > 0.8
