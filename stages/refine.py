@@ -27,7 +27,7 @@ class RefineStageParams:
     lr_final: float | None = 2e-5
     """Learning rate at the last epoch, decayed exponentially from `lr` (None: constant, the authors')."""
     batch: bool = True
-    """One Adam step per epoch on all views at once (False: one step per view, the authors')."""
+    """One Adam step per epoch on all views at once (False: one step per view, in a seeded order)."""
     epochs: int = 20
     """Largest number of epochs of the joint refinement (authors: 50; the decaying rate has
     settled by 20: multi_move seed 1 loss 0.0317 -> 0.0310, as 50 epochs from 1e-3 reach)."""

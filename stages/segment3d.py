@@ -32,6 +32,12 @@ class Segment3dStageParams:
     """Keep a view only when more than this fraction of the projected template points fall in the image."""
     min_in_mask: float = 0.8
     """... and more than this fraction of those in-image points fall inside the mask."""
+    relative_in_mask: float | None = 0.9
+    """When no view passes `min_in_mask`: keep the views at >= this fraction of the best view's
+    in-mask fraction (a template spilling past its object lowers them all alike; authors: None,
+    the object gets no 3D mask)."""
+    relative_min_best: float = 0.5
+    """... only when that best fraction is at least this."""
     bbox_expand: float = 1.8
     """The voxel grid spans the template's box scaled by this factor about its centre."""
     resolution: int = 96
@@ -99,7 +105,7 @@ def scene_box(points, percentile: float) -> tuple[np.ndarray, np.ndarray]:
 
 @stage(
     name="segment3d",
-    version="4",
+    version="5",
     params=Segment3dStageParams,
     inputs={
         "objects": "classify.objects", "templates": "associate.templates",
@@ -131,6 +137,8 @@ def segment3d(ctx: Ctx, params: Segment3dStageParams, objects, templates, move_i
         raise InputError(f"segment3d.inserted_dilation: {params.inserted_dilation}; expected >= 0 or None")
     if params.inserted_sampling not in ("rays", "uniform"):
         raise InputError(f"segment3d.inserted_sampling: {params.inserted_sampling!r}; expected 'rays' or 'uniform'")
+    if params.relative_in_mask is not None and not 0 < params.relative_in_mask <= 1:
+        raise InputError(f"segment3d.relative_in_mask: {params.relative_in_mask}; expected in (0, 1] or None")
     if not 0 < params.vote_threshold <= 1:
         raise InputError(f"segment3d.vote_threshold: {params.vote_threshold}; expected in (0, 1]")
     try:

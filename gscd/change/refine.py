@@ -42,7 +42,7 @@ class RefineParams:
     lr_final: float | None = 2e-5
     """Learning rate at the last epoch, reached by exponential decay (None: constant ``lr``, the authors')."""
     batch: bool = True
-    """One Adam step per epoch on all views (True), or one per view in a seeded random order (False, the authors')."""
+    """One Adam step per epoch on all views (True), or one per view in a seeded random order (False)."""
     epochs: int = 20
     """Largest number of epochs (the authors' ``pose_refine_epochs`` is 50)."""
     patience: int = 20

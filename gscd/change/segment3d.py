@@ -34,6 +34,16 @@ class Segment3DParams:
     """Keep a view only when more than this fraction of the projected template points fall in the image."""
     min_in_mask: float = 0.8
     """... and more than this fraction of those in-image points fall inside the mask (occlusion check)."""
+    relative_in_mask: float | None = 0.9
+    """When no view passes ``min_in_mask``, keep the views (with the score and in-image checks
+    passed) whose in-mask fraction is at least this fraction of the best view's. Why: a template
+    cloud that spills past its object (the rendered depth along the outline blends object and
+    background) lowers every view's fraction alike, and the object got no 3D mask at all
+    (multi_move seed 2: two objects, best views 0.72, every mask on the object); occluded views
+    still fall well below the best. None = no 3D mask then (authors)."""
+    relative_min_best: float = 0.5
+    """... and only when that best fraction is at least this (below it the template is not the
+    object's, or the object is hidden everywhere)."""
     bbox_expand: float = 1.8
     """The voxel grid spans the template's axis-aligned box scaled by this factor about its centre."""
     resolution: int = 96
@@ -109,7 +119,8 @@ class Segment3DResult:
     check: ViewCheck | None = None
     """Per-view check figures (None for inserted objects)."""
     reason: str = ""
-    """Why ``grid`` is None; empty otherwise."""
+    """Why ``grid`` is None, or how its views were chosen when the relative in-mask rule picked
+    them; empty otherwise."""
 
 
 def grow_box(box: np.ndarray, frac: float, W: int, H: int) -> np.ndarray:
@@ -164,6 +175,8 @@ def segment_objects(
     in_mask = np.zeros((nK, V))
     scores = np.full((nK, V), np.nan)
     kept: list[list[tuple[int, np.ndarray]]] = [[] for _ in range(nK)]
+    candidates: list[list[tuple[int, np.ndarray]]] = [[] for _ in range(nK)]
+    notes = [""] * nK
     for v in range(V):
         W, H = (int(x) for x in sizes[v])
         proj = [project_template(t, Ks[v], w2cs[v], W, H) for t in templates]
@@ -186,9 +199,17 @@ def segment_objects(
             rows, cols, ok, _ = proj[k]
             scores[k, v] = sc[j]
             in_mask[k, v] = masks[j][rows[ok], cols[ok]].mean()
-            if sc[j] > params.min_score and in_mask[k, v] > params.min_in_mask:
-                kept[k].append((v, masks[j]))
+            if sc[j] > params.min_score and in_image[k, v] > params.min_in_image:
+                candidates[k].append((v, masks[j]))
     results = []
+    for k in range(nK):
+        kept[k] = [(v, m) for v, m in candidates[k] if in_mask[k, v] > params.min_in_mask]
+        if not kept[k] and candidates[k] and params.relative_in_mask is not None:
+            best = max(in_mask[k, v] for v, _ in candidates[k])
+            if best >= params.relative_min_best:
+                kept[k] = [(v, m) for v, m in candidates[k] if in_mask[k, v] >= params.relative_in_mask * best]
+                notes[k] = (f"no view had > {params.min_in_mask:.2f} of the template in the mask; kept those within "
+                            f"{params.relative_in_mask:.2f} of the best ({best:.2f})")
     for k, t in enumerate(templates):
         check = ViewCheck(boxes[k], in_image[k], in_mask[k], scores[k], np.zeros(V, bool))
         views = np.array([v for v, _ in kept[k]], np.int64)
@@ -203,7 +224,7 @@ def segment_objects(
         grid = vote_grid(
             lo, hi, params.resolution, masks, Ks[views], w2cs[views], params.vote_threshold, params.min_views, params.dilation
         )
-        results.append(Segment3DResult(grid, views, masks, check))
+        results.append(Segment3DResult(grid, views, masks, check, notes[k]))
     return results
 
 

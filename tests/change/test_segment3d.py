@@ -193,3 +193,36 @@ def test_segment_inserted_finds_a_small_object_in_a_large_scene_box():
     g = segment_inserted(masks, Ks, w2cs, *big, rays).grid
     truth = np.all((g.node_points() >= CUBE[0]) & (g.node_points() <= CUBE[1]), axis=-1)
     assert _iou(g.occupancy, truth) > 0.85
+
+
+def test_a_template_spilling_past_its_object_still_gets_a_grid():
+    """A template whose points spill beside the object (blended depth at its outline) has under
+    80 % of its points in the object's mask in every view: the views within 90 % of the best
+    fraction are fused, an occluded view still is not, and the grid is the cube's."""
+    Ks, w2cs = _views()
+    V = len(Ks)
+    truth_masks = np.stack([box_mask(*CUBE, K, T, W, H) for K, T in zip(Ks, w2cs)])
+    occluded_view = 5
+
+    def segment_fn(v, boxes):
+        m = truth_masks[v].copy()
+        if v == occluded_view:
+            m[:, : W // 2 + 4] = False
+        return m[None], np.array([0.99])
+
+    rng = np.random.default_rng(1)
+    core = _surface_cloud(0.97 * CUBE[0], 0.97 * CUBE[1], n=1400)
+    halo = rng.normal(0, 1, (600, 3))
+    halo = halo / np.linalg.norm(halo, axis=1, keepdims=True) * 0.45  # a shell around the cube
+    cloud = np.concatenate([core, halo])
+    p = Segment3DParams(resolution=48, dilation=0)
+    (res,) = segment_objects([cloud], Ks, w2cs, np.tile([W, H], (V, 1)), segment_fn, p)
+    assert res.check.in_mask.max() < 0.8  # the authors' rule keeps no view
+    assert res.grid is not None and "best" in res.reason
+    assert occluded_view not in res.views.tolist() and len(res.views) >= V - 4
+    nodes = res.grid.node_points()
+    truth = np.all((nodes >= CUBE[0]) & (nodes <= CUBE[1]), axis=-1)
+    assert _iou(res.grid.occupancy, truth) > 0.8
+    (off,) = segment_objects([cloud], Ks, w2cs, np.tile([W, H], (V, 1)), segment_fn,
+                             Segment3DParams(resolution=48, dilation=0, relative_in_mask=None))
+    assert off.grid is None
