@@ -32,7 +32,7 @@ class Segment3dStageParams:
     """Keep a view only when more than this fraction of the projected template points fall in the image."""
     min_in_mask: float = 0.8
     """... and more than this fraction of those in-image points fall inside the mask."""
-    relative_in_mask: float | None = 0.9
+    relative_in_mask: float | None = 0.8
     """When no view passes `min_in_mask`: keep the views at >= this fraction of the best view's
     in-mask fraction (a template spilling past its object lowers them all alike; authors: None,
     the object gets no 3D mask)."""

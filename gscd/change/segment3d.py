@@ -34,13 +34,14 @@ class Segment3DParams:
     """Keep a view only when more than this fraction of the projected template points fall in the image."""
     min_in_mask: float = 0.8
     """... and more than this fraction of those in-image points fall inside the mask (occlusion check)."""
-    relative_in_mask: float | None = 0.9
+    relative_in_mask: float | None = 0.8
     """When no view passes ``min_in_mask``, keep the views (with the score and in-image checks
     passed) whose in-mask fraction is at least this fraction of the best view's. Why: a template
     cloud that spills past its object (the rendered depth along the outline blends object and
     background) lowers every view's fraction alike, and the object got no 3D mask at all
-    (multi_move seed 2: two objects, best views 0.72, every mask on the object); occluded views
-    still fall well below the best. None = no 3D mask then (authors)."""
+    (multi_move seed 2: two objects, best views 0.71-0.72, every mask on the object; 0.9 kept 4
+    and 8 views, and the 4-view hull was too fat for `pair`; 0.8 keeps 11 and 19). A half-hidden
+    object's view still falls below. None = no 3D mask then (authors)."""
     relative_min_best: float = 0.5
     """... and only when that best fraction is at least this (below it the template is not the
     object's, or the object is hidden everywhere)."""

@@ -197,8 +197,8 @@ def test_segment_inserted_finds_a_small_object_in_a_large_scene_box():
 
 def test_a_template_spilling_past_its_object_still_gets_a_grid():
     """A template whose points spill beside the object (blended depth at its outline) has under
-    80 % of its points in the object's mask in every view: the views within 90 % of the best
-    fraction are fused, an occluded view still is not, and the grid is the cube's."""
+    80 % of its points in the object's mask in every view: the views within 80 % of the best
+    fraction (0.8) are fused, a half-hidden view still is not, and the grid is the cube's."""
     Ks, w2cs = _views()
     V = len(Ks)
     truth_masks = np.stack([box_mask(*CUBE, K, T, W, H) for K, T in zip(Ks, w2cs)])
