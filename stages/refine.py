@@ -143,7 +143,8 @@ def refine(ctx: Ctx, params: RefineStageParams, model, grids, gaussians, objects
     gr = read_grids(grids, ids)
     det = [k for k, s in enumerate(cams.split) if s == "det"]
     ev = [k for k, s in enumerate(cams.split) if s == "eval"]
-    lib = RefineParams(lr=params.lr, lr_final=params.lr_final, batch=params.batch, epochs=params.epochs, patience=params.patience, ssim_lambda=params.ssim_lambda,
+    lib = RefineParams(lr=params.lr, lr_final=params.lr_final, batch=params.batch, epochs=params.epochs,
+                       patience=params.patience, ssim_lambda=params.ssim_lambda,
                        refine_objects=params.refine_objects, refine_cameras=params.refine_cameras,
                        backend=params.backend, seed=params.seed)
 

@@ -75,7 +75,8 @@ def surface_points(occupancy: np.ndarray, bbox_min: np.ndarray, spacing: np.ndar
 
 
 def silhouette(points: np.ndarray, K: np.ndarray, w2c: np.ndarray, H: int, W: int, radius: int) -> np.ndarray:
-    """(H, W) bool footprint of (N, 3) world points, each a (2 radius + 1) square."""
+    """(H, W) bool footprint of (N, 3) world points, each a (2 radius + 1) square (on the whole
+    image: the reference `SilhouetteScore`'s windowed IoU is tested against)."""
     pc = points @ w2c[:3, :3].T + w2c[:3, 3]
     pc = pc[pc[:, 2] > 1e-6]
     out = np.zeros((H, W), np.uint8)

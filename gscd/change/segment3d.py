@@ -104,7 +104,7 @@ class ViewCheck:
     scores: np.ndarray
     """(V,) segmenter score (NaN where not prompted)."""
     keep: np.ndarray
-    """(V,) bool: the view passed all three checks."""
+    """(V,) bool: the view was fused (it passed all three checks, or the relative in-mask rule)."""
 
 
 @dataclass
