@@ -18,10 +18,11 @@ def available_cores() -> int:
 
 
 def torch_threads() -> int:
-    """Torch intra-op thread count: env ``GSCD_TORCH_THREADS``, a positive int or ``auto``
-    (the default: every available core, at most 8; the renderer's kernels and the segmenter
-    gain little beyond that)."""
-    raw = os.environ.get("GSCD_TORCH_THREADS", "auto").strip()
+    """Torch intra-op thread count: env ``GSCD_TORCH_THREADS``, a positive int or ``auto`` (every
+    available core, at most 8). Default 1, which gives byte-identical artifacts on any machine:
+    at 2 threads the trained model of a clean clone differed from one trained earlier under the
+    same cache key (demo F1 0.73 against 0.86), so results were not reproducible."""
+    raw = os.environ.get("GSCD_TORCH_THREADS", "1").strip()
     if raw == "auto":
         return min(8, available_cores())
     try:

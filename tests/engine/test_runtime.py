@@ -9,7 +9,7 @@ def test_torch_threads_reads_the_environment(monkeypatch):
     monkeypatch.setenv("GSCD_TORCH_THREADS", "auto")
     assert torch_threads() == min(8, available_cores())
     monkeypatch.delenv("GSCD_TORCH_THREADS")
-    assert torch_threads() == min(8, available_cores())  # auto is the default
+    assert torch_threads() == 1  # the default: reproducible training
 
 
 @pytest.mark.parametrize("raw", ["0", "-2", "two", "1.5"])
