@@ -22,6 +22,7 @@ from pathlib import Path
 import numpy as np
 
 from gscd.engine import Ctx, InputError, stage
+from stages import library_params
 
 
 @dataclass
@@ -126,7 +127,7 @@ def project(ctx: Ctx, params: ProjectStageParams, model, grids, gaussians, objec
     gm, _, _ = moved_model(model, cls, {i: dT[i] for i in ids if cls[i] == "moved"}, gaussians)
     arrays = {k: getattr(gm, k).numpy() for k in ("means", "quats", "log_scales", "logit_opacities", "sh")}
     _, depth_moved, _ = render_views(arrays, ecams, rp)
-    lib = ProjectParams(params.check_dilation, params.occlusion_check, params.fill_holes, params.footprint_scale)
+    lib = library_params(params, ProjectParams)
     out_ids = [i for i in ids if cls[i] in ("moved", "removed") and i in gr]
     in_ids = [i for i in ids if cls[i] == "moved" and i in gr]
     new_ids = [i for i in ids if cls[i] == "inserted" and i in gr]

@@ -16,6 +16,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from gscd.engine import Ctx, InputError, stage
+from stages import library_params
 
 
 @dataclass
@@ -143,10 +144,7 @@ def refine(ctx: Ctx, params: RefineStageParams, model, grids, gaussians, objects
     gr = read_grids(grids, ids)
     det = [k for k, s in enumerate(cams.split) if s == "det"]
     ev = [k for k, s in enumerate(cams.split) if s == "eval"]
-    lib = RefineParams(lr=params.lr, lr_final=params.lr_final, batch=params.batch, epochs=params.epochs,
-                       patience=params.patience, ssim_lambda=params.ssim_lambda,
-                       refine_objects=params.refine_objects, refine_cameras=params.refine_cameras,
-                       backend=params.backend, seed=params.seed)
+    lib = library_params(params, RefineParams)  # eval_epochs and ignore_dilation_px are the stage's own
 
     # Joint refinement at the detection views: the model with removed objects dropped and moved
     # objects' Gaussians selected (not yet moved: refine_poses applies the pose changes itself).

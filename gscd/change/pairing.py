@@ -74,19 +74,24 @@ def surface_points(occupancy: np.ndarray, bbox_min: np.ndarray, spacing: np.ndar
     return np.asarray(bbox_min, np.float64) + idx * np.asarray(spacing, np.float64), n_surface
 
 
+def _pixels(points: np.ndarray, K: np.ndarray, w2c: np.ndarray, H: int, W: int) -> tuple[np.ndarray, np.ndarray]:
+    """(rows, cols) int64 of the in-image pixels (N, 3) world points in front of the camera fall in."""
+    pc = points @ w2c[:3, :3].T + w2c[:3, 3]
+    pc = pc[pc[:, 2] > 1e-6]
+    uv = pc[:, :2] / pc[:, 2:3] @ K[:2, :2].T + K[:2, 2]
+    c, r = np.floor(uv[:, 0]).astype(np.int64), np.floor(uv[:, 1]).astype(np.int64)
+    ok = (c >= 0) & (c < W) & (r >= 0) & (r < H)
+    return r[ok], c[ok]
+
+
 def silhouette(points: np.ndarray, K: np.ndarray, w2c: np.ndarray, H: int, W: int, radius: int) -> np.ndarray:
     """(H, W) bool footprint of (N, 3) world points, each a (2 radius + 1) square (on the whole
     image: the reference `SilhouetteScore`'s windowed IoU is tested against)."""
-    pc = points @ w2c[:3, :3].T + w2c[:3, 3]
-    pc = pc[pc[:, 2] > 1e-6]
     out = np.zeros((H, W), np.uint8)
-    if len(pc):
-        uv = pc[:, :2] / pc[:, 2:3] @ K[:2, :2].T + K[:2, 2]
-        c, r = np.floor(uv[:, 0]).astype(np.int64), np.floor(uv[:, 1]).astype(np.int64)
-        ok = (c >= 0) & (c < W) & (r >= 0) & (r < H)
-        out[r[ok], c[ok]] = 1
-        if radius > 0:
-            out = cv2.dilate(out, np.ones((2 * radius + 1, 2 * radius + 1), np.uint8))
+    r, c = _pixels(points, K, w2c, H, W)
+    out[r, c] = 1
+    if radius > 0:
+        out = cv2.dilate(out, np.ones((2 * radius + 1, 2 * radius + 1), np.uint8))
     return out.astype(bool)
 
 
@@ -124,12 +129,7 @@ class SilhouetteScore:
 
     def _iou(self, v: int, pts: np.ndarray) -> float:
         H, W = self.masks.shape[1:]
-        pc = pts @ self.w2cs[v, :3, :3].T + self.w2cs[v, :3, 3]
-        pc = pc[pc[:, 2] > 1e-6]
-        uv = pc[:, :2] / pc[:, 2:3] @ self.Ks[v, :2, :2].T + self.Ks[v, :2, 2]
-        c, r = np.floor(uv[:, 0]).astype(np.int64), np.floor(uv[:, 1]).astype(np.int64)
-        ok = (c >= 0) & (c < W) & (r >= 0) & (r < H)
-        c, r = c[ok], r[ok]
+        r, c = _pixels(pts, self.Ks[v], self.w2cs[v], H, W)
         if not len(c):
             return 0.0
         rad = self.radii[v]

@@ -293,7 +293,8 @@ def _segment_one(segmenter, image, emb, seed, change, changed, seen, p, width):
     return None
 
 
-def prompt_points(segmenter, residual: np.ndarray, seg_r, emb_r, seg_c, emb_c, ctx: PointContext, seen_out: np.ndarray, seen_in: np.ndarray, p, width: int, offset: int = 0):
+def prompt_points(segmenter, residual: np.ndarray, seg_r, emb_r, seg_c, emb_c, ctx: PointContext,
+                  seen_out: np.ndarray, seen_in: np.ndarray, p, width: int, offset: int = 0):
     """Point prompts, one object at a time, at the changed parts no mask explains yet.
 
     Why: a contour around a changed object and its neighbours gives one box, on which the

@@ -175,9 +175,7 @@ def segment_objects(
     in_image = np.zeros((nK, V))
     in_mask = np.zeros((nK, V))
     scores = np.full((nK, V), np.nan)
-    kept: list[list[tuple[int, np.ndarray]]] = [[] for _ in range(nK)]
-    candidates: list[list[tuple[int, np.ndarray]]] = [[] for _ in range(nK)]
-    notes = [""] * nK
+    candidates: list[list[tuple[int, np.ndarray]]] = [[] for _ in range(nK)]  # score + in-image passed
     for v in range(V):
         W, H = (int(x) for x in sizes[v])
         proj = [project_template(t, Ks[v], w2cs[v], W, H) for t in templates]
@@ -203,6 +201,8 @@ def segment_objects(
             if sc[j] > params.min_score and in_image[k, v] > params.min_in_image:
                 candidates[k].append((v, masks[j]))
     results = []
+    kept: list[list[tuple[int, np.ndarray]]] = [[] for _ in range(nK)]
+    notes = [""] * nK
     for k in range(nK):
         kept[k] = [(v, m) for v, m in candidates[k] if in_mask[k, v] > params.min_in_mask]
         if not kept[k] and candidates[k] and params.relative_in_mask is not None:
