@@ -48,6 +48,10 @@ class ProjectStageParams:
     object's nearest projected voxel by more than this (normalised units)."""
     backend: str = "auto"
     """Renderer backend of the depth maps."""
+    depth_max_scale: float | None = 0.1
+    """Depth maps from the Gaussians no larger than this x the scene scale where they cover a
+    pixel (as `render_post.depth_max_scale`: large faint Gaussians pull the expected depth
+    towards the camera); None = all."""
 
 
 def frame_number(name: str) -> int:
@@ -93,20 +97,20 @@ def inserted_mask(grid, K, w2c, W, H, depth, params: ProjectStageParams) -> np.n
 
 @stage(
     name="project",
-    version="2",
+    version="3",
     params=ProjectStageParams,
     inputs={"model": "train.model", "grids": "segment3d.grids", "gaussians": "segment3d.gaussians",
-            "objects": "refine.objects", "cameras": "refine.cameras"},
+            "objects": "refine.objects", "cameras": "refine.cameras", "pre_cameras": "sfm.cameras"},
     outputs={"masks": "dir"},
     env=("torch_threads", "renderer"),
 )
-def project(ctx: Ctx, params: ProjectStageParams, model, grids, gaussians, objects, cameras) -> dict:
+def project(ctx: Ctx, params: ProjectStageParams, model, grids, gaussians, objects, cameras, pre_cameras) -> dict:
     import cv2
 
     from gscd.cameras import CameraSet
     from gscd.change.project import ProjectParams, project_masks
     from stages.refine import moved_model
-    from stages.render_post import RenderPostParams, render_views
+    from stages.render_post import RenderPostParams, model_scene_scale, render_views
     from stages.segment3d import read_grids
 
     d = objects.to_pydict()
@@ -122,11 +126,12 @@ def project(ctx: Ctx, params: ProjectStageParams, model, grids, gaussians, objec
     numbers = [frame_number(n) for n in ecams.names]
     if len(set(numbers)) != len(numbers):
         raise InputError(f"refine.cameras: evaluation frame numbers {numbers} are not unique")
-    rp = RenderPostParams(backend=params.backend)
-    _, depth_pre, _ = render_views(model, ecams, rp)
+    rp = RenderPostParams(backend=params.backend, depth_max_scale=params.depth_max_scale)
+    scale = model_scene_scale(pre_cameras)
+    _, depth_pre, _ = render_views(model, ecams, rp, scene_scale=scale)
     gm, _, _ = moved_model(model, cls, {i: dT[i] for i in ids if cls[i] == "moved"}, gaussians)
     arrays = {k: getattr(gm, k).numpy() for k in ("means", "quats", "log_scales", "logit_opacities", "sh")}
-    _, depth_moved, _ = render_views(arrays, ecams, rp)
+    _, depth_moved, _ = render_views(arrays, ecams, rp, scene_scale=scale)
     lib = library_params(params, ProjectParams)
     out_ids = [i for i in ids if cls[i] in ("moved", "removed") and i in gr]
     in_ids = [i for i in ids if cls[i] == "moved" and i in gr]

@@ -96,3 +96,40 @@ def test_scene_box_is_robust():
     xyz[0] = 100.0  # an outlier does not blow up the box
     lo, hi = scene_box(pa.table({"x": xyz[:, 0], "y": xyz[:, 1], "z": xyz[:, 2]}), 1.0)
     assert np.all(lo < 0.05) and np.all(hi > 0.95) and np.all(hi < 1.2)
+
+
+def _gaussian_arrays(means, scales, opacities, rgb=0.5):
+    """Model arrays (render_views' input) of isotropic Gaussians with a flat colour."""
+    n = len(means)
+    op = np.asarray(opacities, np.float64)
+    return {
+        "means": np.asarray(means, np.float32),
+        "quats": np.tile(np.array([1.0, 0, 0, 0], np.float32), (n, 1)),
+        "log_scales": np.log(np.repeat(np.asarray(scales, np.float32)[:, None], 3, 1)),
+        "logit_opacities": np.log(op / (1 - op)).astype(np.float32),
+        "sh": np.full((n, 1, 3), (rgb - 0.5) / 0.28209479, np.float32),
+    }
+
+
+def test_render_views_depth_leaves_out_large_faint_gaussians():
+    from stages.render_post import RenderPostParams, render_views
+
+    # A wall of small opaque Gaussians at z = 1 and one huge faint Gaussian at z = 0.3 in front
+    # of the camera: it covers the whole view at alpha ~0.1 and pulls the expected depth in.
+    xs = np.linspace(-0.6, 0.6, 25)
+    wall = np.array([[x, y, 1.0] for x in xs for y in xs])
+    means = np.concatenate([wall, [[0.0, 0.0, 0.3]]])
+    scales = np.concatenate([np.full(len(wall), 0.03), [0.5]])
+    opac = np.concatenate([np.full(len(wall), 0.95), [0.1]])
+    arrays = _gaussian_arrays(means, scales, opac)
+    K = make_K(40.0, 40.0, 16.0, 16.0)
+    cams = CameraSet(["a.png"], [32], [32], K[None], np.eye(4)[None], [True], ["det"])
+    _, all_depth, alpha = render_views(arrays, cams, RenderPostParams(depth_max_scale=None))
+    # Scene scale 1: the 0.5-sized Gaussian is above 0.1 x 1, the wall's 0.03 below.
+    _, depth, alpha2 = render_views(arrays, cams, RenderPostParams(depth_max_scale=0.1), scene_scale=1.0)
+    c = all_depth[0, 12:20, 12:20]
+    assert c.max() < 0.96  # biased towards the camera
+    assert np.abs(depth[0, 12:20, 12:20] - 1.0).max() < 0.01
+    np.testing.assert_array_equal(alpha, alpha2)  # alpha is still the whole model's
+    with pytest.raises(ValueError, match="scene scale"):
+        render_views(arrays, cams, RenderPostParams(depth_max_scale=0.1))
