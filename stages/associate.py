@@ -13,9 +13,12 @@ from stages import library_params
 
 @dataclass
 class AssociateParams:
-    cloud_distance: Literal["min_nn", "hausdorff"] = "min_nn"
-    """Template-to-mask cost: 'min_nn' smallest nearest-neighbour distance (authors' code) or
-    'hausdorff' (paper's text)."""
+    cloud_distance: Literal["reprojection", "min_nn", "hausdorff"] = "reprojection"
+    """Template-to-mask cost: 'reprojection' 1 - how much of each side's cloud lands in the other
+    side's masks (two look-alike objects a few cm apart have nearly touching clouds), 'min_nn'
+    smallest nearest-neighbour distance (authors' code) or 'hausdorff' (paper's text)."""
+    min_overlap: float = 0.3
+    """reprojection: the overlap a template must exceed to take a mask."""
     min_similarity: float = 0.4
     """Embedding cosine similarity a geometric match must exceed (also groups move-in masks)."""
     min_view_fraction: float = 0.25
@@ -133,7 +136,7 @@ def geometric_groups(obs_in, ins, render_depth, render_alpha, cams, params: Asso
 
 @stage(
     name="associate",
-    version="5",
+    version="6",
     params=AssociateParams,
     inputs={
         "move_out": "change2d.move_out",
@@ -170,6 +173,8 @@ def associate(ctx: Ctx, params: AssociateParams, move_out, move_in, masks, rende
         raise InputError(f"ingest.post_images: {len(post_images)} images, camera table has {max(det) + 1}")
     outs = masks_per_view(move_out, masks, "move_out", n)
     ins = masks_per_view(move_in, masks, "move_in", n)
+    if not 0.0 <= params.min_overlap < 1.0:
+        raise InputError(f"associate.min_overlap: {params.min_overlap} must be in [0, 1)")
     if params.depth_mad_k is not None and params.depth_mad_k <= 0:
         raise InputError(f"associate.depth_mad_k: {params.depth_mad_k} must be > 0 or None")
     check_grouping(params)

@@ -2,9 +2,10 @@
 
 Move-out masks (on the renders of the pre-change model) become object *templates*: a dense
 point cloud from the rendered depth, sparse features with 3D positions, and per-view mask
-embeddings. Templates grow view by view with a Hungarian assignment on cloud distances, each
-template also owning a "new object" option that costs its own size, and a match is kept only
-when the mask embeddings agree. Move-in masks (on the captures, no depth) are grouped across
+embeddings. Templates grow view by view with a Hungarian assignment, each template also owning
+a "new object" option, and a match is kept only when the mask embeddings agree. The cost is how
+badly the template's cloud and the mask's cloud land in each other's masks (default), or, as
+the authors, a cloud distance with the template's own size as its "new object" cost. Move-in masks (on the captures, no depth) are grouped across
 views by embedding similarity alone.
 """
 
@@ -25,15 +26,25 @@ from gscd.change.geometry import (
     mask_embedding,
     mask_point_cloud,
 )
+from gscd.change.voxels import pixel_index
 
 
 @dataclass
 class AssociationParams:
     """Parameters of the move-out / move-in association."""
 
-    cloud_distance: Literal["min_nn", "hausdorff"] = "min_nn"
+    cloud_distance: Literal["reprojection", "min_nn", "hausdorff"] = "reprojection"
     """Template-to-mask cost: 'min_nn' = smallest nearest-neighbour distance between the clouds
-    (authors' code), 'hausdorff' = symmetric Hausdorff distance (paper's text)."""
+    (authors' code), 'hausdorff' = symmetric Hausdorff distance (paper's text), 'reprojection' =
+    1 - how well each side's cloud lands in the other side's masks (`reprojection_cost`). Why
+    the last: two look-alike objects a few centimetres apart have clouds that nearly touch
+    (the blended depth along an outline puts points in the gap), so 'min_nn' joined masks of
+    two cans into one template (mix and multi_move seed 3: 1-10 % of one member's points in
+    another member's mask); projected, a can's cloud lands on its own mask, not its
+    neighbour's."""
+    min_overlap: float = 0.3
+    """reprojection: a template takes a mask only when their mean overlap exceeds this (the
+    "new object" column costs 1 - min_overlap)."""
     min_similarity: float = 0.4
     """A geometric match is accepted only if the embedding cosine similarity exceeds this."""
     min_view_fraction: float = 0.25
@@ -75,6 +86,12 @@ class MaskObservation:
     """(N, 3) float64 world points from the rendered depth (move-out only)."""
     points3d: np.ndarray | None = None
     """(M, 3) float64 world positions of the keypoints (move-out only)."""
+    mask: np.ndarray | None = None
+    """(H, W) bool the mask itself (move-out; the reprojection cost needs it)."""
+    K: np.ndarray | None = None
+    """(3, 3) intrinsics of its view (move-out)."""
+    w2c: np.ndarray | None = None
+    """(4, 4) world-to-camera of its view (move-out)."""
 
 
 @dataclass
@@ -171,6 +188,7 @@ def move_out_observation(
     render; valid (H, W) optional pixels with trustworthy depth. Features whose depth is invalid
     are dropped.
     """
+    full_mask = mask
     if params.depth_mad_k is not None:
         mask = depth_consistent(mask, depth, params.depth_mad_k, valid)
     cloud = mask_point_cloud(depth, mask, K, w2c, params.cloud_percentile, valid)
@@ -179,7 +197,8 @@ def move_out_observation(
     if valid is not None:
         ok &= keypoints_in_mask(kp, valid)
     emb = mask_embedding(feature_map, mask, params.mask_embedding, params.embedding_samples, params.seed)
-    return MaskObservation(view, mask_index, emb, kp[ok], desc[ok], cloud=cloud, points3d=pts[ok])
+    return MaskObservation(view, mask_index, emb, kp[ok], desc[ok], cloud=cloud, points3d=pts[ok],
+                           mask=np.asarray(full_mask, bool), K=np.asarray(K, np.float64), w2c=np.asarray(w2c, np.float64))
 
 
 def move_in_observation(
@@ -241,6 +260,30 @@ def _assign_view(
     templates.extend(new_templates)
 
 
+def mask_overlap(points: np.ndarray, obs: MaskObservation, min_points: int = 10) -> float | None:
+    """Fraction of ``points`` (N, 3) in front of ``obs``'s camera and inside its image that land
+    in its mask; None when fewer than ``min_points`` land in the image (no evidence)."""
+    if obs.mask is None or obs.K is None or obs.w2c is None:
+        raise ValueError(f"mask_overlap: observation of view {obs.view} mask {obs.mask_index} has no mask/camera")
+    H, W = obs.mask.shape
+    rows, cols, ok = pixel_index(points, obs.K, obs.w2c, W, H)
+    if ok.sum() < min_points:
+        return None
+    return float(obs.mask[rows[ok], cols[ok]].mean())
+
+
+def reprojection_cost(template: Template, obs: MaskObservation, n_max: int) -> float:
+    """1 - mean of (the template's cloud landing in ``obs``'s mask) and (``obs``'s cloud landing
+    in the template members' masks, averaged over members); 1 without evidence either way.
+    Where an object is partly hidden in one view the overlap drops for its own masks and its
+    neighbours' alike, so the Hungarian step still prefers its own."""
+    fwd = mask_overlap(_strided(template.cloud, n_max), obs)
+    pts = _strided(obs.cloud, n_max)
+    back = [b for b in (mask_overlap(pts, m) for m in template.observations) if b is not None]
+    parts = ([fwd] if fwd is not None else []) + ([float(np.mean(back))] if back else [])
+    return 1.0 - float(np.mean(parts)) if parts else 1.0
+
+
 def keep_frequent(templates: list[Template], n_views: int, min_view_fraction: float) -> list[int]:
     """Indices of templates seen in more than ``min_view_fraction * n_views`` distinct views."""
     return [i for i, t in enumerate(templates) if len(t.views) > min_view_fraction * n_views]
@@ -263,11 +306,16 @@ def associate_move_out(
         for o in obs:
             if o.cloud is None or len(o.cloud) == 0:
                 raise ValueError(f"associate_move_out: view {o.view} mask {o.mask_index} has an empty point cloud")
-        clouds = [_strided(t.cloud, params.max_cloud_points) for t in templates]
-        cost = np.array(
-            [[cloud_distance(c, o.cloud, params.cloud_distance) for o in obs] for c in clouds]
-        ).reshape(len(templates), len(obs))
-        null_cost = np.array([cloud_diameter(c) for c in clouds])
+        if params.cloud_distance == "reprojection":
+            cost = np.array([[reprojection_cost(t, o, params.max_cloud_points) for o in obs] for t in templates])
+            cost = cost.reshape(len(templates), len(obs))
+            null_cost = np.full(len(templates), 1.0 - params.min_overlap)
+        else:
+            clouds = [_strided(t.cloud, params.max_cloud_points) for t in templates]
+            cost = np.array(
+                [[cloud_distance(c, o.cloud, params.cloud_distance) for o in obs] for c in clouds]
+            ).reshape(len(templates), len(obs))
+            null_cost = np.array([cloud_diameter(c) for c in clouds])
         _assign_view(templates, obs, cost, null_cost, params.min_similarity)
     kept = keep_frequent(templates, n_views, params.min_view_fraction)
     return [templates[i] for i in kept], templates

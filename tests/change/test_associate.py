@@ -35,6 +35,9 @@ def obs(view, j, cloud, e):
 
 
 A, B = np.array([0.0, 0, 0]), np.array([1.0, 0, 0])
+# The hand-made observations here carry clouds but no masks or cameras: the cloud-distance cost
+# (authors' code); the reprojection cost has its own tests below.
+CLOUD = AssociationParams(cloud_distance="min_nn")
 HALF = np.array([0.05, 0.05, 0.08])
 
 
@@ -69,18 +72,18 @@ def test_embedding_check_rejects_close_but_dissimilar_mask():
         # Touches A (1 cm away) but looks like something else: must start its own template.
         [obs(1, 0, partial_box(A + [0.01, 0, 0], HALF, 1, 1, 2), emb(5))],
     ]
-    _, every = associate_move_out(views, AssociationParams())
+    _, every = associate_move_out(views, CLOUD)
     assert [t.views for t in every] == [[0], [1]]
     # Control: the same geometry with a similar embedding merges.
     views[1][0].embedding = emb(0, 0.05, 3)
-    _, every = associate_move_out(views, AssociationParams())
+    _, every = associate_move_out(views, CLOUD)
     assert [t.views for t in every] == [[0, 1]]
 
 
 def test_far_mask_takes_the_new_object_column():
     # Similar embedding, but 1 m away with objects ~0.2 m across: the new-object cost wins.
     views = [[obs(0, 0, partial_box(A, HALF, 0, 1, 1), emb(0))], [obs(1, 0, partial_box(B, HALF, 0, 1, 2), emb(0))]]
-    _, every = associate_move_out(views, AssociationParams())
+    _, every = associate_move_out(views, CLOUD)
     assert [t.views for t in every] == [[0], [1]]
 
 
@@ -88,13 +91,13 @@ def test_more_templates_than_masks_and_empty_views():
     views = two_objects_views()[:3]
     views.insert(1, [])  # a view with no move-out mask
     views[2] = views[2][:1]  # view 2 (was 1) sees only one object
-    kept, every = associate_move_out(views, AssociationParams())
+    kept, every = associate_move_out(views, CLOUD)
     assert len(every) == 2 and len(kept) == 2
     assert sorted(len(t.views) for t in kept) == [2, 3]
 
 
 def test_single_view():
-    kept, every = associate_move_out([two_objects_views()[0]], AssociationParams())
+    kept, every = associate_move_out([two_objects_views()[0]], CLOUD)
     assert len(kept) == 2 and all(t.views == [0] for t in kept)
 
 
@@ -140,3 +143,107 @@ def test_depth_consistent_drops_background_behind_a_spilling_mask():
     # A flat mask keeps every pixel (the MAD floor).
     flat = np.ones((60, 80))
     assert depth_consistent(mask, flat, 3.0).sum() == mask.sum()
+
+
+# ----------------------------------------------------------------------------- reprojection cost
+
+def box_corners(center, half):
+    s = np.array([[x, y, z] for x in (-1, 1) for y in (-1, 1) for z in (-1, 1)], float)
+    return np.asarray(center) + s * half
+
+
+def visible_surface(center, half, eye, n=600, seed=0, bias=0.0, towards=None):
+    """Points on the box faces turned towards ``eye``, each pulled ``bias`` of its distance
+    towards the camera (the expected-depth bias of a model with faint floaters); with
+    ``towards``, n / 2 more points strewn from the box into that point (a halo of blended depth
+    bridging the gap to a neighbour)."""
+    rng = np.random.default_rng(seed)
+    pts = []
+    for ax in range(3):
+        for sg in (-1, 1):
+            normal = np.zeros(3)
+            normal[ax] = sg
+            face_c = center + normal * half
+            if np.dot(eye - face_c, normal) <= 0:
+                continue
+            p = rng.uniform(-1, 1, (n, 3)) * half + center
+            p[:, ax] = face_c[ax]
+            pts.append(p)
+    p = np.concatenate(pts)
+    if towards is not None:
+        t = rng.uniform(0.3, 1.0, (n // 2, 1))
+        p = np.concatenate([p, center + t * (np.asarray(towards) - center) + rng.normal(0, 0.005, (n // 2, 3))])
+    return p + bias * (eye - p)
+
+
+def box_mask(center, half, K, w2c, H, W):
+    import cv2
+
+    from gscd.cameras import project
+
+    uv, _ = project(box_corners(center, half), K, w2c)
+    m = np.zeros((H, W), np.uint8)
+    cv2.fillConvexPoly(m, cv2.convexHull(np.round(uv - 0.5).astype(np.int32)), 1)
+    return m.astype(bool)
+
+
+def close_pair_views(bias=0.03, halo=False):
+    """Two look-alike boxes 2 cm apart (5 cm wide) seen from three sides at 40 cm, each view's
+    clouds biased 3 % towards its camera (and with a halo into the neighbour); views list the
+    masks in varying order."""
+    from gscd.cameras import look_at_w2c
+
+    H, W = 96, 128
+    K = make_K(120.0, 120.0, 64.0, 48.0)
+    half = np.array([0.025, 0.025, 0.025])
+    centers = [np.array([-0.035, 0.0, 0.025]), np.array([0.035, 0.0, 0.025])]
+    eyes = [np.array([0.0, -0.4, 0.2]), np.array([0.3, -0.25, 0.25]), np.array([-0.3, -0.25, 0.2])]
+    views = []
+    for v, eye in enumerate(eyes):
+        w2c = look_at_w2c(eye, [0.0, 0.0, 0.025])
+        row = []
+        for j, k in enumerate([0, 1] if v != 1 else [1, 0]):
+            cloud = visible_surface(centers[k], half, eye, seed=10 * v + k, bias=bias,
+                                    towards=centers[1 - k] if halo else None)
+            row.append(MaskObservation(v, j, emb(0, 0.05, 10 * v + k), np.zeros((0, 2), np.float32),
+                                       np.zeros((0, C), np.float32), cloud=cloud, points3d=np.zeros((0, 3)),
+                                       mask=box_mask(centers[k], half, K, w2c, H, W), K=K, w2c=w2c))
+        views.append(row)
+    return views
+
+
+def object_of(o):
+    """Which box an observation is of (view 1 lists them the other way round)."""
+    return o.mask_index if o.view != 1 else 1 - o.mask_index
+
+
+@pytest.mark.parametrize("halo", [False, True])
+def test_reprojection_cost_keeps_look_alike_neighbours_apart(halo):
+    def boxes_per_template(mode):
+        _, every = associate_move_out(close_pair_views(halo=halo), AssociationParams(cloud_distance=mode))
+        return [(t.views, len({object_of(o) for o in t.observations})) for t in every]
+
+    assert boxes_per_template("reprojection") == [([0, 1, 2], 1), ([0, 1, 2], 1)]
+    if halo:  # the case is hard: both cloud distances (authors) mix the two boxes
+        assert boxes_per_template("min_nn") != [([0, 1, 2], 1), ([0, 1, 2], 1)]
+        assert boxes_per_template("hausdorff") != [([0, 1, 2], 1), ([0, 1, 2], 1)]
+
+
+def test_reprojection_cost_new_object_and_no_evidence():
+    from gscd.change.associate import Template, mask_overlap, reprojection_cost
+
+    views = close_pair_views(bias=0.0)
+    a0, b0 = views[0]
+    a1 = views[1][1]
+    t = Template([a0])
+    assert reprojection_cost(t, a1, 20000) < 0.2  # the same box from another side
+    assert reprojection_cost(t, views[1][0], 20000) > 0.7  # its neighbour
+    far = MaskObservation(1, 2, emb(0), np.zeros((0, 2), np.float32), np.zeros((0, C), np.float32),
+                          cloud=a1.cloud + [0.0, -5.0, 0.0], mask=np.roll(a1.mask, 50, axis=1), K=a1.K, w2c=a1.w2c)
+    assert mask_overlap(far.cloud, a0) is None  # behind / outside view 0: no evidence
+    assert reprojection_cost(t, far, 20000) > 0.9
+    # A far-away look-alike takes the new-object column, the right box joins.
+    _, every = associate_move_out([[a0], [a1, far]], AssociationParams())
+    assert sorted((tuple(tt.views), len(tt.observations)) for tt in every) == [((0, 1), 2), ((1,), 1)]
+    with pytest.raises(ValueError, match="no mask/camera"):
+        mask_overlap(a0.cloud, MaskObservation(0, 0, emb(0), np.zeros((0, 2)), np.zeros((0, C))))
