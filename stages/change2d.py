@@ -41,6 +41,10 @@ class Change2dStageParams:
     """Gaussian blur kernel size as a fraction of the image width (int(frac W), forced odd)."""
     similarity_ceiling: float | None = None
     """If set, a changed pixel's similarity must also be below this (None = Otsu alone, as the authors)."""
+    color_cue: float | None = None
+    """Also mark changed the pixels whose blurred colours differ by more than this (mean absolute
+    RGB, 0-255; look-alike objects that trade places leave only outline rings in the embedding
+    cue). None = embedding cue alone (authors)."""
     min_area_frac: float = 0.01
     """Smallest contour and mask component area, as a fraction of H W."""
     box_expand: float = 0.0
@@ -112,7 +116,7 @@ def _check(p: Change2dStageParams) -> None:
 
 @stage(
     name="change2d",
-    version="7",
+    version="8",
     params=Change2dStageParams,
     inputs={"rgb": "render_post.rgb", "post_images": "ingest.post_images", "cameras": "localize.cameras"},
     outputs={"similarity": "array", "valid": "array", "change_mask": "array", "move_out": "array",

@@ -46,6 +46,13 @@ class Change2dParams:
     similarity_ceiling: float | None = None
     """If set, a pixel is changed only if its similarity is also below this value (guards
     against Otsu splitting an unchanged view's noise); None = Otsu alone, as the authors."""
+    color_cue: float | None = None
+    """Also mark changed the pixels where the blurred render and the blurred, aligned capture
+    differ by more than this mean absolute RGB difference (0-255), closed by a third of the
+    blur kernel. Why: two look-alike objects that trade nearby places keep the embedding
+    similarity high inside them (both are "a can there"), so the inverse-Otsu mask is only thin
+    rings along the outlines that moved (swap seed 3); their colours did change. None = the
+    embedding cue alone (authors)."""
     min_area_frac: float = 0.01
     """Smallest contour (cv2.contourArea) and mask component area, as a fraction of H W."""
     box_expand: float = 0.0
@@ -251,6 +258,16 @@ def otsu_change_mask(sim: np.ndarray, valid: np.ndarray | None = None, ceiling: 
     return (sim < t) & valid, t
 
 
+def color_cue_mask(render_b: np.ndarray, warped_b: np.ndarray, valid: np.ndarray, threshold: float,
+                   close_px: int) -> np.ndarray:
+    """(H, W) bool: pixels of ``valid`` where the blurred images (uint8 (H, W, 3) each) differ by
+    more than ``threshold`` (mean absolute RGB difference), closed by a ``close_px`` square."""
+    diff = np.abs(render_b.astype(np.float32) - warped_b.astype(np.float32)).mean(-1)
+    cue = ((diff > threshold) & valid).astype(np.uint8)
+    cue = cv2.morphologyEx(cue, cv2.MORPH_CLOSE, np.ones((close_px, close_px), np.uint8))
+    return cue.astype(bool) & valid
+
+
 def contour_boxes(mask: np.ndarray, min_area_frac: float = 0.01) -> np.ndarray:
     """Boxes of the external contours whose area (cv2.contourArea) is >= min_area_frac H W.
 
@@ -309,6 +326,8 @@ def detect_changes(render_rgb: np.ndarray, capture_rgb: np.ndarray, segmenter, m
     emb_cb = segmenter.embed(warped_b)
     sim = similarity_map(segmenter.dense_embedding(emb_rb, H, W), segmenter.dense_embedding(emb_cb, H, W))
     change, t = otsu_change_mask(sim, valid, p.similarity_ceiling)
+    if p.color_cue is not None:
+        change |= color_cue_mask(render_b, warped_b, valid, p.color_cue, max(1, blur_kernel_size(W, p.blur_frac) // 3))
     boxes = contour_boxes(change, p.min_area_frac)
     if p.box_expand:
         boxes = expand_boxes(boxes, p.box_expand, H, W)

@@ -46,6 +46,23 @@ def test_similarity_map_cosine():
     assert s[0, 0] == pytest.approx(1) and s[1, 2] == pytest.approx(0) and s[2, 4] == pytest.approx(-1)
 
 
+def test_color_cue_marks_a_recoloured_patch_not_blur():
+    rng = np.random.default_rng(0)
+    render = rng.integers(60, 200, (60, 80, 3)).astype(np.uint8)
+    capture = render.copy()
+    # A look-alike object in the same place with other colours: mean |dRGB| 60 inside.
+    capture[20:40, 30:50] = np.clip(render[20:40, 30:50].astype(int) + [60, -60, 60], 0, 255)
+    rb, cb = c2.blur(render), c2.blur(capture)
+    valid = np.ones((60, 80), bool)
+    cue = c2.color_cue_mask(rb, cb, valid, 20.0, 1)
+    assert cue[24:36, 34:46].all() and not cue[:10].any() and not cue[:, :20].any()
+    # Blur alone (a render softer than the photo) stays under the threshold.
+    soft = c2.blur(cv2.GaussianBlur(render, (5, 5), 0))
+    assert not c2.color_cue_mask(rb, soft, valid, 20.0, 1).any()
+    valid[:, 40:] = False  # pixels the warp does not cover are never changed
+    assert not c2.color_cue_mask(rb, cb, valid, 20.0, 3)[:, 40:].any()
+
+
 def test_contour_boxes_and_components():
     H, W = 100, 200
     m = np.zeros((H, W), bool)
@@ -187,7 +204,7 @@ def test_render_post_depth_and_empty_pixels():
         "sh": rgb_to_sh_dc(torch.tensor([[0.8, 0.2, 0.1], [0.1, 0.9, 0.1]])).numpy()[:, None, :].astype(np.float32),
     }
     cams = CameraSet(["a", "b"], [W, W], [H, H], [K, K], [w2c, w2c], [True, True], split=["eval", "det"])
-    out = render_post(_Ctx(), RenderPostParams(backend="torch"), model, cams.to_table())
+    out = render_post(_Ctx(), RenderPostParams(backend="torch"), model, cams.to_table(), cams.to_table())
     rgb, depth, alpha = out["rgb"], out["depth"], out["alpha"]
     assert rgb.shape == (1, H, W, 3) and depth.shape == alpha.shape == (1, H, W)
     np.testing.assert_allclose(rgb[0, H // 2, W // 2], [204, 51, 26], atol=3)
