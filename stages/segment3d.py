@@ -61,7 +61,7 @@ class Segment3dStageParams:
     inserted_min_views: int = 3
     """Inserted objects: a sample (and a node) must be seen by at least this many post views (at
     most the object's mask count); two nearby views leave a long sliver along their rays."""
-    inserted_depth_margin: float | None = 0.05
+    inserted_depth_margin: float | None = 0.02
     """Inserted objects: drop points behind the pre-change surface seen at the detection views
     (rendered depth) by more than this fraction of its depth; where the object is visible it is in
     front of what was there. None = off (authors)."""
@@ -105,7 +105,7 @@ def scene_box(points, percentile: float) -> tuple[np.ndarray, np.ndarray]:
 
 @stage(
     name="segment3d",
-    version="5",
+    version="6",
     params=Segment3dStageParams,
     inputs={
         "objects": "classify.objects", "templates": "associate.templates",

@@ -79,12 +79,15 @@ class Segment3DParams:
     most the object's mask count). Why 3: the masks' cones from two nearby detection views
     intersect in a long sliver along the viewing direction, which projects across the table in
     the evaluation views; a third view cuts it (demo: pooled precision 0.27 -> 0.57 from 2 to 3)."""
-    inserted_depth_margin: float | None = 0.05
+    inserted_depth_margin: float | None = 0.02
     """Inserted objects: drop samples and nodes that lie behind the pre-change surface (rendered
     depth at the detection views, given to `segment_inserted`) by more than this fraction of its
     depth. Why: where an inserted object is visible it is in front of what was there before, so
     a point behind that surface is not on it; this cuts the masks' cones where they run on through
-    the table or into the floor and walls. None = off (authors)."""
+    the table or into the floor and walls. None = off (authors). 0.05 was chosen with a rendered
+    depth 1.5-5.5 % short; with `render_post.depth_max_scale` the depth is within 0.2 % on
+    average and 0.02 keeps the cut where it was (insert_only seed 1 F1 0.884 -> 0.890, seed 2
+    0.888 -> 0.902 against 0.05)."""
     inserted_percentile: float = 80.0
     """Inserted objects: keep the samples within this percentile of distance to their median."""
     seed: int = 0
