@@ -110,8 +110,10 @@ def project(ctx: Ctx, params: ProjectStageParams, model, grids, gaussians, objec
     from gscd.cameras import CameraSet
     from gscd.change.project import ProjectParams, project_masks
     from stages.refine import moved_model
-    from stages.render_post import RenderPostParams, model_scene_scale, render_views
+    from stages.render_post import RenderPostParams, check_depth_max_scale, model_scene_scale, render_views
     from stages.segment3d import read_grids
+
+    check_depth_max_scale(params.depth_max_scale, "project")
 
     d = objects.to_pydict()
     ids = [int(i) for i in d["id"]]

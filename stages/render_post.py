@@ -78,8 +78,15 @@ def render_views(arrays, cams, params: RenderPostParams, progress=lambda it, **k
     return np.stack(rgbs), np.stack(depths), np.stack(alphas)
 
 
+def check_depth_max_scale(value, stage_name: str) -> None:
+    """InputError unless a stage's ``depth_max_scale`` is None or > 0."""
+    if value is not None and not value > 0:
+        raise InputError(f"{stage_name}.depth_max_scale: {value}; expected > 0 or None")
+
+
 def model_scene_scale(pre_cameras) -> float:
-    """sfm.cameras -> the scene scale the model was trained with (gsplat's, posed cameras)."""
+    """sfm.cameras -> gsplat's scene scale of the posed pre-change cameras (`train` takes it over
+    its training split, which differs by the held-out views only)."""
     from gscd.cameras import CameraSet
     from gscd.splat.train import scene_scale
 
@@ -103,6 +110,9 @@ def render_post(ctx: Ctx, params: RenderPostParams, model, cameras, pre_cameras)
 
     if len(params.background) != 3:
         raise InputError(f"render_post.background: expected 3 values (RGB in [0, 1]), got {params.background}")
+    check_depth_max_scale(params.depth_max_scale, "render_post")
+    if not 0 < params.depth_cover_alpha < 1:
+        raise InputError(f"render_post.depth_cover_alpha: {params.depth_cover_alpha}; expected in (0, 1)")
     cams = CameraSet.from_table(cameras)
     det = [i for i, s in enumerate(cams.split) if s == "det"]
     if not det:

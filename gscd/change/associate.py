@@ -5,8 +5,8 @@ point cloud from the rendered depth, sparse features with 3D positions, and per-
 embeddings. Templates grow view by view with a Hungarian assignment, each template also owning
 a "new object" option, and a match is kept only when the mask embeddings agree. The cost is how
 badly the template's cloud and the mask's cloud land in each other's masks (default), or, as
-the authors, a cloud distance with the template's own size as its "new object" cost. Move-in masks (on the captures, no depth) are grouped across
-views by embedding similarity alone.
+the authors, a cloud distance with the template's own size as its "new object" cost. Move-in
+masks (on the captures, no depth) are grouped across views by embedding similarity alone.
 """
 
 from __future__ import annotations
@@ -38,10 +38,11 @@ class AssociationParams:
     (authors' code), 'hausdorff' = symmetric Hausdorff distance (paper's text), 'reprojection' =
     1 - how well each side's cloud lands in the other side's masks (`reprojection_cost`). Why
     the last: two look-alike objects a few centimetres apart have clouds that nearly touch
-    (the blended depth along an outline puts points in the gap), so 'min_nn' joined masks of
-    two cans into one template (mix and multi_move seed 3: 1-10 % of one member's points in
-    another member's mask); projected, a can's cloud lands on its own mask, not its
-    neighbour's."""
+    (the blended depth along an outline puts points in the gap); projected, a can's cloud lands
+    on its own mask, not its neighbour's. With the depth 1.5-5.5 % short (before
+    `render_post.depth_max_scale`), 'min_nn' joined two cans into one template in mix and
+    multi_move seed 3 (1-10 % of one member's points in another member's mask); with the depth
+    fixed it gives the same templates as 'reprojection' on every scene measured."""
     min_overlap: float = 0.3
     """reprojection: a template takes a mask only when their mean overlap exceeds this (the
     "new object" column costs 1 - min_overlap)."""

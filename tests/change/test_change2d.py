@@ -211,6 +211,11 @@ def test_render_post_depth_and_empty_pixels():
     assert abs(depth[0, H // 2, W // 2] - 2.0) < 0.02 and alpha[0, H // 2, W // 2] > 0.99
     empty = alpha[0] < 1e-4
     assert empty[0, 0] and np.all(depth[0][empty] == depth[0][~empty].max())
+    from gscd.engine import InputError
+
+    with pytest.raises(InputError, match="render_post.depth_max_scale"):
+        render_post(_Ctx(), RenderPostParams(backend="torch", depth_max_scale=0.0), model, cams.to_table(),
+                    cams.to_table())
 
 
 def test_color_change_separates_blur_from_a_real_change():
