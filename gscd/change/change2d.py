@@ -48,7 +48,7 @@ class Change2dParams:
     against Otsu splitting an unchanged view's noise); None = Otsu alone, as the authors."""
     color_cue: float | None = None
     """Also mark changed the pixels where the blurred render and the blurred, aligned capture
-    differ by more than this mean absolute RGB difference (0-255), closed by a third of the
+    differ by at least this mean absolute RGB difference (0-255), closed by a third of the
     blur kernel. Why: two look-alike objects that trade nearby places keep the embedding
     similarity high inside them (both are "a can there"), so the inverse-Otsu mask is only thin
     rings along the outlines that moved (swap seed 3); their colours did change. None = the
@@ -261,9 +261,9 @@ def otsu_change_mask(sim: np.ndarray, valid: np.ndarray | None = None, ceiling: 
 def color_cue_mask(render_b: np.ndarray, warped_b: np.ndarray, valid: np.ndarray, threshold: float,
                    close_px: int) -> np.ndarray:
     """(H, W) bool: pixels of ``valid`` where the blurred images (uint8 (H, W, 3) each) differ by
-    more than ``threshold`` (mean absolute RGB difference), closed by a ``close_px`` square."""
-    diff = np.abs(render_b.astype(np.float32) - warped_b.astype(np.float32)).mean(-1)
-    cue = ((diff > threshold) & valid).astype(np.uint8)
+    at least ``threshold`` (mean absolute RGB difference, `changed_pixels`), closed by a
+    ``close_px`` square."""
+    cue = changed_pixels(render_b, warped_b, valid, threshold).astype(np.uint8)
     cue = cv2.morphologyEx(cue, cv2.MORPH_CLOSE, np.ones((close_px, close_px), np.uint8))
     return cue.astype(bool) & valid
 

@@ -26,6 +26,7 @@ import cv2
 import numpy as np
 
 from gscd.cameras import camera_center
+from gscd.change.voxels import pixel_index
 
 
 @dataclass
@@ -76,12 +77,8 @@ def surface_points(occupancy: np.ndarray, bbox_min: np.ndarray, spacing: np.ndar
 
 def _pixels(points: np.ndarray, K: np.ndarray, w2c: np.ndarray, H: int, W: int) -> tuple[np.ndarray, np.ndarray]:
     """(rows, cols) int64 of the in-image pixels (N, 3) world points in front of the camera fall in."""
-    pc = points @ w2c[:3, :3].T + w2c[:3, 3]
-    pc = pc[pc[:, 2] > 1e-6]
-    uv = pc[:, :2] / pc[:, 2:3] @ K[:2, :2].T + K[:2, 2]
-    c, r = np.floor(uv[:, 0]).astype(np.int64), np.floor(uv[:, 1]).astype(np.int64)
-    ok = (c >= 0) & (c < W) & (r >= 0) & (r < H)
-    return r[ok], c[ok]
+    rows, cols, ok = pixel_index(points, K, w2c, W, H)
+    return rows[ok], cols[ok]
 
 
 def silhouette(points: np.ndarray, K: np.ndarray, w2c: np.ndarray, H: int, W: int, radius: int) -> np.ndarray:
