@@ -229,7 +229,8 @@ class AppearanceScore:
         render_fn: dT (4, 4) -> (rgb (V, H, W, 3) float 0-255 on black, alpha (V, H, W)) of the
             object's Gaussians moved by dT at the views.
         base: (V, H, W, 3) float renders of the model without the object; captures likewise;
-            masks (V, H, W) bool move-in masks.
+            masks (V, H, W) bool move-in masks. H x W may be a window of each view holding its
+            mask (render_fn rendering the same windows): only mask pixels are read.
     """
 
     def __init__(self, render_fn, base, captures, masks):
@@ -239,8 +240,17 @@ class AppearanceScore:
         self.masks = np.asarray(masks, bool)
         assert self.base.shape == self.captures.shape and self.base.shape[:3] == self.masks.shape
         self.err_base = np.abs(self.base - self.captures).mean(-1)
+        self._seen: dict[bytes, float] = {}  # polish steps back onto poses it has scored
+        self.renders = 0
 
     def __call__(self, dT: np.ndarray) -> float:
+        key = np.round(np.asarray(dT, np.float64), 9).tobytes()
+        if key not in self._seen:
+            self._seen[key] = self._score(dT)
+        return self._seen[key]
+
+    def _score(self, dT: np.ndarray) -> float:
+        self.renders += 1
         rgb, alpha = self.render_fn(dT)
         sel = self.masks & (alpha > 0.5)
         if not sel.any():

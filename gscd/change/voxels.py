@@ -155,8 +155,8 @@ def behind_surface(points: np.ndarray, depths, Ks: np.ndarray, w2cs: np.ndarray,
 def pixel_index(points: np.ndarray, K: np.ndarray, w2c: np.ndarray, W: int, H: int, near: float = 1e-6):
     """(M, 3) world points -> (row (M,), col (M,), ok (M,) bool) of the pixel each lands in.
 
-    ``ok`` is False behind the camera (z <= near) or outside the W x H image; row/col are
-    clipped to the image there so they can still index safely.
+    ``ok`` is False behind the camera (z <= near) or outside the W x H image; row/col are 0
+    there so they can still index safely.
     """
     Xc = points @ w2c[:3, :3].T + w2c[:3, 3]
     z = Xc[:, 2]
@@ -165,8 +165,10 @@ def pixel_index(points: np.ndarray, K: np.ndarray, w2c: np.ndarray, W: int, H: i
     u = K[0, 0] * Xc[:, 0] / zs + K[0, 2]
     v = K[1, 1] * Xc[:, 1] / zs + K[1, 2]
     ok = front & (u >= 0) & (u < W) & (v >= 0) & (v < H)
-    cols = np.clip(np.floor(np.nan_to_num(u)), 0, W - 1).astype(np.int64)
-    rows = np.clip(np.floor(np.nan_to_num(v)), 0, H - 1).astype(np.int64)
+    # Outside the image (NaN included: its comparisons are False) index pixel 0 instead; cheaper
+    # than nan_to_num + clip, and the same pixels where ok.
+    cols = np.where(ok, u, 0.0).astype(np.int64)
+    rows = np.where(ok, v, 0.0).astype(np.int64)
     return rows, cols, ok
 
 

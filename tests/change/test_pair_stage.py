@@ -182,3 +182,30 @@ def test_pair_stage_names_a_bad_param(bad, match):
     inputs, _ = _inputs()
     with pytest.raises(InputError, match=match):
         pair(_Ctx(), PairStageParams(**bad), **inputs)
+
+
+def test_windowed_appearance_equals_the_whole_image_score():
+    """`_Scene.appearance` renders only a window over each mask; the score must be the one the
+    whole images give (`AppearanceScore` on full renders)."""
+    from gscd.change.pairing import AppearanceScore
+    from gscd.change.refine import move_gaussians
+    from stages.pair import _Scene
+
+    inp, dT_true = _inputs()
+    cams = CameraSet.from_table(inp["post_cameras"])
+    scene = _Scene(inp["model"], cams, [0, 1, 2], inp["post_images"], "torch")
+    idx = inp["gaussians"]["o0"]
+    masks = inp["move_in"][[0, 1, 2]] > 0
+    windowed = scene.appearance(0, idx, [0, 1, 2], masks)
+    obj, base = scene._object(0, idx)
+    caps = np.asarray(inp["post_images"][:3], np.float32)
+    every = [torch.ones(len(obj), dtype=torch.bool)]
+    full = AppearanceScore(lambda dT: scene._render(move_gaussians(obj, every, torch.as_tensor(dT[None], dtype=torch.float32)),
+                                                    [0, 1, 2]), base, caps, masks)
+    assert windowed.masks.shape[1:] != masks.shape[1:]  # a window, not the image
+    off = dT_true.copy()
+    off[:3, 3] += [0.03, -0.02, 0.0]
+    for dT in (dT_true, off, np.eye(4)):
+        assert windowed(dT) == pytest.approx(full(dT), rel=1e-5, abs=1e-6)
+    assert windowed(dT_true) < windowed(off)
+    assert windowed.renders == 3 and windowed(off) == windowed(off) and windowed.renders == 3  # poses scored once
