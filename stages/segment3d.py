@@ -67,6 +67,17 @@ class Segment3dStageParams:
     front of what was there. None = off (authors)."""
     inserted_percentile: float = 80.0
     """Inserted objects: keep the samples within this percentile of distance to their median."""
+    inserted_depth_without_old: bool = True
+    """Inserted objects: the depth test runs against the pre-change model rendered at the
+    detection views without the Gaussians of the moved and removed objects (False: render_post's
+    depth, with them). Why: an inserted object may stand behind where a moved or removed one
+    stood (demo: the moved box's old place is in front of the inserted box in two views, and the
+    test hollowed the inserted grid out, 7 % of its core left)."""
+    backend: str = "auto"
+    """Renderer backend of that depth (as render_post)."""
+    depth_max_scale: float | None = 0.1
+    """... its depth from the Gaussians no larger than this x the scene scale where they cover a
+    pixel (as `render_post.depth_max_scale`)."""
     scene_box_percentile: float = 1.0
     """Inserted objects: the scene box spans the sfm points between this percentile and 100 minus it."""
     seed: int = 0
@@ -103,9 +114,21 @@ def scene_box(points, percentile: float) -> tuple[np.ndarray, np.ndarray]:
     return c - h, c + h
 
 
+def depth_without(model, drop: np.ndarray, cams, backend: str, depth_max_scale: float | None,
+                  scene_scale: float) -> np.ndarray:
+    """(C, H, W) z-depth at ``cams`` of the model arrays without the Gaussians ``drop`` (int
+    indices): what the pre-change scene shows once its moved and removed objects are gone."""
+    from stages.render_post import RenderPostParams, render_views
+
+    keep = np.ones(len(model["means"]), bool)
+    keep[np.asarray(drop, np.int64)] = False
+    rp = RenderPostParams(backend=backend, depth_max_scale=depth_max_scale)
+    return render_views({key: np.asarray(model[key])[keep] for key in model}, cams, rp, scene_scale=scene_scale)[1]
+
+
 @stage(
     name="segment3d",
-    version="6",
+    version="7",
     params=Segment3dStageParams,
     inputs={
         "objects": "classify.objects", "templates": "associate.templates",
@@ -116,7 +139,7 @@ def scene_box(points, percentile: float) -> tuple[np.ndarray, np.ndarray]:
     },
     outputs={"grids": "arrays", "gaussians": "arrays", "object_table": "table", "views": "table",
              "objects": "dir"},
-    env=("torch_threads",),
+    env=("torch_threads", "renderer"),
 )
 def segment3d(ctx: Ctx, params: Segment3dStageParams, objects, templates, move_in_groups, embeddings, pre_images,
               pre_cameras, points, model, move_in, masks, post_cameras, render_depth) -> dict:
@@ -128,11 +151,13 @@ def segment3d(ctx: Ctx, params: Segment3dStageParams, objects, templates, move_i
     from gscd.splat.ply import write_ply
     from stages.associate import detection_cameras, masks_per_view
     from stages.embed_pre import load_segmenter
+    from stages.render_post import check_depth_max_scale, model_scene_scale
 
     if params.resolution < 2:
         raise InputError(f"segment3d.resolution: {params.resolution}; expected >= 2 nodes per axis")
     if params.inserted_depth_margin is not None and params.inserted_depth_margin < 0:
         raise InputError(f"segment3d.inserted_depth_margin: {params.inserted_depth_margin}; expected >= 0 or None")
+    check_depth_max_scale(params.depth_max_scale, "segment3d")
     if params.inserted_dilation is not None and params.inserted_dilation < 0:
         raise InputError(f"segment3d.inserted_dilation: {params.inserted_dilation}; expected >= 0 or None")
     if params.inserted_sampling not in ("rays", "uniform"):
@@ -180,6 +205,10 @@ def segment3d(ctx: Ctx, params: Segment3dStageParams, objects, templates, move_i
         n_det = sum(s == "det" for s in CameraSet.from_table(post_cameras).split)
         det, _ = detection_cameras(post_cameras, n_det, "localize.cameras")
         per_view = masks_per_view(move_in, masks, "move_in", n_det)
+        if params.inserted_depth_without_old:
+            gone = [gaussians_inside(results[k].grid, means) for k in old if results[k].grid is not None]
+            bg_depth = depth_without(model, np.concatenate(gone) if gone else np.zeros(0, np.int64), det,
+                                     params.backend, params.depth_max_scale, model_scene_scale(pre_cameras))
         lo, hi = scene_box(points, params.scene_box_percentile)
         for k in new:
             g = objs[k].move_in_group
@@ -188,7 +217,7 @@ def segment3d(ctx: Ctx, params: Segment3dStageParams, objects, templates, move_i
             views = np.asarray(move_in_groups[f"g{g}.views"]).astype(int)
             midx = np.asarray(move_in_groups[f"g{g}.mask_index"]).astype(int)
             ms = [per_view[v][j] for v, j in zip(views, midx)]
-            depths = [np.asarray(render_depth[v]) for v in views]
+            depths = [np.asarray((bg_depth if params.inserted_depth_without_old else render_depth)[v]) for v in views]
             results[k] = segment_inserted(ms, det.K[views], det.w2c[views], lo, hi, lib, depths)
 
     grids, gauss, rows = {}, {}, []

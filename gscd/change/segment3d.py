@@ -253,8 +253,9 @@ def segment_inserted(
     Args:
         masks: V (H_v, W_v) bool move-in masks of this object. Ks: (V, 3, 3). w2cs: (V, 4, 4).
         scene_min, scene_max: (3,) the region the object can be in (e.g. the SfM points' box).
-        depths: optional V (H_v, W_v) pre-change z-depth at the same views (rendered); with
-            ``params.inserted_depth_margin`` points behind that surface are dropped (steps 1, 3).
+        depths: optional V (H_v, W_v) z-depth at the same views of what was there before and
+            still is (the pre-change model rendered without the moved and removed objects);
+            with ``params.inserted_depth_margin`` points behind that surface are dropped (steps 1, 3).
     """
     V = len(masks)
     if V == 0:

@@ -167,6 +167,31 @@ def test_segment_inserted_drops_points_behind_the_pre_change_surface():
     assert inside(carved) > 0.9 * inside(plain)  # the cube itself is kept
 
 
+def test_an_inserted_object_behind_where_a_removed_one_stood_needs_the_depth_without_it():
+    """In two views a removed object stood in front of where the inserted cube is now: with it in
+    the pre-change depth the test carves the cube away; the depth without it keeps the cube (the
+    segment3d stage renders that depth, `stages.segment3d.depth_without`)."""
+    Ks, w2cs = _views()
+    lo, hi = CUBE[0] + [0.5, 0.0, 0.0], CUBE[1] + [0.5, 0.0, 0.0]
+    masks = [box_mask(lo, hi, K, T, W, H) for K, T in zip(Ks, w2cs)]
+    with_old, without_old = [], []
+    for v, m in enumerate(masks):
+        d = np.full((H, W), 1e3)  # the background, far behind
+        without_old.append(d.copy())
+        if v in (0, 1):
+            ys, xs = np.nonzero(m)
+            zc = ((lo + hi) / 2 @ w2cs[v][:3, :3].T + w2cs[v][:3, 3])[2]
+            d[ys.min() - 2:ys.max() + 3, xs.min() - 2:xs.max() + 3] = zc - 0.5  # the removed object's front
+        with_old.append(d)
+    params = Segment3DParams(resolution=48, dilation=0, inserted_samples=100_000, seed=1)
+    box = (np.array([-1.0, -1, -1]), np.array([1.0, 1, 1]))
+    truth = lambda g: np.all((g.node_points() >= lo) & (g.node_points() <= hi), axis=-1)
+    hollow = segment_inserted(masks, Ks, w2cs, *box, params, depths=with_old).grid
+    assert hollow is None or _iou(hollow.occupancy, truth(hollow)) < 0.2
+    kept = segment_inserted(masks, Ks, w2cs, *box, params, depths=without_old).grid
+    assert _iou(kept.occupancy, truth(kept)) > 0.85
+
+
 def test_mask_ray_samples_lie_on_mask_rays_inside_the_box():
     from gscd.change.segment3d import mask_ray_samples
     from gscd.change.voxels import mask_votes

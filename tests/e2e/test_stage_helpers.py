@@ -133,3 +133,20 @@ def test_render_views_depth_leaves_out_large_faint_gaussians():
     np.testing.assert_array_equal(alpha, alpha2)  # alpha is still the whole model's
     with pytest.raises(ValueError, match="scene scale"):
         render_views(arrays, cams, RenderPostParams(depth_max_scale=0.1))
+
+
+def test_depth_without_the_gone_objects_shows_what_is_behind_them():
+    from stages.segment3d import depth_without
+
+    # A wall at z = 1 and, in front of its centre, a small object at z = 0.5 that has gone.
+    xs = np.linspace(-0.6, 0.6, 25)
+    wall = np.array([[x, y, 1.0] for x in xs for y in xs])
+    obj = np.array([[x, y, 0.5] for x in np.linspace(-0.05, 0.05, 5) for y in np.linspace(-0.05, 0.05, 5)])
+    arrays = _gaussian_arrays(np.concatenate([wall, obj]), np.full(len(wall) + len(obj), 0.03),
+                              np.full(len(wall) + len(obj), 0.95))
+    K = make_K(40.0, 40.0, 16.0, 16.0)
+    cams = CameraSet(["a.png"], [32], [32], K[None], np.eye(4)[None], [True], ["det"])
+    with_obj = depth_without(arrays, np.zeros(0, np.int64), cams, "auto", 0.1, 1.0)
+    without = depth_without(arrays, np.arange(len(wall), len(wall) + len(obj)), cams, "auto", 0.1, 1.0)
+    assert with_obj[0, 15:17, 15:17].max() < 0.6  # the object's front
+    assert np.abs(without[0, 12:20, 12:20] - 1.0).max() < 0.01  # the wall behind it
