@@ -27,15 +27,16 @@ from stages import library_params
 
 @dataclass
 class ProjectStageParams:
-    check_dilation: int = 4
+    check_dilation: int = 5
     """Extra 26-neighbourhood dilation passes of the 3D mask used by the occlusion check
     (authors: 1 at 300 nodes per axis). Why more: in evaluation views far from the detection
     views the rendered pre-change depth of an object lands a few nodes off its carved grid (demo:
     median 4-8 nodes for the removed can, 0 in the view beside the detection views), and the
-    check then drops the object's own pixels. 4 nodes at 96 per axis are ~7 % of the object's
-    box; an occluder in front lies farther. Measured: demo F1 0.73 -> 0.84, mix seed 1 0.83 ->
-    0.89, multi_move seed 1 0.86 -> 0.94, swap seed 1 0.87 -> 0.85 (a wrong pose grows), seed
-    2 all equal or better."""
+    check then drops the object's own pixels. 5 nodes at 96 per axis are ~9 % of the object's
+    box; an occluder in front lies farther. Measured with 4 over a once-dilated grid (the same
+    reach as 5 over the undilated grid `segment3d.dilation` = 0 gives now): demo F1 0.73 -> 0.84,
+    mix seed 1 0.83 -> 0.89, multi_move seed 1 0.86 -> 0.94, swap seed 1 0.87 -> 0.85 (a wrong
+    pose grows), seed 2 all equal or better."""
     occlusion_check: bool = True
     """Apply the depth check; False writes the voxel-projection masks."""
     fill_holes: bool = True

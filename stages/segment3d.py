@@ -46,8 +46,12 @@ class Segment3dStageParams:
     """A node is occupied when inside the mask in at least this fraction of the views seeing it."""
     min_views: int = 1
     """A node must be seen by at least this many fused views to be occupied."""
-    dilation: int = 1
-    """Dilation passes (26-neighbourhood) of the fused grid."""
+    dilation: int = 0
+    """Dilation passes (26-neighbourhood) of the fused grid (authors: 1 at 300 nodes per axis,
+    a third of a pixel at 320x240; at 96 a pass is a pixel of fringe around every moved and
+    removed object, and 1 gave demo F1 0.923 against 0.928 with 0, multi_move seed 1 0.950
+    against 0.969, seed 4 0.873 against 0.911; `project.check_dilation` 5 keeps the depth
+    check's reach)."""
     inserted_dilation: int | None = 0
     """Dilation passes of an inserted object's grid (None = ``dilation``, authors; an inserted
     grid is not trimmed by project's depth check, so a pass is a node of fringe)."""
@@ -67,6 +71,12 @@ class Segment3dStageParams:
     front of what was there. None = off (authors)."""
     inserted_percentile: float = 80.0
     """Inserted objects: keep the samples within this percentile of distance to their median."""
+    inserted_erosion: int = 1
+    """Inserted objects: erosion passes (6-neighbourhood) of the grid: a few views' hull is an
+    outer bound, larger than the object along every edge the views do not look along (0 = the
+    hull, authors). 1 against 0: insert_only seeds 1-4 F1 0.890 -> 0.914, 0.902 -> 0.930, 0.944
+    -> 0.958, 0.904 -> 0.923, demo 0.928 -> 0.935; 2 gained another 0.00-0.01 but a pass is a
+    node (~a pixel) and an object a few nodes thin would go."""
     inserted_depth_without_old: bool = True
     """Inserted objects: the depth test runs against the pre-change model rendered at the
     detection views without the Gaussians of the moved and removed objects (False: render_post's

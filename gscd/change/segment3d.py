@@ -90,6 +90,12 @@ class Segment3DParams:
     0.888 -> 0.902 against 0.05)."""
     inserted_percentile: float = 80.0
     """Inserted objects: keep the samples within this percentile of distance to their median."""
+    inserted_erosion: int = 0
+    """Inserted objects: erosion passes (6-neighbourhood) of the grid after the depth test. Why:
+    the visual hull of a few views is an outer bound of the object, larger along every edge the
+    views do not look along (demo: 1.8 x the inserted box's volume, 1.3 x from its true masks);
+    a pass takes the outer node layer, about a pixel at 96 nodes per axis. 0 = the hull
+    (authors; the stage's default is 1)."""
     seed: int = 0
     """Seed of the inserted-object point sampling."""
 
@@ -293,6 +299,10 @@ def segment_inserted(
         nodes = grid.node_points().reshape(-1, 3)
         occ[occ] = ~behind_surface(nodes[occ], depths, Ks, w2cs, params.inserted_depth_margin)
         grid = VoxelGrid(occ.reshape(grid.resolution), grid.bbox_min, grid.bbox_max)
+    if params.inserted_erosion > 0:
+        from scipy.ndimage import binary_erosion
+
+        grid = VoxelGrid(binary_erosion(grid.occupancy, iterations=params.inserted_erosion), grid.bbox_min, grid.bbox_max)
     return Segment3DResult(grid, np.arange(V), masks, None)
 
 

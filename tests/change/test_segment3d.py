@@ -192,6 +192,25 @@ def test_an_inserted_object_behind_where_a_removed_one_stood_needs_the_depth_wit
     assert _iou(kept.occupancy, truth(kept)) > 0.85
 
 
+def test_inserted_erosion_trims_the_hull_surface():
+    """Four views leave a hull larger than the cube; one erosion pass takes its outer layer."""
+    from scipy.ndimage import binary_erosion
+
+    Ks, w2cs = _views()
+    Ks, w2cs = Ks[[0, 2, 4, 9]], w2cs[[0, 2, 4, 9]]
+    masks = [box_mask(*CUBE, K, T, W, H) for K, T in zip(Ks, w2cs)]
+    box = (np.array([-1.0, -1, -1]), np.array([1.0, 1, 1]))
+    base = dict(resolution=48, dilation=0, inserted_samples=100_000, seed=1, inserted_min_views=3)
+    plain = segment_inserted(masks, Ks, w2cs, *box, Segment3DParams(**base)).grid
+    eroded = segment_inserted(masks, Ks, w2cs, *box, Segment3DParams(**base, inserted_erosion=1)).grid
+    assert (eroded.occupancy == binary_erosion(plain.occupancy)).all()
+    truth = np.all((plain.node_points() >= CUBE[0]) & (plain.node_points() <= CUBE[1]), axis=-1)
+    outside = lambda g: (g.occupancy & ~truth).sum()
+    assert outside(plain) > 0.1 * truth.sum()  # the hull overshoots the cube
+    assert outside(eroded) < 0.8 * outside(plain)
+    assert (eroded.occupancy & truth).sum() > 0.8 * truth.sum()
+
+
 def test_mask_ray_samples_lie_on_mask_rays_inside_the_box():
     from gscd.change.segment3d import mask_ray_samples
     from gscd.change.voxels import mask_votes
