@@ -3,7 +3,8 @@
 Moved and removed objects: the template cloud is projected into every pre-change view and the
 box of its projection prompts the segmenter on the cached `embed_pre` embeddings; fused views
 vote a voxel grid (gscd.change.segment3d). Inserted objects: their move-in masks vote a grid
-over the scene box in the post-change detection views.
+over the scene box in the post-change detection views, cut where it lies behind the scene as
+it is without the moved and removed objects (their Gaussians left out of the depth render).
 
 Outputs: ``grids`` arrays ``o<id>.grid`` (Nx, Ny, Nz) uint8 occupancy and ``o<id>.box`` (2, 3)
 float64 box corners (node 0 / node N-1; pre-change frame for moved/removed, post-change frame
@@ -208,6 +209,9 @@ def segment3d(ctx: Ctx, params: Segment3dStageParams, objects, templates, move_i
         sizes = np.stack([pre.width[posed], pre.height[posed]], 1)
         res = segment_objects(clouds, pre.K[posed], pre.w2c[posed], sizes, segment_fn, lib)
         results.update(zip(old, res))
+    # The Gaussians inside each moved / removed object's grid (an inserted object's grid is in
+    # the post-change frame, where the model has no Gaussians of it).
+    inside = {k: gaussians_inside(results[k].grid, means) for k in old if results[k].grid is not None}
 
     # Inserted objects: vote over their move-in masks in the detection views.
     new = [k for k, o in enumerate(objs) if o.cls == "inserted"]
@@ -216,9 +220,9 @@ def segment3d(ctx: Ctx, params: Segment3dStageParams, objects, templates, move_i
         det, _ = detection_cameras(post_cameras, n_det, "localize.cameras")
         per_view = masks_per_view(move_in, masks, "move_in", n_det)
         if params.inserted_depth_without_old:
-            gone = [gaussians_inside(results[k].grid, means) for k in old if results[k].grid is not None]
-            bg_depth = depth_without(model, np.concatenate(gone) if gone else np.zeros(0, np.int64), det,
-                                     params.backend, params.depth_max_scale, model_scene_scale(pre_cameras))
+            gone = np.concatenate(list(inside.values())) if inside else np.zeros(0, np.int64)
+            bg_depth = depth_without(model, gone, det, params.backend, params.depth_max_scale,
+                                     model_scene_scale(pre_cameras))
         lo, hi = scene_box(points, params.scene_box_percentile)
         for k in new:
             g = objs[k].move_in_group
@@ -248,10 +252,8 @@ def segment3d(ctx: Ctx, params: Segment3dStageParams, objects, templates, move_i
             grids[f"o{oid}.box"] = np.stack([r.grid.bbox_min, r.grid.bbox_max])
             row.update(box_min=r.grid.bbox_min.tolist(), box_max=r.grid.bbox_max.tolist(),
                        voxel_size=float(r.grid.spacing.max()), n_occupied=int(r.grid.occupancy.sum()))
-            # The pre-change model only holds moved and removed objects; an inserted object's
-            # grid is in the post-change frame where the model has no Gaussians of it.
-            if o.cls != "inserted":
-                idx = gaussians_inside(r.grid, means)
+            if k in inside:
+                idx = inside[k]
                 gauss[f"o{oid}"] = idx
                 row["n_gaussians"] = int(len(idx))
                 if len(idx):
