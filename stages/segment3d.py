@@ -219,10 +219,14 @@ def segment3d(ctx: Ctx, params: Segment3dStageParams, objects, templates, move_i
         n_det = sum(s == "det" for s in CameraSet.from_table(post_cameras).split)
         det, _ = detection_cameras(post_cameras, n_det, "localize.cameras")
         per_view = masks_per_view(move_in, masks, "move_in", n_det)
-        if params.inserted_depth_without_old:
-            gone = np.concatenate(list(inside.values())) if inside else np.zeros(0, np.int64)
-            bg_depth = depth_without(model, gone, det, params.backend, params.depth_max_scale,
-                                     model_scene_scale(pre_cameras))
+        # The surface the depth test cuts at (no render when the test is off).
+        surface = None
+        if params.inserted_depth_margin is not None:
+            surface = render_depth
+            if params.inserted_depth_without_old:
+                gone = np.concatenate(list(inside.values())) if inside else np.zeros(0, np.int64)
+                surface = depth_without(model, gone, det, params.backend, params.depth_max_scale,
+                                        model_scene_scale(pre_cameras))
         lo, hi = scene_box(points, params.scene_box_percentile)
         for k in new:
             g = objs[k].move_in_group
@@ -231,7 +235,7 @@ def segment3d(ctx: Ctx, params: Segment3dStageParams, objects, templates, move_i
             views = np.asarray(move_in_groups[f"g{g}.views"]).astype(int)
             midx = np.asarray(move_in_groups[f"g{g}.mask_index"]).astype(int)
             ms = [per_view[v][j] for v, j in zip(views, midx)]
-            depths = [np.asarray((bg_depth if params.inserted_depth_without_old else render_depth)[v]) for v in views]
+            depths = None if surface is None else [np.asarray(surface[v]) for v in views]
             results[k] = segment_inserted(ms, det.K[views], det.w2c[views], lo, hi, lib, depths)
 
     grids, gauss, rows = {}, {}, []
