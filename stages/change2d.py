@@ -116,7 +116,7 @@ def _check(p: Change2dStageParams) -> None:
 
 @stage(
     name="change2d",
-    version="8",
+    version="9",
     params=Change2dStageParams,
     inputs={"rgb": "render_post.rgb", "post_images": "ingest.post_images", "cameras": "localize.cameras"},
     outputs={"similarity": "array", "valid": "array", "change_mask": "array", "move_out": "array",

@@ -34,7 +34,7 @@ def load_segmenter(p):
 
 @stage(
     name="embed_pre",
-    version="1",
+    version="2",
     params=EmbedPreParams,
     inputs={"images": "ingest.pre_images"},
     outputs={"embeddings": "array"},

@@ -103,7 +103,7 @@ def ignore_masks(grids: dict, objects_cls: dict, cams, dilation_px: int) -> np.n
 
 @stage(
     name="refine",
-    version="2",
+    version="3",
     params=RefineStageParams,
     inputs={
         "model": "train.model", "grids": "segment3d.grids", "gaussians": "segment3d.gaussians",

@@ -139,7 +139,7 @@ def depth_without(model, drop: np.ndarray, cams, backend: str, depth_max_scale: 
 
 @stage(
     name="segment3d",
-    version="7",
+    version="8",
     params=Segment3dStageParams,
     inputs={
         "objects": "classify.objects", "templates": "associate.templates",

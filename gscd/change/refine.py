@@ -75,6 +75,40 @@ class RefineResult:
     """Loss of the returned parameters, evaluated after optimisation."""
 
 
+class Adam:
+    """Adam over a few small tensors, the update of ``torch.optim.Adam`` with its defaults (no
+    weight decay, no amsgrad); ``lr`` may change between steps.
+
+    Why not torch.optim: its first use imports torch._dynamo, 1.1-1.3 s of a 20 s refine stage on
+    the 2-core machine. ``tests/change/test_refine.py`` checks the two take the same steps.
+    """
+
+    def __init__(self, params: Sequence[torch.Tensor], lr: float, betas=(0.9, 0.999), eps: float = 1e-8) -> None:
+        self.params = list(params)
+        self.lr, self.betas, self.eps = lr, betas, eps
+        self.t = 0
+        self.m = [torch.zeros_like(p) for p in self.params]
+        self.v = [torch.zeros_like(p) for p in self.params]
+
+    def zero_grad(self) -> None:
+        for p in self.params:
+            p.grad = None
+
+    @torch.no_grad()
+    def step(self) -> None:
+        self.t += 1
+        b1, b2 = self.betas
+        bc1, bc2 = 1 - b1 ** self.t, 1 - b2 ** self.t
+        for p, m, v in zip(self.params, self.m, self.v):
+            if p.grad is None:
+                continue
+            g = p.grad
+            m.lerp_(g, 1 - b1)
+            v.mul_(b2).addcmul_(g, g, value=1 - b2)
+            denom = (v.sqrt() / bc2 ** 0.5).add_(self.eps)
+            p.addcdiv_(m, denom, value=-self.lr / bc1)
+
+
 def move_gaussians(g: Gaussians, object_masks: Sequence[torch.Tensor], dTs: torch.Tensor) -> Gaussians:
     """The model with the Gaussians of object k (``object_masks[k]`` (N,) bool) moved by ``dTs[k]`` (4, 4)."""
     means, quats = g.means, g.quats
@@ -170,15 +204,14 @@ def refine_poses(
     curve: list[float] = []
     best = (float("inf"), -1, xi_obj.detach().clone(), xi_cam.detach().clone())
     if train:
-        opt = torch.optim.Adam(train, lr=params.lr)
+        opt = Adam(train, lr=params.lr)
         rng = np.random.default_rng(params.seed)
         epochs = range(params.epochs)
         if progress is not None:
             epochs = progress(epochs, total=params.epochs, desc="pose refinement")
         for epoch in epochs:
             if params.lr_final is not None and params.epochs > 1:
-                for group in opt.param_groups:
-                    group["lr"] = params.lr * (params.lr_final / params.lr) ** (epoch / (params.epochs - 1))
+                opt.lr = params.lr * (params.lr_final / params.lr) ** (epoch / (params.epochs - 1))
             snapshot = (xi_obj.detach().clone(), xi_cam.detach().clone())
             losses = []
             for views in ([list(range(C))] if params.batch else [[int(v)] for v in rng.permutation(C)]):
@@ -204,7 +237,9 @@ def refine_poses(
         xi_obj.copy_(best[2])
         xi_cam.copy_(best[3])
         dT, w2c = current_poses()
-        final = float(view_loss(dT, w2c, list(range(C))))
+        # A batch epoch's loss is the loss of the parameters it started from, on every view: the
+        # render would give best[0] again. Per-view epochs mix parameter states, so they render.
+        final = best[0] if train and params.batch else float(view_loss(dT, w2c, list(range(C))))
     return RefineResult(dT.numpy().copy(), w2c.numpy().copy(), np.asarray(curve), int(best[1]), final)
 
 

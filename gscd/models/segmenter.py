@@ -182,9 +182,11 @@ class MobileSamSegmenter(Segmenter):
 
     name = "mobilesam"
 
-    def __init__(self, checkpoint: str | None = None) -> None:
+    def __init__(self, checkpoint: str | None = None, accelerate: bool = True) -> None:
         from kornia.contrib.visual_prompter import VisualPrompter
         from kornia.models.sam import SamConfig
+
+        from gscd.models.sam_fast import accelerate_sam
 
         path = weight_path("mobile_sam") if checkpoint is None else user_file(checkpoint, "mobilesam checkpoint")
         # The path is an existing local file, so kornia's load_checkpoint reads it with
@@ -192,6 +194,8 @@ class MobileSamSegmenter(Segmenter):
         self._prompter = VisualPrompter(SamConfig(model_type="mobile_sam", checkpoint=str(path)))
         self._model = self._prompter.model.eval()
         self.checkpoint = str(path)
+        if accelerate:  # the same function, faster on CPU (gscd.models.sam_fast)
+            accelerate_sam(self._model)
 
     def _resized(self, H: int, W: int) -> tuple[int, int]:
         # The encoder input size kornia's Resize(side="long") gives (short side truncated).

@@ -5,7 +5,7 @@ import torch
 from cd2_geometry import look_at_w2c
 from gscd.cameras import make_K
 from gscd.change.metrics import pose_error
-from gscd.change.refine import RefineParams, move_gaussians, refine_cameras, refine_poses
+from gscd.change.refine import Adam, RefineParams, move_gaussians, refine_cameras, refine_poses
 from gscd.splat.model import Gaussians, render, rgb_to_sh_dc
 from gscd.splat.transforms import se3_exp
 
@@ -94,6 +94,26 @@ def test_refine_cameras_recovers_a_perturbed_camera_and_respects_loss_masks():
     # One pixel here is ~0.8 deg (f = 70 px): the residual must be well under a quarter pixel.
     assert e0.rotation_deg > 0.4 and e1.rotation_deg < 0.2 and e1.translation < 0.003, (e0, e1)
     assert res.dTs.shape == (0, 4, 4)
+    # The final loss is taken from the best epoch, not rendered again: rendering it must agree.
+    again = refine_cameras(g, res.w2cs, Ks[:1], images[:1], lm, RefineParams(epochs=0, backend=BACKEND))
+    assert again.final_loss == pytest.approx(res.final_loss, rel=1e-6)
+
+
+def test_adam_takes_torch_adams_steps():
+    target = torch.tensor([[0.3, -1.2, 2.0], [0.5, 0.0, -0.7]], dtype=torch.float64)
+    a = torch.zeros(2, 3, dtype=torch.float64, requires_grad=True)
+    b = torch.zeros(2, 3, dtype=torch.float64, requires_grad=True)
+    ours, ref = Adam([a], lr=0.05), torch.optim.Adam([b], lr=0.05)
+    for step in range(40):
+        lr = 0.05 * 0.9 ** step
+        ours.lr = lr
+        ref.param_groups[0]["lr"] = lr
+        for x, opt in ((a, ours), (b, ref)):
+            opt.zero_grad()
+            (((x - target) ** 2).sum() + (x[0] * x[1]).sum()).backward()
+            opt.step()
+        torch.testing.assert_close(a, b, rtol=1e-12, atol=1e-14)
+    assert not torch.allclose(a, torch.zeros_like(a))
 
 
 def test_refine_checks_inputs():

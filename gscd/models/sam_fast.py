@@ -1,0 +1,104 @@
+"""Inference-only speed-ups of kornia's MobileSAM modules, computing the same function.
+
+``accelerate_sam(model)`` changes the model in place:
+- image encoder (TinyViT): every ``ConvBN`` (convolution then eval-mode batch norm) becomes one
+  convolution with the norm folded into its weight and bias; every window ``Attention`` runs
+  ``F.scaled_dot_product_attention`` with its relative-position bias gathered once, instead of
+  materialising ``q @ k^T``, the bias lookup and the softmax on every call; the weights go to
+  channels-last, the layout oneDNN's CPU convolutions are fastest in;
+- mask decoder: its two-way transformer's attention layers run the same fused attention.
+
+Measured on the 2-core machine (a 320x240 image, 1024x1024 encoder input), run alternately
+with the unchanged model: 2 threads 2.13-2.19 s -> 1.59-1.76 s per embedding and 0.085 s ->
+0.072 s per box prompt; one thread gains less (2.36 -> 2.04 s). Outputs agree with the unchanged
+modules to ~5e-6 relative (float rounding; ``tests/models/test_sam_fast.py`` compares them).
+Modules it does not recognise are left as they are, so a kornia that renames them loses speed,
+not correctness.
+"""
+
+from __future__ import annotations
+
+import types
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+from torch.nn.utils.fusion import fuse_conv_bn_eval
+
+_WINDOW_ATTN_FIELDS = ("norm", "qkv", "proj", "num_heads", "key_dim", "d", "dh", "scale", "attention_biases",
+                       "attention_bias_idxs")
+_DECODER_ATTN_FIELDS = ("q_proj", "k_proj", "v_proj", "out_proj", "num_heads")
+
+
+def _fold_conv_bn(module: nn.Module) -> int:
+    """Fold each eval-mode (conv, BatchNorm2d) pair named ``c``/``bn`` into the conv; returns the count."""
+    n = 0
+    for m in module.modules():
+        conv, bn = getattr(m, "c", None), getattr(m, "bn", None)
+        if isinstance(conv, nn.Conv2d) and isinstance(bn, nn.BatchNorm2d):
+            m.c = fuse_conv_bn_eval(conv, bn)
+            m.bn = nn.Identity()
+            n += 1
+    return n
+
+
+def _window_attention(self, x: torch.Tensor) -> torch.Tensor:
+    """TinyViT window attention: x (B, N, C) -> (B, N, C)."""
+    B, N, _ = x.shape
+    qkv = self.qkv(self.norm(x)).unflatten(-1, (self.num_heads, -1)).permute(0, 2, 1, 3)
+    q, k, v = qkv.split([self.key_dim, self.key_dim, self.d], dim=3)
+    out = F.scaled_dot_product_attention(q, k, v, attn_mask=self._bias_nn, scale=self.scale)
+    return self.proj(out.transpose(1, 2).reshape(B, N, self.dh))
+
+
+def _decoder_attention(self, q: torch.Tensor, k: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
+    """SAM decoder attention: q (B, Nq, D), k and v (B, Nk, D) -> (B, Nq, D)."""
+    q, k, v = self.q_proj(q), self.k_proj(k), self.v_proj(v)
+    B, Nq, C = q.shape
+    h = self.num_heads
+
+    def heads(t):
+        return t.view(B, t.shape[1], h, C // h).transpose(1, 2)
+
+    out = F.scaled_dot_product_attention(heads(q), heads(k), heads(v))
+    return self.out_proj(out.transpose(1, 2).reshape(B, Nq, C))
+
+
+def _swap_attention(module: nn.Module, fields: tuple[str, ...], forward) -> int:
+    n = 0
+    for m in module.modules():
+        if type(m).__name__ == "Attention" and all(hasattr(m, f) for f in fields):
+            if forward is _window_attention:
+                # (heads, N, N): the bias never changes at inference, so it is gathered once.
+                m._bias_nn = m.attention_biases[:, m.attention_bias_idxs].detach().contiguous()
+            m.forward = types.MethodType(forward, m)
+            n += 1
+    return n
+
+
+@torch.no_grad()
+def accelerate_tiny_vit(encoder: nn.Module) -> dict[str, int]:
+    """Speed up an eval-mode TinyViT encoder in place; returns how many modules each change touched.
+
+    The encoder must not be trained afterwards (folded norms, frozen attention biases).
+    """
+    assert not encoder.training, "accelerate_tiny_vit: call encoder.eval() first"
+    counts = {"conv_bn": _fold_conv_bn(encoder),
+              "attention": _swap_attention(encoder, _WINDOW_ATTN_FIELDS, _window_attention)}
+    encoder.to(memory_format=torch.channels_last)
+    return counts
+
+
+@torch.no_grad()
+def accelerate_mask_decoder(decoder: nn.Module) -> dict[str, int]:
+    """Fused attention in SAM's mask decoder, in place; returns the number of layers swapped."""
+    assert not decoder.training, "accelerate_mask_decoder: call decoder.eval() first"
+    return {"attention": _swap_attention(decoder, _DECODER_ATTN_FIELDS, _decoder_attention)}
+
+
+def accelerate_sam(model: nn.Module) -> dict[str, int]:
+    """Both speed-ups on a kornia ``Sam`` model (``image_encoder``, ``mask_decoder``)."""
+    enc = accelerate_tiny_vit(model.image_encoder)
+    dec = accelerate_mask_decoder(model.mask_decoder)
+    return {"encoder_conv_bn": enc["conv_bn"], "encoder_attention": enc["attention"],
+            "decoder_attention": dec["attention"]}

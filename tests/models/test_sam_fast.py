@@ -1,0 +1,81 @@
+"""The accelerated MobileSAM modules compute the same function as kornia's."""
+
+import copy
+
+import numpy as np
+import pytest
+import torch
+
+from gscd.models import segmenter as segm
+from gscd.models.sam_fast import accelerate_mask_decoder, accelerate_tiny_vit
+
+
+def _random_mobile_sam():
+    from kornia.contrib.visual_prompter import VisualPrompter
+    from kornia.models.sam import SamConfig
+
+    torch.manual_seed(0)
+    return VisualPrompter(SamConfig(model_type="mobile_sam")).model.eval()
+
+
+def _random_mobile_sam_encoder():
+    enc = _random_mobile_sam().image_encoder
+    # Non-trivial norms and attention biases, so folding and the bias gather are exercised.
+    for m in enc.modules():
+        if isinstance(m, torch.nn.BatchNorm2d):
+            m.running_mean.uniform_(-0.5, 0.5)
+            m.running_var.uniform_(0.5, 2.0)
+            m.weight.data.uniform_(0.5, 1.5)
+            m.bias.data.uniform_(-0.2, 0.2)
+        if hasattr(m, "attention_biases"):
+            m.attention_biases.data.normal_(0, 1)
+    return enc
+
+
+@torch.no_grad()
+def test_accelerated_encoder_matches_reference():
+    ref = _random_mobile_sam_encoder()
+    fast = copy.deepcopy(ref)
+    counts = accelerate_tiny_vit(fast)
+    assert counts == {"conv_bn": 27, "attention": 10}  # MobileSAM's TinyViT-5M
+    x = torch.randn(1, 3, 1024, 1024)
+    a, b = ref(x), fast(x)
+    assert a.shape == b.shape == (1, 256, 64, 64)
+    assert ((a - b).abs().max() / a.abs().max()) < 1e-4
+
+
+@torch.no_grad()
+def test_accelerated_mask_decoder_matches_reference():
+    sam = _random_mobile_sam()
+    ref = sam.mask_decoder
+    fast = copy.deepcopy(ref)
+    assert accelerate_mask_decoder(fast) == {"attention": 7}  # 2 two-way blocks x 3 + the final one
+    emb = torch.randn(1, 256, 64, 64)
+    pe = sam.prompt_encoder.get_dense_pe()
+    sparse, dense = sam.prompt_encoder(points=None, boxes=torch.tensor([[100.0, 200, 500, 700], [0, 0, 64, 64]]),
+                                       masks=None)
+    (ma, ia), (mb, ib) = ref(emb, pe, sparse, dense, True), fast(emb, pe, sparse, dense, True)
+    assert ma.shape == mb.shape == (2, 3, 256, 256)
+    assert ((ma - mb).abs().max() / ma.abs().max()) < 1e-4 and torch.allclose(ia, ib, atol=1e-5)
+
+
+def test_accelerate_refuses_training_mode():
+    enc = _random_mobile_sam_encoder().train()
+    with pytest.raises(AssertionError, match="eval"):
+        accelerate_tiny_vit(enc)
+
+
+def test_mobilesam_accelerated_embedding_and_masks_match_reference():
+    fast = segm.get_segmenter("mobilesam")
+    ref = segm.MobileSamSegmenter(accelerate=False)
+    H, W = 240, 320
+    yy, xx = np.mgrid[:H, :W]
+    img = np.full((H, W, 3), (90, 110, 130), np.uint8)
+    img[((xx - 200) ** 2 / 50 ** 2 + (yy - 120) ** 2 / 40 ** 2) < 1] = (230, 60, 40)
+    img[20:90, 30:110] = (40, 160, 60)
+    ea, eb = ref.embed(img), fast.embed(img)
+    assert ((ea - eb).abs().max() / ea.abs().max()) < 1e-4
+    boxes = np.array([[145, 75, 255, 165], [25, 15, 115, 95]], np.float32)
+    ma, sa = ref.segment(img, boxes, embedding=ea)
+    mb, sb = fast.segment(img, boxes, embedding=eb)
+    assert (ma != mb).sum() <= 5 and np.allclose(sa, sb, atol=1e-3)
