@@ -47,6 +47,15 @@ class ProjectStageParams:
     inserted_depth_margin: float = 0.02
     """Inserted objects: a pixel is occluded when the moved model's depth is nearer than the
     object's nearest projected voxel by more than this (normalised units)."""
+    covered_weight: float | None = 0.5
+    """Add back the pixels within `covered_reach_px` of a moved/removed object's checked mask
+    where the rendered weight of the objects' own Gaussians (those inside their grids) exceeds
+    this (None: off, authors). Why: along an object's outline the expected depth blends the
+    object and what lies behind it, lands outside the grid, and the depth check drops the
+    object's own outline pixels (demo: 653 of 8,844 move-out pixels missed, 496 of them on the
+    outline; with the check off, 231). An occluder in front takes the weight, so it stays out."""
+    covered_reach_px: int = 2
+    """How far (pixels) from the checked mask `covered_weight` may add pixels."""
     backend: str = "auto"
     """Renderer backend of the depth maps."""
     depth_max_scale: float | None = 0.1
@@ -96,9 +105,32 @@ def inserted_mask(grid, K, w2c, W, H, depth, params: ProjectStageParams) -> np.n
     return init & ~(depth < near - params.inserted_depth_margin)
 
 
+def member_weights(g, members: np.ndarray, cams, backend: str = "auto") -> np.ndarray:
+    """(C, H, W) float32: the rendered weight sum_i(alpha_i T_i) of the Gaussians ``members``
+    ((N,) bool) of model ``g`` (gscd.splat.model.Gaussians) at cameras ``cams``: the share of each
+    pixel they explain, in front of and behind the rest of the model."""
+    import torch
+
+    from gscd.splat.render import rasterize
+
+    members = np.asarray(members, bool)
+    assert members.shape == (len(g),), (members.shape, len(g))
+    out = np.zeros((len(cams), int(cams.height.max(initial=0)), int(cams.width.max(initial=0))), np.float32)
+    if not members.any():
+        return out
+    feature = torch.from_numpy(members.astype(np.float32))[:, None].repeat(1, 3)
+    for c in range(len(cams)):
+        W, H = int(cams.width[c]), int(cams.height[c])
+        img, _, _ = rasterize(g.means, g.unit_quats(), g.scales(), g.opacities(), feature,
+                              torch.as_tensor(cams.w2c[c:c + 1], dtype=torch.float32),
+                              torch.as_tensor(cams.K[c:c + 1], dtype=torch.float32), W, H, backend=backend)
+        out[c, :H, :W] = img[0, ..., 0].numpy()
+    return out
+
+
 @stage(
     name="project",
-    version="3",
+    version="4",
     params=ProjectStageParams,
     inputs={"model": "train.model", "grids": "segment3d.grids", "gaussians": "segment3d.gaussians",
             "objects": "refine.objects", "cameras": "refine.cameras", "pre_cameras": "sfm.cameras"},
@@ -109,7 +141,8 @@ def project(ctx: Ctx, params: ProjectStageParams, model, grids, gaussians, objec
     import cv2
 
     from gscd.cameras import CameraSet
-    from gscd.change.project import ProjectParams, project_masks
+    from gscd.change.project import ProjectParams, add_covered, project_masks
+    from gscd.splat.model import Gaussians
     from stages.refine import moved_model
     from stages.render_post import RenderPostParams, check_depth_max_scale, model_scene_scale, render_views
     from stages.segment3d import read_grids
@@ -132,19 +165,37 @@ def project(ctx: Ctx, params: ProjectStageParams, model, grids, gaussians, objec
     rp = RenderPostParams(backend=params.backend, depth_max_scale=params.depth_max_scale)
     scale = model_scene_scale(pre_cameras)
     _, depth_pre, _ = render_views(model, ecams, rp, scene_scale=scale)
-    gm, _, _ = moved_model(model, cls, {i: dT[i] for i in ids if cls[i] == "moved"}, gaussians)
+    gm, _, moved_masks = moved_model(model, cls, {i: dT[i] for i in ids if cls[i] == "moved"}, gaussians)
     arrays = {k: getattr(gm, k).numpy() for k in ("means", "quats", "log_scales", "logit_opacities", "sh")}
     _, depth_moved, _ = render_views(arrays, ecams, rp, scene_scale=scale)
     lib = library_params(params, ProjectParams)
+    if params.covered_weight is not None and not (0 < params.covered_weight < 1 and params.covered_reach_px >= 0):
+        raise InputError(f"project.covered_weight {params.covered_weight} must be in (0, 1) or None, "
+                         f"covered_reach_px {params.covered_reach_px} >= 0")
     out_ids = [i for i in ids if cls[i] in ("moved", "removed") and i in gr]
     in_ids = [i for i in ids if cls[i] == "moved" and i in gr]
     new_ids = [i for i in ids if cls[i] == "inserted" and i in gr]
+    w_out = w_in = None
+    if params.covered_weight is not None:
+        g_pre = Gaussians.from_arrays(model)
+        gone = np.zeros(len(g_pre), bool)
+        for i in out_ids:
+            if f"o{i}" in gaussians:
+                gone[np.asarray(gaussians[f"o{i}"], np.int64)] = True
+        w_out = member_weights(g_pre, gone, ecams, params.backend)
+        moved_members = np.zeros(len(gm), bool)
+        for m in moved_masks.values():
+            moved_members |= m
+        w_in = member_weights(gm, moved_members, ecams, params.backend)
     folder = ctx.out_dir("masks") / "masks_new"
     folder.mkdir(parents=True, exist_ok=True)
     for v in range(len(ecams)):
         W, H, K, w2c = int(ecams.width[v]), int(ecams.height[v]), ecams.K[v], ecams.w2c[v]
         mo = project_masks([gr[i] for i in out_ids], [None] * len(out_ids), K, w2c, W, H, depth_pre[v], lib).mask
         mi = project_masks([gr[i] for i in in_ids], [dT[i] for i in in_ids], K, w2c, W, H, depth_moved[v], lib).mask
+        if w_out is not None:
+            mo = add_covered(mo, w_out[v, :H, :W], params.covered_weight, params.covered_reach_px)
+            mi = add_covered(mi, w_in[v, :H, :W], params.covered_weight, params.covered_reach_px)
         for i in new_ids:
             mi |= inserted_mask(gr[i], K, w2c, W, H, depth_moved[v], params)
         cv2.imwrite(str(folder / f"mask_{numbers[v]:05d}.png"), mo.astype(np.uint8) * 255)

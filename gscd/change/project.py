@@ -7,6 +7,10 @@
    kept only when that 3D point lies inside the object's slightly dilated 3D mask (for move-in,
    after mapping it back by dT^-1 into the frame the grid was built in). A pixel whose visible
    surface is another object in front fails the check and is dropped.
+3. (Addition, ``add_covered``) pixels next to the checked mask that the object's own Gaussians
+   cover, by their rendered weight, are added back: at the outline the expected depth blends the
+   object and what lies behind it, lands outside the grid, and step 2 drops the object's own
+   outline pixels.
 """
 
 from __future__ import annotations
@@ -105,6 +109,25 @@ def depth_check(grid: VoxelGrid, dT: np.ndarray | None, candidate: np.ndarray, d
     inside[valid] = g.query(Xw[valid])
     out[rows[inside], cols[inside]] = True
     return out
+
+
+def add_covered(mask: np.ndarray, weight: np.ndarray, threshold: float = 0.5, reach_px: int = 2) -> np.ndarray:
+    """``mask`` plus the pixels within ``reach_px`` of it whose ``weight`` exceeds ``threshold``.
+
+    Args:
+        mask: (H, W) bool, the checked mask of one view.
+        weight: (H, W) float, the rendered weight sum_i(alpha_i T_i) of the objects' own Gaussians
+            in the model the mask was checked against (so an occluder in front lowers it).
+    Returns:
+        (H, W) bool. Why the reach: the Gaussians inside a 3D mask include a few floaters and
+        fringe Gaussians of neighbours; far from the checked mask their weight is not the object.
+    """
+    assert mask.shape == weight.shape and mask.dtype == bool, (mask.shape, weight.shape, mask.dtype)
+    assert threshold > 0 and reach_px >= 0, (threshold, reach_px)
+    if not mask.any():
+        return mask.copy()
+    near = binary_dilation(mask, structure=np.ones((3, 3), bool), iterations=reach_px) if reach_px else mask
+    return mask | (near & (weight > threshold))
 
 
 def project_masks(

@@ -4,7 +4,7 @@ import torch
 
 from cd2_geometry import box_mask, look_at_w2c, raycast_boxes_depth
 from gscd.cameras import make_K
-from gscd.change.project import ProjectParams, initial_mask, project_masks
+from gscd.change.project import ProjectParams, add_covered, initial_mask, project_masks
 from gscd.change.voxels import VoxelGrid, expand_box, grid_nodes
 
 torch.set_num_threads(1)
@@ -112,3 +112,20 @@ def test_holes_inside_the_kept_mask_are_filled_but_not_an_occluder_at_the_outlin
     assert _iou(filled.mask, visible) > 0.9
     full = box_mask(*CUBE, K, W2C, W, H)
     assert filled.mask[full & ~visible].mean() < 0.02  # the plate's half stays hidden
+
+
+def test_add_covered_restores_the_outline_only_near_the_mask():
+    truth = np.zeros((40, 60), bool)
+    truth[10:30, 15:45] = True
+    checked = np.zeros_like(truth)
+    checked[11:29, 16:44] = True  # the check dropped the outline ring
+    weight = np.where(truth, 0.9, 0.05).astype(np.float32)
+    weight[:, 15] = 0.45  # an outline column the object covers less than half of
+    weight[2:6, 50:55] = 1.0  # a floater of the object's Gaussians, far from the mask
+    out = add_covered(checked, weight, 0.5, 2)
+    expect = truth.copy()
+    expect[:, 15] = False
+    assert np.array_equal(out, expect)
+    assert np.array_equal(add_covered(checked, weight, 0.5, 0), checked)
+    empty = np.zeros_like(truth)
+    assert not add_covered(empty, weight).any()

@@ -150,3 +150,31 @@ def test_depth_without_the_gone_objects_shows_what_is_behind_them():
     without = depth_without(arrays, np.arange(len(wall), len(wall) + len(obj)), cams, "auto", 0.1, 1.0)
     assert with_obj[0, 15:17, 15:17].max() < 0.6  # the object's front
     assert np.abs(without[0, 12:20, 12:20] - 1.0).max() < 0.01  # the wall behind it
+
+
+def test_member_weights_are_the_share_the_members_explain():
+    from gscd.splat.model import Gaussians
+    from stages.project import member_weights
+
+    # A wall at z = 1, an object (a patch of Gaussians) at z = 0.5 in front of its centre, and an
+    # occluder patch at z = 0.3 over the object's left part (image columns 0-12 of its 4-28).
+    xs = np.linspace(-0.6, 0.6, 25)
+    wall = np.array([[x, y, 1.0] for x in xs for y in xs])
+    patch = np.linspace(-0.06, 0.06, 13)
+    obj = np.array([[x, y, 0.5] for x in patch for y in patch])
+    occ = np.array([[x, y, 0.3] for x in np.linspace(-0.06, -0.012, 10) for y in np.linspace(-0.06, 0.06, 25)])
+    means = np.concatenate([wall, obj, occ])
+    n = len(means)
+    scales = np.concatenate([np.full(len(wall), 0.03), np.full(len(obj), 0.006), np.full(len(occ), 0.004)])
+    g = Gaussians.from_arrays(_gaussian_arrays(means, scales, np.full(n, 0.95)))
+    members = np.zeros(n, bool)
+    members[len(wall):len(wall) + len(obj)] = True
+    K = make_K(100.0, 100.0, 16.0, 16.0)
+    cams = CameraSet(["a.png"], [32], [32], K[None], np.eye(4)[None], [True], ["eval"])
+    w = member_weights(g, members, cams)
+    assert w.shape == (1, 32, 32)
+    # Object pixels right of the occluder: explained by the object; left: by the occluder.
+    assert w[0, 10:22, 18:26].min() > 0.8
+    assert w[0, 10:22, 4:10].max() < 0.2
+    assert w[0, :, :3].max() < 0.05  # the wall
+    assert not member_weights(g, np.zeros(n, bool), cams).any()
