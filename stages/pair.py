@@ -11,7 +11,9 @@ found and the inserted row's move-in group); the inserted row goes. The 3DGS-CD 
 such step (method notes step 6): ``enabled = false`` passes classify's table through unchanged.
 
 Each moved object's PnP pose change is checked the same way (``check_moved``): a fresh search
-from where PnP puts the object replaces it when it explains the captures clearly better.
+from where PnP puts the object replaces it when it explains the captures clearly better. A
+moved object explained badly at both poses offers its move-in group to the removed objects
+(``offer_unexplained``), as an inserted object does.
 
 Outputs: ``objects`` (the `gscd.objects` schema of `classify.objects`, ids kept), ``pairs`` (one
 row per pair tried), ``pose_checks`` (one row per moved object checked), ``stats``.
@@ -42,6 +44,14 @@ class PairStageParams:
     a 38 deg / 50 mm PnP pose, ratio 0.80, becomes 1 deg / 12 mm, ratio 0.51)."""
     min_improvement: float = 0.1
     """... by at least this much lower appearance ratio (and within max_appearance_ratio)."""
+    offer_unexplained: bool = True
+    """A moved object whose template explains its move-in masks worse than
+    `max_appearance_ratio` both at its PnP pose and after the pose check's search was placed by
+    matches between look-alikes; its move-in group is offered to the removed objects as an
+    inserted one's is. A removed object that pairs with it takes the group and the moved object
+    becomes removed (its old place did change). False: moved objects keep their groups.
+    Measured after the check: right PnP poses 0.31-0.45, wrong ones 0.89-1.01 (swap seeds 1 and
+    4, multi_move seed 4, where a can sat at another can's new place, 31.7 deg / 786 mm off)."""
     yaw_steps: int = 24
     """Turns about the support-plane normal tried from scratch."""
     max_points: int = 4000
@@ -52,7 +62,7 @@ class PairStageParams:
 
 @stage(
     name="pair",
-    version="4",
+    version="5",
     params=PairStageParams,
     inputs={
         "objects": "classify.objects", "grids": "segment3d.grids", "gaussians": "segment3d.gaussians",
@@ -130,16 +140,6 @@ def pair(ctx: Ctx, params: PairStageParams, objects, grids, gaussians, move_in_g
             app = scene.appearance(ids[k_obj], np.asarray(gaussians[f"o{ids[k_obj]}"], np.int64), views, ms)
             return pts, pg.SilhouetteScore(pts, Ks, w2cs, ms, radii), app, center
 
-        for kr in ctx.progress(removed if inserted else [], total=len(removed) if inserted else 0, desc="pair"):
-            for ki in inserted:
-                sc = scores(kr, objs[ki].move_in_group)
-                if sc is None:
-                    continue
-                pts, sil, app, center = sc
-                dT, s, a = pg.best_pose(pts, center, sil, app, up, lib)
-                results.append(pg.PairResult(kr, ki, dT, s, a))
-                ctx.log(f"removed {ids[kr]} + inserted {ids[ki]}: silhouette IoU {s:.3f}, appearance ratio {a:.3f}")
-        pg.greedy_pairs(results, lib)
         for km in (moved if params.check_moved else []):
             sc = scores(km, objs[km].move_in_group)
             if sc is None:
@@ -155,17 +155,37 @@ def pair(ctx: Ctx, params: PairStageParams, objects, grids, gaussians, move_in_g
             ctx.log(f"moved {ids[km]}: PnP pose appearance ratio {a0:.3f}, search {a:.3f}"
                     + (" -> the search's pose" if better else ""))
 
+        # Moved objects explained badly at both poses: their groups are offered like inserted ones.
+        unexplained = [c[0] for c in checks if params.offer_unexplained and min(c[1], c[2]) > params.max_appearance_ratio]
+        targets = inserted + unexplained
+        for kr in ctx.progress(removed if targets else [], total=len(removed) if targets else 0, desc="pair"):
+            for ki in targets:
+                sc = scores(kr, objs[ki].move_in_group)
+                if sc is None:
+                    continue
+                pts, sil, app, center = sc
+                dT, s, a = pg.best_pose(pts, center, sil, app, up, lib)
+                results.append(pg.PairResult(kr, ki, dT, s, a))
+                ctx.log(f"removed {ids[kr]} + {objs[ki].cls} {ids[ki]}'s group: silhouette IoU {s:.3f}, "
+                        f"appearance ratio {a:.3f}")
+        pg.greedy_pairs(results, lib)
     out = list(objs)
-    drop = set()
+    drop, demoted = set(), set()
     for r in results:
         if r.accepted:
             o, i = objs[r.removed], objs[r.inserted]
             out[r.removed] = ChangedObject("moved", r.dT, 0, sorted(set(o.views) | set(i.views)), o.template,
                                            i.move_in_group, -1)
-            drop.add(r.inserted)
-            ctx.log(f"objects {ids[r.removed]} (removed) and {ids[r.inserted]} (inserted): one object, moved")
+            if i.cls == "inserted":
+                drop.add(r.inserted)
+                ctx.log(f"objects {ids[r.removed]} (removed) and {ids[r.inserted]} (inserted): one object, moved")
+            else:  # an unexplained moved object gives its group away; its old place did change
+                out[r.inserted] = ChangedObject("removed", np.eye(4), 0, i.views, i.template, -1, -1)
+                demoted.add(r.inserted)
+                ctx.log(f"object {ids[r.removed]} (removed) takes moved {ids[r.inserted]}'s group; "
+                        f"{ids[r.inserted]} becomes removed")
     for km, _, _, _, better, dT in checks:
-        if better:
+        if better and km not in demoted:
             o = objs[km]
             out[km] = ChangedObject("moved", dT, o.inliers, o.views, o.template, o.move_in_group, o.best_view)
     keep = [k for k in range(len(out)) if k not in drop]
@@ -189,7 +209,7 @@ def pair(ctx: Ctx, params: PairStageParams, objects, grids, gaussians, move_in_g
     })
     return {"objects": table, "pairs": pairs, "pose_checks": pose_checks,
             "stats": {"enabled": params.enabled, "tried": len(results), "accepted": int(sum(r.accepted for r in results)),
-                      "poses_replaced": int(sum(c[4] for c in checks))}}
+                      "poses_replaced": int(sum(c[4] for c in checks)), "demoted": len(demoted)}}
 
 
 def _one_view_center(points, mask, K, w2c):

@@ -209,3 +209,41 @@ def test_windowed_appearance_equals_the_whole_image_score():
         assert windowed(dT) == pytest.approx(full(dT), rel=1e-5, abs=1e-6)
     assert windowed(dT_true) < windowed(off)
     assert windowed.renders == 3 and windowed(off) == windowed(off) and windowed.renders == 3  # poses scored once
+
+
+def test_pair_stage_gives_an_unexplained_moved_objects_group_to_the_removed_object_that_fits():
+    # Box A (template 0) was "moved" by a PnP pose onto the new place of box B (template 1,
+    # "removed"): the box there has B's colours, so A explains it badly and B takes its group.
+    from stages.pair import PairStageParams, pair
+
+    inputs, dT_true = _inputs(same_object=False)
+    g = Gaussians.from_arrays(inputs["model"])
+    n0 = len(g)
+    box = _box_surface()
+    off = np.array([-0.5, 0.4, 0.0])
+    rng = np.random.default_rng(0)  # _inputs' draws, in order: floor, box A, then B's colours
+    rng.uniform(0.1, 0.9, (18 * 18, 3))
+    rng.uniform(0.0, 1.0, (len(box), 3))
+    b_rgb = rng.uniform(0.0, 1.0, (len(box), 3))
+    inputs["model"] = _cat(g, _gaussians(box + off, 0.025, b_rgb)).to_arrays()
+    inputs["gaussians"]["o1"] = np.arange(n0, n0 + len(box))
+    blo, bhi = expand_box(LO + off, HI + off, 1.8)
+    nodes = grid_nodes(blo, bhi, 30)
+    inputs["grids"]["o1.grid"] = np.all((nodes >= LO + off) & (nodes <= HI + off), -1).astype(np.uint8)
+    inputs["grids"]["o1.box"] = np.stack([blo, bhi])
+    inputs["objects"] = objects_table([ChangedObject("moved", dT_true, 12, [0, 1, 2], 0, 0, 1),
+                                       ChangedObject("removed", np.eye(4), 0, [0, 1, 2], 1, -1, -1)])
+    out = pair(_Ctx(), PairStageParams(), **inputs)
+    checks, pairs = out["pose_checks"].to_pydict(), out["pairs"].to_pydict()
+    assert min(checks["appearance_pnp"][0], checks["appearance_search"][0]) > 0.65
+    assert pairs["removed"] == [1] and pairs["inserted"] == [0] and pairs["accepted"] == [True]
+    t = out["objects"].to_pydict()
+    assert t["id"] == [0, 1] and t["class"] == ["removed", "moved"] and t["move_in_group"] == [-1, 0]
+    assert out["stats"]["demoted"] == 1
+    # B's pose change: from its old place (offset) to the new one.
+    shift = np.eye(4)
+    shift[:3, 3] = -off
+    e = _error(np.asarray(t["dT"][1]).reshape(4, 4) @ np.linalg.inv(shift), dT_true)
+    assert e.rotation_deg < 4.0 and e.center_displacement < 0.02, e
+    off_out = pair(_Ctx(), PairStageParams(offer_unexplained=False), **inputs)["objects"].to_pydict()
+    assert off_out["class"] == ["moved", "removed"]
