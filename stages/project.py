@@ -148,6 +148,9 @@ def project(ctx: Ctx, params: ProjectStageParams, model, grids, gaussians, objec
     from stages.segment3d import read_grids
 
     check_depth_max_scale(params.depth_max_scale, "project")
+    if params.covered_weight is not None and not (0 < params.covered_weight < 1 and params.covered_reach_px >= 0):
+        raise InputError(f"project.covered_weight {params.covered_weight} must be in (0, 1) or None, "
+                         f"covered_reach_px {params.covered_reach_px} >= 0")
 
     d = objects.to_pydict()
     ids = [int(i) for i in d["id"]]
@@ -165,27 +168,23 @@ def project(ctx: Ctx, params: ProjectStageParams, model, grids, gaussians, objec
     rp = RenderPostParams(backend=params.backend, depth_max_scale=params.depth_max_scale)
     scale = model_scene_scale(pre_cameras)
     _, depth_pre, _ = render_views(model, ecams, rp, scene_scale=scale)
-    gm, _, moved_masks = moved_model(model, cls, {i: dT[i] for i in ids if cls[i] == "moved"}, gaussians)
+    gm, keep, moved_masks = moved_model(model, cls, {i: dT[i] for i in ids if cls[i] == "moved"}, gaussians)
     arrays = {k: getattr(gm, k).numpy() for k in ("means", "quats", "log_scales", "logit_opacities", "sh")}
     _, depth_moved, _ = render_views(arrays, ecams, rp, scene_scale=scale)
     lib = library_params(params, ProjectParams)
-    if params.covered_weight is not None and not (0 < params.covered_weight < 1 and params.covered_reach_px >= 0):
-        raise InputError(f"project.covered_weight {params.covered_weight} must be in (0, 1) or None, "
-                         f"covered_reach_px {params.covered_reach_px} >= 0")
     out_ids = [i for i in ids if cls[i] in ("moved", "removed") and i in gr]
     in_ids = [i for i in ids if cls[i] == "moved" and i in gr]
     new_ids = [i for i in ids if cls[i] == "inserted" and i in gr]
     w_out = w_in = None
     if params.covered_weight is not None:
-        g_pre = Gaussians.from_arrays(model)
-        gone = np.zeros(len(g_pre), bool)
-        for i in out_ids:
-            if f"o{i}" in gaussians:
-                gone[np.asarray(gaussians[f"o{i}"], np.int64)] = True
-        w_out = member_weights(g_pre, gone, ecams, params.backend)
+        # The moved objects' Gaussians in the moved model; with the removed ones (those the moved
+        # model left out), the gone objects' Gaussians in the pre-change model.
         moved_members = np.zeros(len(gm), bool)
         for m in moved_masks.values():
             moved_members |= m
+        gone = ~keep
+        gone[np.flatnonzero(keep)[moved_members]] = True
+        w_out = member_weights(Gaussians.from_arrays(model), gone, ecams, params.backend)
         w_in = member_weights(gm, moved_members, ecams, params.backend)
     folder = ctx.out_dir("masks") / "masks_new"
     folder.mkdir(parents=True, exist_ok=True)

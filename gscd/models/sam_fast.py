@@ -64,13 +64,18 @@ def _decoder_attention(self, q: torch.Tensor, k: torch.Tensor, v: torch.Tensor) 
     return self.out_proj(out.transpose(1, 2).reshape(B, Nq, C))
 
 
-def _swap_attention(module: nn.Module, fields: tuple[str, ...], forward) -> int:
+def _gather_bias(m: nn.Module) -> None:
+    # (heads, N, N): the bias never changes at inference, so it is gathered once.
+    m._bias_nn = m.attention_biases[:, m.attention_bias_idxs].detach().contiguous()
+
+
+def _swap_attention(module: nn.Module, fields: tuple[str, ...], forward, prepare=None) -> int:
+    """Give every ``Attention`` with ``fields`` the ``forward`` (after ``prepare(m)``); the count."""
     n = 0
     for m in module.modules():
         if type(m).__name__ == "Attention" and all(hasattr(m, f) for f in fields):
-            if forward is _window_attention:
-                # (heads, N, N): the bias never changes at inference, so it is gathered once.
-                m._bias_nn = m.attention_biases[:, m.attention_bias_idxs].detach().contiguous()
+            if prepare is not None:
+                prepare(m)
             m.forward = types.MethodType(forward, m)
             n += 1
     return n
@@ -84,7 +89,7 @@ def accelerate_tiny_vit(encoder: nn.Module) -> dict[str, int]:
     """
     assert not encoder.training, "accelerate_tiny_vit: call encoder.eval() first"
     counts = {"conv_bn": _fold_conv_bn(encoder),
-              "attention": _swap_attention(encoder, _WINDOW_ATTN_FIELDS, _window_attention)}
+              "attention": _swap_attention(encoder, _WINDOW_ATTN_FIELDS, _window_attention, _gather_bias)}
     encoder.to(memory_format=torch.channels_last)
     return counts
 
