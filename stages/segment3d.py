@@ -84,6 +84,24 @@ class Segment3dStageParams:
     depth, with them). Why: an inserted object may stand behind where a moved or removed one
     stood (demo: the moved box's old place is in front of the inserted box in two views, and the
     test hollowed the inserted grid out, 7 % of its core left)."""
+    inserted_stereo_margin: float | None = 0.02
+    """Inserted objects: carve the hull nodes a detection view sees through (in front of the
+    plane-sweep stereo depth of its capture inside the move-in mask, by more than this fraction
+    of that depth; gscd.change.stereo). The silhouettes leave wedges along the edges no view's
+    outline passes. None = off (authors)."""
+    stereo_planes: int = 64
+    """Stereo: depth hypotheses per view over the hull's depth range."""
+    stereo_window: int = 7
+    """Stereo: side (pixels, odd) of the correlated colour windows."""
+    stereo_min_ncc: float = 0.8
+    """Stereo: a pixel gets a depth only when its best correlation reaches this."""
+    stereo_top_k: int = 1
+    """Stereo: correlations of the best this many other views are averaged per depth."""
+    stereo_consistency: float | None = None
+    """Stereo: a pixel's depth is kept only where another view's depth map agrees within this
+    fraction (None = no check; 0.01 lowered 6 of 16 scenes by up to 0.003, raised none)."""
+    stereo_fill: int = 3
+    """Stereo: mask pixels without a depth take the nearest one's within this many pixels."""
     backend: str = "auto"
     """Renderer backend of that depth (as render_post)."""
     depth_max_scale: float | None = 0.1
@@ -139,7 +157,7 @@ def depth_without(model, drop: np.ndarray, cams, backend: str, depth_max_scale: 
 
 @stage(
     name="segment3d",
-    version="8",
+    version="9",
     params=Segment3dStageParams,
     inputs={
         "objects": "classify.objects", "templates": "associate.templates",
@@ -147,13 +165,14 @@ def depth_without(model, drop: np.ndarray, cams, backend: str, depth_max_scale: 
         "pre_images": "ingest.pre_images", "pre_cameras": "sfm.cameras", "points": "sfm.points",
         "model": "train.model", "move_in": "change2d.move_in", "masks": "change2d.masks",
         "post_cameras": "localize.cameras", "render_depth": "render_post.depth",
+        "post_images": "ingest.post_images",
     },
     outputs={"grids": "arrays", "gaussians": "arrays", "object_table": "table", "views": "table",
              "objects": "dir"},
     env=("torch_threads", "renderer"),
 )
 def segment3d(ctx: Ctx, params: Segment3dStageParams, objects, templates, move_in_groups, embeddings, pre_images,
-              pre_cameras, points, model, move_in, masks, post_cameras, render_depth) -> dict:
+              pre_cameras, points, model, move_in, masks, post_cameras, render_depth, post_images) -> dict:
     import pyarrow as pa
 
     from gscd.cameras import CameraSet
@@ -175,6 +194,18 @@ def segment3d(ctx: Ctx, params: Segment3dStageParams, objects, templates, move_i
         raise InputError(f"segment3d.inserted_sampling: {params.inserted_sampling!r}; expected 'rays' or 'uniform'")
     if params.relative_in_mask is not None and not 0 < params.relative_in_mask <= 1:
         raise InputError(f"segment3d.relative_in_mask: {params.relative_in_mask}; expected in (0, 1] or None")
+    if params.inserted_stereo_margin is not None and not 0 <= params.inserted_stereo_margin < 1:
+        raise InputError(f"segment3d.inserted_stereo_margin: {params.inserted_stereo_margin}; expected in [0, 1) or None")
+    if params.stereo_window < 3 or params.stereo_window % 2 == 0:
+        raise InputError(f"segment3d.stereo_window: {params.stereo_window}; expected an odd size >= 3")
+    if params.stereo_planes < 2 or params.stereo_top_k < 1:
+        raise InputError(f"segment3d.stereo_planes / stereo_top_k: {params.stereo_planes} / {params.stereo_top_k}; "
+                         "expected >= 2 / >= 1")
+    if params.stereo_fill < 0 or (params.stereo_consistency is not None and params.stereo_consistency <= 0):
+        raise InputError(f"segment3d.stereo_fill / stereo_consistency: {params.stereo_fill} / "
+                         f"{params.stereo_consistency}; expected >= 0 / > 0 or None")
+    if not -1 <= params.stereo_min_ncc <= 1:
+        raise InputError(f"segment3d.stereo_min_ncc: {params.stereo_min_ncc}; expected in [-1, 1]")
     if not 0 < params.vote_threshold <= 1:
         raise InputError(f"segment3d.vote_threshold: {params.vote_threshold}; expected in (0, 1]")
     try:
@@ -217,7 +248,7 @@ def segment3d(ctx: Ctx, params: Segment3dStageParams, objects, templates, move_i
     new = [k for k, o in enumerate(objs) if o.cls == "inserted"]
     if new:
         n_det = sum(s == "det" for s in CameraSet.from_table(post_cameras).split)
-        det, _ = detection_cameras(post_cameras, n_det, "localize.cameras")
+        det, det_rows = detection_cameras(post_cameras, n_det, "localize.cameras")
         per_view = masks_per_view(move_in, masks, "move_in", n_det)
         # The surface the depth test cuts at (no render when the test is off).
         surface = None
@@ -236,7 +267,8 @@ def segment3d(ctx: Ctx, params: Segment3dStageParams, objects, templates, move_i
             midx = np.asarray(move_in_groups[f"g{g}.mask_index"]).astype(int)
             ms = [per_view[v][j] for v, j in zip(views, midx)]
             depths = None if surface is None else [np.asarray(surface[v]) for v in views]
-            results[k] = segment_inserted(ms, det.K[views], det.w2c[views], lo, hi, lib, depths)
+            imgs = [np.asarray(post_images[det_rows[v]]) for v in views]
+            results[k] = segment_inserted(ms, det.K[views], det.w2c[views], lo, hi, lib, depths, imgs)
 
     grids, gauss, rows = {}, {}, []
     vrows = {k: [] for k in ("object", "view", "name", "in_image", "in_mask", "score", "kept")}

@@ -96,8 +96,35 @@ class Segment3DParams:
     views do not look along (demo: 1.8 x the inserted box's volume, 1.3 x from its true masks);
     a pass takes the outer node layer, about a pixel at 96 nodes per axis. 0 = the hull
     (authors; the stage's default is 1)."""
+    inserted_stereo_margin: float | None = None
+    """Inserted objects: carve the hull nodes that a detection view sees through, i.e. that lie
+    in front of the depth its capture shows there (plane-sweep stereo of its move-in mask pixels
+    against the object's other views, `gscd.change.stereo`) by more than this fraction of that
+    depth. Why: the silhouettes bound the object only from outside; wherever no view's outline
+    passes, the hull keeps a wedge (demo: the inserted box's hull edges, 906 of 2,224 error
+    pixels), and the textured captures show the object's surface behind it. None = off (authors;
+    the stage's default is 0.02)."""
+    stereo_planes: int = 64
+    """Stereo: depth hypotheses per view over the hull's depth range (uniform in inverse depth)."""
+    stereo_window: int = 7
+    """Stereo: side (pixels, odd) of the correlated colour windows."""
+    stereo_min_ncc: float = 0.8
+    """Stereo: a pixel gets a depth only when its best correlation reaches this."""
+    stereo_top_k: int = 1
+    """Stereo: correlations of the best this many other views are averaged per depth."""
+    stereo_consistency: float | None = None
+    """Stereo: a pixel's depth is kept only where another view's depth map agrees within this
+    fraction (None = no check; 0.01 lowered 6 of 16 scenes by up to 0.003, raised none)."""
+    stereo_fill: int = 3
+    """Stereo: mask pixels without a depth take the nearest one's within this many pixels."""
     seed: int = 0
     """Seed of the inserted-object point sampling."""
+
+    def stereo(self):
+        from gscd.change.stereo import StereoParams
+
+        return StereoParams(planes=self.stereo_planes, window=self.stereo_window, min_ncc=self.stereo_min_ncc,
+                            top_k=self.stereo_top_k, consistency=self.stereo_consistency, fill=self.stereo_fill)
 
 
 @dataclass
@@ -246,6 +273,7 @@ def segment_inserted(
     scene_max: np.ndarray,
     params: Segment3DParams = Segment3DParams(),
     depths: Sequence[np.ndarray] | None = None,
+    images: Sequence[np.ndarray] | None = None,
 ) -> Segment3DResult:
     """3D segmentation of an inserted object from its post-change move-in masks (world frame).
 
@@ -262,6 +290,11 @@ def segment_inserted(
         depths: optional V (H_v, W_v) z-depth at the same views of what was there before and
             still is (the pre-change model rendered without the moved and removed objects);
             with ``params.inserted_depth_margin`` points behind that surface are dropped (steps 1, 3).
+        images: optional V (H_v, W_v, 3) uint8 captures of the same views; with
+            ``params.inserted_stereo_margin`` the grid's nodes that a view sees through (stereo
+            depth of its mask pixels, `gscd.change.stereo`) are carved (step 4).
+    4. Carve (optionally, in this order) the nodes behind the surface of ``depths``, those a
+       capture sees through, and erode.
     """
     V = len(masks)
     if V == 0:
@@ -299,11 +332,31 @@ def segment_inserted(
         nodes = grid.node_points().reshape(-1, 3)
         occ[occ] = ~behind_surface(nodes[occ], depths, Ks, w2cs, params.inserted_depth_margin)
         grid = VoxelGrid(occ.reshape(grid.resolution), grid.bbox_min, grid.bbox_max)
+    if params.inserted_stereo_margin is not None and images is not None:
+        if len(images) != V:
+            raise ValueError(f"segment_inserted: {len(images)} images for {V} masks")
+        grid = carve_seen_through(grid, images, masks, Ks, w2cs, params.inserted_stereo_margin, params.stereo())
     if params.inserted_erosion > 0:
         from scipy.ndimage import binary_erosion
 
         grid = VoxelGrid(binary_erosion(grid.occupancy, iterations=params.inserted_erosion), grid.bbox_min, grid.bbox_max)
     return Segment3DResult(grid, np.arange(V), masks, None)
+
+
+def carve_seen_through(grid: VoxelGrid, images: Sequence[np.ndarray], masks: Sequence[np.ndarray], Ks: np.ndarray,
+                       w2cs: np.ndarray, rel_margin: float, stereo) -> VoxelGrid:
+    """The grid without the occupied nodes some view sees through: per view, the stereo depth of
+    its mask pixels against the other views (searched over the occupied nodes' depth range),
+    and a node in front of it by more than ``rel_margin`` of that depth is empty space."""
+    from gscd.change.stereo import hull_depth_maps, in_front_of_depth
+
+    occ = grid.occupancy.reshape(-1).copy()
+    if not occ.any():
+        return grid
+    nodes = grid.node_points().reshape(-1, 3)[occ]
+    depth = hull_depth_maps(nodes, images, masks, Ks, w2cs, stereo)
+    occ[occ] = ~in_front_of_depth(nodes, depth, Ks, w2cs, rel_margin)
+    return VoxelGrid(occ.reshape(grid.resolution), grid.bbox_min, grid.bbox_max)
 
 
 def mask_ray_samples(masks: Sequence[np.ndarray], Ks: np.ndarray, w2cs: np.ndarray, lo: np.ndarray, hi: np.ndarray,

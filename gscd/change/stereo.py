@@ -1,0 +1,272 @@
+"""Plane-sweep stereo inside a mask, and free-space carving of a visual hull with its depth.
+
+An inserted object's grid is the intersection of its move-in masks' viewing cones (a visual
+hull), which is larger than the object wherever no view's silhouette cuts it: four views from
+one side of a table leave wedges along the object's edges that project a few pixels past it in
+new views. The captures themselves say more than the silhouettes: the object is textured, so
+each view's pixels inside the mask have a depth that the other views confirm photometrically
+(normalised cross-correlation of small windows, as multi-view stereo). A hull node that lies in
+front of the surface a view sees there, along that view's ray, is empty space (the view sees
+past it) and is carved.
+
+Conventions as `gscd.cameras`: K maps camera coordinates to pixel coordinates where pixel
+(row, col) covers [col, col + 1) x [row, row + 1); w2c (4, 4) world -> camera (OpenCV axes).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+from typing import Sequence
+
+import numpy as np
+
+from gscd.change.voxels import pixel_index
+
+
+@dataclass
+class StereoParams:
+    planes: int = 64
+    """Depth hypotheses per reference view, uniform in inverse depth over the hull's depth range."""
+    window: int = 7
+    """Side (pixels, odd) of the square window whose colours are correlated."""
+    min_ncc: float = 0.8
+    """A pixel's depth counts only when the mean correlation of its best sources reaches this.
+    Demo, inserted box, two nearer views: 0.6 put 53-60 % of its depths within 5 mm of the true
+    surface, 0.8 81-90 % (half as many depths)."""
+    top_k: int = 1
+    """Correlations of the best ``top_k`` source views are averaged per depth (a source where the
+    point is hidden or off-image does not veto it). 2 left a tenth as many depths as 1 on the
+    demo's detection views: two of the three other views rarely both see a point well."""
+    min_std: float = 4.0
+    """A window whose reference colours vary less than this (0-255, per-channel standard
+    deviation, mean over channels) has no texture to match and gets no depth."""
+    median: int = 5
+    """Side of the median filter applied to the depth map inside the mask (drops single-pixel
+    mismatches); 1 = none."""
+    consistency: float | None = None
+    """(`hull_depth_maps`) keep a pixel's depth only when another view's depth map agrees with
+    it: its point, projected into that view, lands on a depth within this fraction of its own
+    z-depth there (geometric consistency, as multi-view stereo fusion). None = no check. 0.01
+    dropped the few wrong depths that carve tunnels into an object (mix seed 3: 16 pixels of 4
+    views) but also good ones: F1 0.000-0.003 lower on 6 of 16 scenes, none higher."""
+    fill: int = 3
+    """Mask pixels left without a depth take that of the nearest pixel with one when it is at most
+    this many pixels away (0 = no fill). Why: a window on the outline straddles the object and
+    what is behind it and correlates at no single depth, so the outline's pixels, whose rays
+    pass the hull's wedges, would get none. Measured with 0 / 3 / 5: demo 0.956 / 0.956 / 0.956,
+    swap seed 4 0.768 / 0.859 / 0.860, mix seed 1 0.972 / 0.974 / 0.974, insert_only seed 1
+    0.930 / 0.935 / 0.931."""
+
+
+def _cv_K(K: np.ndarray) -> np.ndarray:
+    # OpenCV's warps put pixel centres at integer coordinates; gscd's K puts them at +0.5.
+    Kc = np.array(K, np.float64)
+    Kc[0, 2] -= 0.5
+    Kc[1, 2] -= 0.5
+    return Kc
+
+
+def plane_homography(K_ref: np.ndarray, w2c_ref: np.ndarray, K_src: np.ndarray, w2c_src: np.ndarray,
+                     depth: float) -> np.ndarray:
+    """(3, 3) map from reference pixels (OpenCV centres) to source pixels for the fronto-parallel
+    plane z_ref = ``depth`` of the reference camera."""
+    rel = w2c_src @ np.linalg.inv(w2c_ref)  # reference camera -> source camera
+    R, t = rel[:3, :3], rel[:3, 3:]
+    n = np.array([[0.0, 0.0, 1.0]])
+    return _cv_K(K_src) @ (R + t @ n / depth) @ np.linalg.inv(_cv_K(K_ref))
+
+
+def _box(x: np.ndarray, w: int) -> np.ndarray:
+    import cv2
+
+    return cv2.boxFilter(x, -1, (w, w), normalize=True, borderType=cv2.BORDER_REFLECT)
+
+
+def plane_sweep_depth(ref: np.ndarray, K_ref: np.ndarray, w2c_ref: np.ndarray, sources: Sequence[np.ndarray],
+                      K_src: np.ndarray, w2c_src: np.ndarray, mask: np.ndarray, depth_range: tuple[float, float],
+                      params: StereoParams = StereoParams()) -> tuple[np.ndarray, np.ndarray]:
+    """Depth of the reference view's mask pixels by plane sweep and windowed colour NCC.
+
+    Args:
+        ref: (H, W, 3) uint8 reference image. K_ref (3, 3), w2c_ref (4, 4).
+        sources: S (H_s, W_s, 3) uint8 images; K_src (S, 3, 3); w2c_src (S, 4, 4).
+        mask: (H, W) bool pixels to estimate. depth_range: (near, far) z-depths, near > 0.
+    Returns:
+        depth (H, W) float64 z-depth, NaN where no reliable depth (outside the mask, no texture,
+        best correlation below ``min_ncc``); score (H, W) float64 best mean correlation (NaN
+        outside the mask).
+    """
+    import cv2
+
+    ref = np.asarray(ref)
+    assert ref.ndim == 3 and ref.shape[2] == 3, ref.shape
+    mask = np.asarray(mask, bool)
+    H, W = mask.shape
+    assert ref.shape[:2] == (H, W), (ref.shape, mask.shape)
+    S = len(sources)
+    assert np.shape(K_src) == (S, 3, 3) and np.shape(w2c_src) == (S, 4, 4), (S, np.shape(K_src), np.shape(w2c_src))
+    near, far = float(depth_range[0]), float(depth_range[1])
+    if not 0 < near < far:
+        raise ValueError(f"plane_sweep_depth: depth_range {depth_range} must satisfy 0 < near < far")
+    if params.window < 3 or params.window % 2 == 0:
+        raise ValueError(f"stereo window: {params.window}; expected an odd size >= 3")
+    depth = np.full((H, W), np.nan)
+    score = np.full((H, W), np.nan)
+    if S == 0 or not mask.any():
+        return depth, score
+    w, k = params.window, max(1, min(params.top_k, S))
+    # Work on the mask's box grown by the window: the windows of its pixels lie inside it, so
+    # the figures are those of the whole image at a tenth of the cost.
+    rows, cols = np.nonzero(mask)
+    m = w // 2 + 1
+    r0, r1 = max(rows.min() - m, 0), min(rows.max() + m + 1, H)
+    c0, c1 = max(cols.min() - m, 0), min(cols.max() + m + 1, W)
+    shift = np.array([[1.0, 0.0, c0], [0.0, 1.0, r0], [0.0, 0.0, 1.0]])
+    size = (int(c1 - c0), int(r1 - r0))
+    a = ref[r0:r1, c0:c1].astype(np.float32)
+    ma = _box(a, w)
+    va = np.maximum(_box(a * a, w) - ma * ma, 0.0)
+    textured = np.sqrt(va).mean(2) >= params.min_std
+    srcs = [np.asarray(img).astype(np.float32) for img in sources]
+    ones = [np.ones(img.shape[:2], np.float32) for img in sources]
+    flags = cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP
+    # Inverse-depth planes: equal steps in pixels of disparity rather than in metres.
+    inv = np.linspace(1.0 / near, 1.0 / far, max(2, params.planes))
+    best = np.full(a.shape[:2], -np.inf, np.float32)
+    best_d = np.full(a.shape[:2], np.nan)
+    for z in 1.0 / inv:
+        nccs = np.full((S,) + a.shape[:2], -1.0, np.float32)
+        for s in range(S):
+            Hm = plane_homography(K_ref, w2c_ref, K_src[s], w2c_src[s], z) @ shift
+            b = cv2.warpPerspective(srcs[s], Hm, size, flags=flags, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+            inside = cv2.warpPerspective(ones[s], Hm, size, flags=flags, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+            mb = _box(b, w)
+            vb = np.maximum(_box(b * b, w) - mb * mb, 0.0)
+            cov = _box(a * b, w) - ma * mb
+            ncc = (cov / np.sqrt(va * vb + 1e-3)).mean(2)
+            # The whole window must lie in the source image.
+            ncc[_box(inside, w) < 0.999] = -1.0
+            nccs[s] = ncc
+        agg = -np.sort(-nccs, 0)[:k].mean(0) if S > 1 else nccs[0]
+        better = agg > best
+        best[better] = agg[better]
+        best_d[better] = z
+    crop = mask[r0:r1, c0:c1]
+    ok = crop & textured & (best >= params.min_ncc)
+    depth[r0:r1, c0:c1][ok] = best_d[ok]
+    score[r0:r1, c0:c1][crop] = best[crop]
+    ok = np.isfinite(depth)
+    if params.median > 1 and ok.any():
+        depth = _masked_median(depth, params.median)
+    if params.fill > 0 and ok.any():
+        depth = _fill_nearest(depth, mask, params.fill)
+    return depth, score
+
+
+def _fill_nearest(depth: np.ndarray, mask: np.ndarray, reach: float) -> np.ndarray:
+    """``depth`` with the mask pixels that have none set to the nearest finite one within ``reach`` px."""
+    from scipy.ndimage import distance_transform_edt
+
+    has = np.isfinite(depth)
+    dist, (r, c) = distance_transform_edt(~has, return_indices=True)
+    take = mask & ~has & (dist <= reach)
+    out = depth.copy()
+    out[take] = depth[r[take], c[take]]
+    return out
+
+
+def _masked_median(depth: np.ndarray, size: int) -> np.ndarray:
+    """Median of the finite depths in each pixel's ``size`` window, at pixels that have a depth."""
+    from numpy.lib.stride_tricks import sliding_window_view
+
+    r = size // 2
+    pad = np.pad(depth, r, constant_values=np.nan)
+    win = sliding_window_view(pad, (size, size)).reshape(*depth.shape, -1)
+    out = np.full_like(depth, np.nan)
+    has = np.isfinite(depth)
+    out[has] = np.nanmedian(win[has], axis=1)
+    return out
+
+
+def in_front_of_depth(points: np.ndarray, depths: Sequence[np.ndarray], Ks: np.ndarray, w2cs: np.ndarray,
+                      rel_margin: float) -> np.ndarray:
+    """(M,) bool: the point is seen through in some view, i.e. it projects to a pixel with a
+    depth and its own z-depth is below ``(1 - rel_margin) * depth`` there.
+
+    Args: points (M, 3) world; depths V (H_v, W_v) z-depth maps with NaN where unknown;
+    Ks (V, 3, 3); w2cs (V, 4, 4).
+    """
+    points = np.asarray(points, np.float64)
+    assert points.ndim == 2 and points.shape[1] == 3, points.shape
+    V = len(depths)
+    assert np.shape(Ks) == (V, 3, 3) and np.shape(w2cs) == (V, 4, 4), (V, np.shape(Ks), np.shape(w2cs))
+    out = np.zeros(len(points), bool)
+    for v in range(V):
+        d = np.asarray(depths[v], np.float64)
+        rows, cols, ok = pixel_index(points, Ks[v], w2cs[v], d.shape[1], d.shape[0])
+        z = points @ w2cs[v][2, :3] + w2cs[v][2, 3]
+        dv = d[rows, cols]
+        with np.errstate(invalid="ignore"):
+            out |= ok & np.isfinite(dv) & (z < (1.0 - rel_margin) * dv)
+    return out
+
+
+def hull_depth_maps(nodes: np.ndarray, images: Sequence[np.ndarray], masks: Sequence[np.ndarray], Ks: np.ndarray,
+                    w2cs: np.ndarray, params: StereoParams = StereoParams()) -> list[np.ndarray]:
+    """Per view, the plane-sweep depth of its mask pixels against the other views, searched over
+    the z-depth range of the hull ``nodes`` (M, 3) in that view (grown 10 %).
+
+    Args: images V (H_v, W_v, 3) uint8; masks V (H_v, W_v) bool; Ks (V, 3, 3); w2cs (V, 4, 4).
+    Returns V (H_v, W_v) depth maps, NaN where unknown.
+    """
+    V = len(images)
+    assert len(masks) == V and np.shape(Ks) == (V, 3, 3) and np.shape(w2cs) == (V, 4, 4)
+    out = []
+    for r in range(V):
+        z = nodes @ w2cs[r][2, :3] + w2cs[r][2, 3]
+        z = z[z > 1e-6]
+        H, W = np.shape(masks[r])
+        if len(z) == 0 or V < 2:
+            out.append(np.full((H, W), np.nan))
+            continue
+        span = z.max() - z.min()
+        rng = (max(z.min() - 0.1 * span, 1e-3), z.max() + 0.1 * span + 1e-6)
+        src = [s for s in range(V) if s != r]
+        d, _ = plane_sweep_depth(images[r], Ks[r], w2cs[r], [images[s] for s in src], Ks[src], w2cs[src],
+                                 masks[r], rng, replace(params, fill=0))
+        out.append(d)
+    if params.consistency is not None:
+        out = consistent_depths(out, Ks, w2cs, params.consistency)
+    if params.fill > 0:
+        out = [_fill_nearest(d, np.asarray(m, bool), params.fill) if np.isfinite(d).any() else d
+               for d, m in zip(out, masks)]
+    return out
+
+
+def consistent_depths(depths: Sequence[np.ndarray], Ks: np.ndarray, w2cs: np.ndarray, rel_tol: float) -> list[np.ndarray]:
+    """The depth maps with each pixel's depth kept only where some other view's map agrees: the
+    pixel's 3D point projects into that view onto a finite depth within ``rel_tol`` of the
+    point's z-depth there. Args: depths V (H_v, W_v) with NaN where unknown; Ks (V, 3, 3);
+    w2cs (V, 4, 4)."""
+    from gscd.cameras import backproject_depth
+
+    V = len(depths)
+    out = []
+    for r in range(V):
+        d = np.asarray(depths[r], np.float64)
+        has = np.isfinite(d)
+        keep = np.zeros_like(has)
+        if has.any():
+            X = backproject_depth(np.where(has, d, 1.0), Ks[r], w2cs[r])[has]
+            agree = np.zeros(len(X), bool)
+            for s in range(V):
+                if s == r:
+                    continue
+                ds = np.asarray(depths[s], np.float64)
+                rows, cols, ok = pixel_index(X, Ks[s], w2cs[s], ds.shape[1], ds.shape[0])
+                z = X @ w2cs[s][2, :3] + w2cs[s][2, 3]
+                with np.errstate(invalid="ignore"):
+                    agree |= ok & (np.abs(ds[rows, cols] - z) <= rel_tol * z)
+            keep[has] = agree
+        out.append(np.where(keep, d, np.nan))
+    return out

@@ -1,0 +1,170 @@
+"""Plane-sweep stereo and free-space carving (gscd.change.stereo) on ray-cast textured planes."""
+
+import numpy as np
+import pytest
+from scipy.ndimage import map_coordinates
+
+from gscd.cameras import look_at_w2c, make_K
+from gscd.change.segment3d import Segment3DParams, carve_seen_through, segment_inserted
+from gscd.change.stereo import (
+    StereoParams,
+    consistent_depths,
+    hull_depth_maps,
+    in_front_of_depth,
+    plane_homography,
+    plane_sweep_depth,
+)
+from gscd.change.voxels import VoxelGrid
+
+W, H = 120, 90
+K = make_K(110.0, 110.0, W / 2, H / 2)
+PLATE = 0.25  # the object's front face: the square |x|, |y| <= PLATE on the plane z = 0
+EYES = [(-0.3, 0.0, -2.0), (0.0, 0.0, -2.0), (0.3, 0.05, -2.0), (0.0, 0.3, -2.0)]
+
+
+def _texture(seed):
+    rng = np.random.default_rng(seed)
+    return rng.random((3, 48, 48)) * 255  # 3 channels over world [-0.6, 0.6]^2, bilinear
+
+
+def _sample(tex, x, y):
+    r, c = (y + 0.6) / 1.2 * 47, (x + 0.6) / 1.2 * 47
+    return np.stack([map_coordinates(t, [r, c], order=1, mode="reflect") for t in tex], -1)
+
+
+def _render(w2c, plate_tex, wall_tex):
+    """(H, W, 3) uint8: a textured plate at z = 0 in front of a textured wall at z = 0.5."""
+    c2w = np.linalg.inv(w2c)
+    u, v = np.meshgrid(np.arange(W) + 0.5, np.arange(H) + 0.5)
+    d = np.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], np.ones_like(u)], -1) @ c2w[:3, :3].T
+    o = c2w[:3, 3]
+    t0 = -o[2] / d[..., 2]
+    x0, y0 = o[0] + t0 * d[..., 0], o[1] + t0 * d[..., 1]
+    on_plate = (np.abs(x0) <= PLATE) & (np.abs(y0) <= PLATE)
+    t1 = (0.5 - o[2]) / d[..., 2]
+    img = _sample(wall_tex, o[0] + t1 * d[..., 0], o[1] + t1 * d[..., 1])
+    img[on_plate] = _sample(plate_tex, x0, y0)[on_plate]
+    return img.clip(0, 255).astype(np.uint8), on_plate
+
+
+@pytest.fixture(scope="module")
+def views():
+    plate, wall = _texture(0), _texture(1)
+    w2cs = np.stack([look_at_w2c(e, np.add(e, (0, 0, 1)), up=(0, -1, 0)) for e in EYES])
+    out = [_render(w, plate, wall) for w in w2cs]
+    return [o[0] for o in out], [o[1] for o in out], np.repeat(K[None], len(EYES), 0), w2cs
+
+
+def test_plane_homography_maps_a_plane_point_to_its_projection():
+    w_ref, w_src = look_at_w2c((0, 0, -2), (0, 0, 0)), look_at_w2c((0.4, 0.1, -1.8), (0, 0, 0))
+    X = np.array([0.1, -0.05, 0.2])
+    Xr = w_ref[:3, :3] @ X + w_ref[:3, 3]
+    Xs = w_src[:3, :3] @ X + w_src[:3, 3]
+    ur = K @ Xr / Xr[2] - [0.5, 0.5, 0]  # OpenCV pixel centres
+    us = K @ Xs / Xs[2] - [0.5, 0.5, 0]
+    h = plane_homography(K, w_ref, K, w_src, Xr[2]) @ ur
+    np.testing.assert_allclose(h[:2] / h[2], us[:2], atol=1e-9)
+
+
+def test_plane_sweep_finds_the_plate_depth(views):
+    imgs, masks, Ks, w2cs = views
+    mask = masks[1]
+    depth, score = plane_sweep_depth(imgs[1], Ks[1], w2cs[1], [imgs[i] for i in (0, 2, 3)], Ks[[0, 2, 3]],
+                                     w2cs[[0, 2, 3]], mask, (1.6, 2.6), StereoParams(planes=64))
+    got = np.isfinite(depth)
+    assert not got[~mask].any() and np.isnan(score[~mask]).all()
+    assert got[mask].mean() > 0.8
+    err = np.abs(depth[got] - 2.0) / 2.0
+    assert np.median(err) < 0.01 and np.mean(err < 0.03) > 0.95
+
+
+def test_plane_sweep_refuses_bad_arguments(views):
+    imgs, masks, Ks, w2cs = views
+    with pytest.raises(ValueError, match="depth_range"):
+        plane_sweep_depth(imgs[0], Ks[0], w2cs[0], imgs[1:2], Ks[1:2], w2cs[1:2], masks[0], (2.0, 1.0))
+    with pytest.raises(ValueError, match="window"):
+        plane_sweep_depth(imgs[0], Ks[0], w2cs[0], imgs[1:2], Ks[1:2], w2cs[1:2], masks[0], (1.0, 2.0),
+                          StereoParams(window=4))
+
+
+def test_textureless_pixels_get_no_depth(views):
+    imgs, masks, Ks, w2cs = views
+    flat = [np.full_like(i, 128) for i in imgs]
+    depth, _ = plane_sweep_depth(flat[1], Ks[1], w2cs[1], flat[:1], Ks[:1], w2cs[:1], masks[1], (1.6, 2.6))
+    assert np.isnan(depth).all()
+
+
+def test_in_front_of_depth_known_answer():
+    w2c = np.eye(4)[None]
+    depth = np.full((H, W), np.nan)
+    depth[:, : W // 2] = 2.0  # left half: a surface at z = 2; right half unknown
+    px = lambda col, z: [(col + 0.5 - K[0, 2]) / K[0, 0] * z, 0.0, z]  # noqa: E731
+    pts = np.array([px(10, 1.5), px(10, 1.97), px(10, 2.5), px(100, 1.0), px(10, -1.0)])
+    got = in_front_of_depth(pts, [depth], K[None], w2c, 0.02)
+    np.testing.assert_array_equal(got, [True, False, False, False, False])
+
+
+def _slab(res=(40, 40, 40)):
+    # A hull the silhouettes cannot cut: the plate's prism from 0.3 in front of it to 0.2 behind.
+    lo, hi = np.array([-PLATE, -PLATE, -0.3]), np.array([PLATE, PLATE, 0.2])
+    return VoxelGrid(np.ones(res, bool), lo, hi)
+
+
+def test_carving_removes_the_space_in_front_of_the_plate(views):
+    imgs, masks, Ks, w2cs = views
+    grid = _slab()
+    carved = carve_seen_through(grid, imgs, masks, Ks, w2cs, 0.02, StereoParams())
+    p = grid.node_points()
+    z, occ = p[..., 2], carved.occupancy
+    assert occ[z >= 0].mean() > 0.99  # the object (behind its front face) stays
+    # The slab's rim in front of the plate is outside some views' silhouettes (a hull would not
+    # have it) and is seen through by none; its middle is seen through by all.
+    mid = (np.abs(p[..., 0]) < 0.15) & (np.abs(p[..., 1]) < 0.15)
+    assert occ[mid & (z < -0.08)].mean() < 0.02
+    assert not occ[mid & (z < -0.2)].any()
+
+
+def test_segment_inserted_carves_with_images_and_margin(views):
+    imgs, masks, Ks, w2cs = views
+    lo, hi = np.array([-0.6, -0.6, -0.6]), np.array([0.6, 0.6, 0.6])
+    off = Segment3DParams(resolution=32, inserted_min_views=3, inserted_erosion=0)
+    on = Segment3DParams(resolution=32, inserted_min_views=3, inserted_erosion=0, inserted_stereo_margin=0.02)
+    plain = segment_inserted(masks, Ks, w2cs, lo, hi, off, images=imgs).grid
+    same = segment_inserted(masks, Ks, w2cs, lo, hi, on).grid  # no images: nothing to carve with
+    carved = segment_inserted(masks, Ks, w2cs, lo, hi, on, images=imgs).grid
+    np.testing.assert_array_equal(plain.occupancy, same.occupancy)
+    def front(grid):  # nearest occupied z over the plate's middle
+        p = grid.occupied_points()
+        return p[(np.abs(p[:, 0]) < 0.15) & (np.abs(p[:, 1]) < 0.15), 2].min()
+
+    # The hull of four views from one side runs far in front of the plate; carving ends it there.
+    assert front(plain) < -0.3
+    assert -0.1 < front(carved) < 0.05
+    assert carved.occupancy.sum() < 0.8 * plain.occupancy.sum()
+    with pytest.raises(ValueError, match="images"):
+        segment_inserted(masks, Ks, w2cs, lo, hi, on, images=imgs[:2])
+
+
+def test_consistency_drops_depths_no_other_view_confirms(views):
+    _, masks, Ks, w2cs = views
+    # True z-depth of the plate: every camera is 2 in front of it, looking along +z.
+    depths = [np.where(m, 2.0, np.nan) for m in masks]
+    wrong = depths[1].copy()
+    wrong[40:50, 50:60] = 2.3
+    out = consistent_depths([depths[0], wrong] + depths[2:], Ks, w2cs, 0.01)
+    assert np.isnan(out[1][40:50, 50:60]).all()
+    kept = np.isfinite(out[1]) & masks[1]
+    assert kept.sum() >= 0.9 * (masks[1].sum() - 100)
+    np.testing.assert_array_equal(np.isfinite(out[0]) <= masks[0], True)
+
+
+def test_hull_depth_maps_fill_reaches_the_outline(views):
+    imgs, masks, Ks, w2cs = views
+    nodes = _slab((12, 12, 12)).node_points().reshape(-1, 3)
+    plain = hull_depth_maps(nodes, imgs, masks, Ks, w2cs, StereoParams(fill=0))
+    filled = hull_depth_maps(nodes, imgs, masks, Ks, w2cs, StereoParams(fill=3))
+    for p, f, m in zip(plain, filled, masks):
+        assert np.isfinite(f).sum() > np.isfinite(p).sum()
+        assert not np.isfinite(f[~m]).any()
+        both = np.isfinite(p)
+        np.testing.assert_array_equal(f[both], p[both])
