@@ -31,12 +31,13 @@ class StereoParams:
     """Side (pixels, odd) of the square window whose colours are correlated."""
     min_ncc: float = 0.8
     """A pixel's depth counts only when the mean correlation of its best sources reaches this.
-    Demo, inserted box, two nearer views: 0.6 put 53-60 % of its depths within 5 mm of the true
-    surface, 0.8 81-90 % (half as many depths)."""
+    Demo, inserted box, two nearer views (``top_k`` 1): 0.6 put 66-84 % of its depths within 5 mm
+    of the true surface, 0.8 81-90 % (with 54-64 % as many depths)."""
     top_k: int = 1
     """Correlations of the best ``top_k`` source views are averaged per depth (a source where the
-    point is hidden or off-image does not veto it). 2 left a tenth as many depths as 1 on the
-    demo's detection views: two of the three other views rarely both see a point well."""
+    point is hidden or off-image does not veto it). On the demo's inserted box 2 left 28 % as many
+    depths as 1 at ``min_ncc`` 0.6, under 4 % at 0.8: two of the three other views rarely both see
+    a point well."""
     min_std: float = 4.0
     """A window whose reference colours vary less than this (0-255, per-channel standard
     deviation, mean over channels) has no texture to match and gets no depth."""
