@@ -123,6 +123,36 @@ def test_cpu_extension_falls_back_to_a_build_without_openmp(monkeypatch):
         fused.load_extension.cache_clear()
 
 
+def test_a_killed_build_leaves_no_baton_that_blocks_the_next(monkeypatch, tmp_path):
+    # torch marks a build in progress with a plain `lock` file; one left by a killed build made
+    # every later process wait forever. The loader clears it under a lock the OS frees.
+    from pathlib import Path
+
+    from torch.utils import cpp_extension
+
+    from gscd.splat._cpu import fused
+
+    dirs, batons_seen = [], []
+
+    def fake_load(**kw):
+        dirs.append(Path(kw["build_directory"]))
+        batons_seen.append((dirs[-1] / "lock").exists())
+        return "module"
+
+    monkeypatch.setenv("GSCD_EXT_DIR", str(tmp_path))
+    monkeypatch.setattr(cpp_extension, "load", fake_load)
+    fused.load_extension.cache_clear()
+    try:
+        assert fused.load_extension() == "module"
+        assert dirs[0].parent == tmp_path
+        (dirs[0] / "lock").touch()  # what a build killed midway leaves
+        fused.load_extension.cache_clear()
+        assert fused.load_extension() == "module"
+        assert batons_seen == [False, False] and not (dirs[0] / "lock").exists()
+    finally:
+        fused.load_extension.cache_clear()
+
+
 def _skip_if_no_cpu(backend, cpu_ready):
     if backend == "cpu" and not cpu_ready:
         pytest.skip("C++ extension unavailable")

@@ -16,6 +16,7 @@ the build fails ``load_extension()`` returns None and ``build_error()`` says why
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import hashlib
 import os
@@ -62,24 +63,39 @@ def load_extension():
             h.update(src.read_bytes())
         name = f"gscd_splat_cpu_{h.hexdigest()}"
         build_dir = os.environ.get("GSCD_EXT_DIR")
-        if build_dir:
-            build_dir = str(Path(build_dir) / name)
-            Path(build_dir).mkdir(parents=True, exist_ok=True)
+        build_dir = str(Path(build_dir) / name) if build_dir else cpp_extension._get_build_directory(name, False)
+        Path(build_dir).mkdir(parents=True, exist_ok=True)
         try:
-            module = cpp_extension.load(
-                name=name,
-                sources=[str(_SOURCES[0])],
-                extra_include_paths=[str(_SOURCES[0].parent)],
-                build_directory=build_dir,
-                extra_cflags=flags,
-                extra_ldflags=["-fopenmp"] if openmp else [],
-                verbose=False,
-            )
+            with _build_lock(build_dir):
+                module = cpp_extension.load(
+                    name=name,
+                    sources=[str(_SOURCES[0])],
+                    extra_include_paths=[str(_SOURCES[0].parent)],
+                    build_directory=build_dir,
+                    extra_cflags=flags,
+                    extra_ldflags=["-fopenmp"] if openmp else [],
+                    verbose=False,
+                )
             _build_error = None
             return module
         except Exception as exc:  # any compiler/linker/ninja failure means "not available"
             _build_error = f"{type(exc).__name__}: {str(exc).strip().splitlines()[-1] if str(exc).strip() else ''}"
     return None
+
+
+@contextlib.contextmanager
+def _build_lock(build_dir: str):
+    """Hold a lock on ``build_dir`` that the OS frees when the holder dies, and clear torch's own
+    baton file there. Why: torch marks a build in progress with a plain ``lock`` file; a build
+    killed midway (Ctrl-C during the first run) leaves it, and every later process waits on it
+    forever. Under this lock no other process of ours is building, so a baton there is stale."""
+    from filelock import FileLock
+
+    with FileLock(str(Path(build_dir).with_suffix(".gscd-build.lock"))):
+        baton = Path(build_dir) / "lock"
+        if baton.exists():
+            baton.unlink()
+        yield
 
 
 def build_error() -> str | None:
