@@ -20,7 +20,7 @@ from typing import Sequence
 
 import numpy as np
 
-from gscd.change.voxels import pixel_index
+from gscd.change.voxels import depth_at_points
 
 
 @dataclass
@@ -203,12 +203,9 @@ def in_front_of_depth(points: np.ndarray, depths: Sequence[np.ndarray], Ks: np.n
     assert np.shape(Ks) == (V, 3, 3) and np.shape(w2cs) == (V, 4, 4), (V, np.shape(Ks), np.shape(w2cs))
     out = np.zeros(len(points), bool)
     for v in range(V):
-        d = np.asarray(depths[v], np.float64)
-        rows, cols, ok = pixel_index(points, Ks[v], w2cs[v], d.shape[1], d.shape[0])
-        z = points @ w2cs[v][2, :3] + w2cs[v][2, 3]
-        dv = d[rows, cols]
+        z, d, ok = depth_at_points(points, depths[v], Ks[v], w2cs[v])
         with np.errstate(invalid="ignore"):
-            out |= ok & np.isfinite(dv) & (z < (1.0 - rel_margin) * dv)
+            out |= ok & np.isfinite(d) & (z < (1.0 - rel_margin) * d)
     return out
 
 
@@ -263,11 +260,9 @@ def consistent_depths(depths: Sequence[np.ndarray], Ks: np.ndarray, w2cs: np.nda
             for s in range(V):
                 if s == r:
                     continue
-                ds = np.asarray(depths[s], np.float64)
-                rows, cols, ok = pixel_index(X, Ks[s], w2cs[s], ds.shape[1], ds.shape[0])
-                z = X @ w2cs[s][2, :3] + w2cs[s][2, 3]
+                z, ds, ok = depth_at_points(X, depths[s], Ks[s], w2cs[s])
                 with np.errstate(invalid="ignore"):
-                    agree |= ok & (np.abs(ds[rows, cols] - z) <= rel_tol * z)
+                    agree |= ok & (np.abs(ds - z) <= rel_tol * z)
             keep[has] = agree
         out.append(np.where(keep, d, np.nan))
     return out

@@ -145,11 +145,17 @@ def behind_surface(points: np.ndarray, depths, Ks: np.ndarray, w2cs: np.ndarray,
     assert np.shape(Ks) == (V, 3, 3) and np.shape(w2cs) == (V, 4, 4), (V, np.shape(Ks), np.shape(w2cs))
     out = np.zeros(len(points), bool)
     for v in range(V):
-        d = np.asarray(depths[v], np.float64)
-        rows, cols, ok = pixel_index(points, Ks[v], w2cs[v], d.shape[1], d.shape[0])
-        z = points @ w2cs[v][2, :3] + w2cs[v][2, 3]
-        out |= ok & (z > (1.0 + rel_margin) * d[rows, cols])
+        z, d, ok = depth_at_points(points, depths[v], Ks[v], w2cs[v])
+        out |= ok & (z > (1.0 + rel_margin) * d)
     return out
+
+
+def depth_at_points(points: np.ndarray, depth: np.ndarray, K: np.ndarray, w2c: np.ndarray):
+    """(M, 3) world points -> (z (M,) their z-depth in the view, d (M,) the map's depth at the
+    pixel each lands in, ok (M,) bool: in front of the camera and inside the map)."""
+    d = np.asarray(depth, np.float64)
+    rows, cols, ok = pixel_index(points, K, w2c, d.shape[1], d.shape[0])
+    return points @ w2c[2, :3] + w2c[2, 3], d[rows, cols], ok
 
 
 def pixel_index(points: np.ndarray, K: np.ndarray, w2c: np.ndarray, W: int, H: int, near: float = 1e-6):
