@@ -4,7 +4,8 @@ Moved and removed objects: the template cloud is projected into every pre-change
 box of its projection prompts the segmenter on the cached `embed_pre` embeddings; fused views
 vote a voxel grid (gscd.change.segment3d). Inserted objects: their move-in masks vote a grid
 over the scene box in the post-change detection views, cut where it lies behind the scene as
-it is without the moved and removed objects (their Gaussians left out of the depth render).
+it is without the moved and removed objects (their Gaussians left out of the depth render),
+and where a detection view's stereo depth of its capture sees through it (gscd.change.stereo).
 
 Outputs: ``grids`` arrays ``o<id>.grid`` (Nx, Ny, Nz) uint8 occupancy and ``o<id>.box`` (2, 3)
 float64 box corners (node 0 / node N-1; pre-change frame for moved/removed, post-change frame
@@ -268,6 +269,10 @@ def segment3d(ctx: Ctx, params: Segment3dStageParams, objects, templates, move_i
             ms = [per_view[v][j] for v, j in zip(views, midx)]
             depths = None if surface is None else [np.asarray(surface[v]) for v in views]
             imgs = [np.asarray(post_images[det_rows[v]]) for v in views]
+            for v, im, m in zip(views, imgs, ms):
+                if im.shape[:2] != m.shape or im.ndim != 3:
+                    raise InputError(f"ingest.post_images frame {det_rows[v]}: shape {im.shape}, but its move-in "
+                                     f"masks are {m.shape}; expected an (H, W, 3) image of the mask's size")
             results[k] = segment_inserted(ms, det.K[views], det.w2c[views], lo, hi, lib, depths, imgs)
 
     grids, gauss, rows = {}, {}, []
