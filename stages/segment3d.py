@@ -268,11 +268,13 @@ def segment3d(ctx: Ctx, params: Segment3dStageParams, objects, templates, move_i
             midx = np.asarray(move_in_groups[f"g{g}.mask_index"]).astype(int)
             ms = [per_view[v][j] for v, j in zip(views, midx)]
             depths = None if surface is None else [np.asarray(surface[v]) for v in views]
-            imgs = [np.asarray(post_images[det_rows[v]]) for v in views]
-            for v, im, m in zip(views, imgs, ms):
-                if im.shape[:2] != m.shape or im.ndim != 3:
-                    raise InputError(f"ingest.post_images frame {det_rows[v]}: shape {im.shape}, but its move-in "
-                                     f"masks are {m.shape}; expected an (H, W, 3) image of the mask's size")
+            imgs = None  # the captures are read only for the stereo carving
+            if params.inserted_stereo_margin is not None:
+                imgs = [np.asarray(post_images[det_rows[v]]) for v in views]
+                for v, im, m in zip(views, imgs, ms):
+                    if im.shape[:2] != m.shape or im.ndim != 3:
+                        raise InputError(f"ingest.post_images frame {det_rows[v]}: shape {im.shape}, but its move-in "
+                                         f"masks are {m.shape}; expected an (H, W, 3) image of the mask's size")
             results[k] = segment_inserted(ms, det.K[views], det.w2c[views], lo, hi, lib, depths, imgs)
 
     grids, gauss, rows = {}, {}, []
