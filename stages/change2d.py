@@ -41,10 +41,13 @@ class Change2dStageParams:
     """Gaussian blur kernel size as a fraction of the image width (int(frac W), forced odd)."""
     similarity_ceiling: float | None = None
     """If set, a changed pixel's similarity must also be below this (None = Otsu alone, as the authors)."""
-    color_cue: float | None = None
+    color_cue: float | None = 20.0
     """Also mark changed the pixels whose blurred colours differ by more than this (mean absolute
     RGB, 0-255; look-alike objects that trade places leave only outline rings in the embedding
-    cue). None = embedding cue alone (authors)."""
+    cue: swap seed 3 F1 0 -> 0.93). None = embedding cue alone (authors)."""
+    color_cue_normalize: bool = True
+    """Match the capture's exposure to the render's (per-channel gain and offset) before the
+    colour cue's difference (a capture under other exposure differs everywhere)."""
     min_area_frac: float = 0.01
     """Smallest contour and mask component area, as a fraction of H W."""
     box_expand: float = 0.0
@@ -92,6 +95,8 @@ def _check(p: Change2dStageParams) -> None:
         raise InputError(f"change2d.ransac_px: expected > 0, got {p.ransac_px}")
     if p.min_color_change is not None and not 0 <= p.min_color_change <= 255:
         raise InputError(f"change2d.min_color_change: expected in [0, 255] or None, got {p.min_color_change}")
+    if p.color_cue is not None and not 0 < p.color_cue <= 255:
+        raise InputError(f"change2d.color_cue: expected in (0, 255] or None, got {p.color_cue}")
     if not 0 < p.min_changed_fraction <= 1:
         raise InputError(f"change2d.min_changed_fraction: expected in (0, 1], got {p.min_changed_fraction}")
     if p.reprompt_rounds < 0:

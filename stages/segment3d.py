@@ -90,6 +90,10 @@ class Segment3dStageParams:
     plane-sweep stereo depth of its capture inside the move-in mask, by more than this fraction
     of that depth; gscd.change.stereo). The silhouettes leave wedges along the edges no view's
     outline passes. None = off (authors)."""
+    inserted_min_coverage: float | None = 0.8
+    """Inserted objects: no grid unless its silhouette covers at least this fraction of one of its
+    move-in masks (masks of different objects grouped together intersect in a phantom that
+    covers only parts of each). None = keep every grid (authors)."""
     stereo_planes: int = 64
     """Stereo: depth hypotheses per view over the hull's depth range."""
     stereo_window: int = 7
@@ -197,6 +201,8 @@ def segment3d(ctx: Ctx, params: Segment3dStageParams, objects, templates, move_i
         raise InputError(f"segment3d.relative_in_mask: {params.relative_in_mask}; expected in (0, 1] or None")
     if params.inserted_stereo_margin is not None and not 0 <= params.inserted_stereo_margin < 1:
         raise InputError(f"segment3d.inserted_stereo_margin: {params.inserted_stereo_margin}; expected in [0, 1) or None")
+    if params.inserted_min_coverage is not None and not 0 <= params.inserted_min_coverage <= 1:
+        raise InputError(f"segment3d.inserted_min_coverage: {params.inserted_min_coverage}; expected in [0, 1] or None")
     if params.stereo_window < 3 or params.stereo_window % 2 == 0:
         raise InputError(f"segment3d.stereo_window: {params.stereo_window}; expected an odd size >= 3")
     if params.stereo_planes < 2 or params.stereo_top_k < 1:

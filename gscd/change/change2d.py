@@ -52,7 +52,10 @@ class Change2dParams:
     blur kernel. Why: two look-alike objects that trade nearby places keep the embedding
     similarity high inside them (both are "a can there"), so the inverse-Otsu mask is only thin
     rings along the outlines that moved (swap seed 3); their colours did change. None = the
-    embedding cue alone (authors)."""
+    embedding cue alone (authors; the stage's default is 20)."""
+    color_cue_normalize: bool = True
+    """Match the capture's exposure to the render's (per-channel gain and offset, a robust fit)
+    before the colour cue's difference (`match_exposure`); False = raw colours."""
     min_area_frac: float = 0.01
     """Smallest contour (cv2.contourArea) and mask component area, as a fraction of H W."""
     box_expand: float = 0.0
@@ -258,11 +261,39 @@ def otsu_change_mask(sim: np.ndarray, valid: np.ndarray | None = None, ceiling: 
     return (sim < t) & valid, t
 
 
+def match_exposure(image: np.ndarray, reference: np.ndarray, valid: np.ndarray, keep: float = 0.8,
+                   max_gain: float = 2.0) -> np.ndarray:
+    """``image`` (uint8 (H, W, 3)) with a per-channel gain and offset fitted to ``reference`` over
+    the ``valid`` pixels (H, W) bool: least squares, refitted on the ``keep`` fraction of pixels
+    with the smallest residual so that the changed regions do not pull the fit. Why: a capture
+    taken with another exposure or white balance differs from the render everywhere, which a
+    colour-difference test would read as change. Gains outside [1 / max_gain, max_gain] and
+    fewer than 100 valid pixels leave the image as it is."""
+    out = image.astype(np.float32).copy()
+    if valid.sum() < 100:
+        return image
+    for c in range(3):
+        x, y = out[..., c][valid], reference[..., c][valid].astype(np.float32)
+        sel = np.ones(len(x), bool)
+        for _ in range(2):
+            A = np.stack([x[sel], np.ones(int(sel.sum()), np.float32)], 1)
+            (g, b), *_ = np.linalg.lstsq(A, y[sel], rcond=None)
+            r = np.abs(g * x + b - y)
+            sel = r <= np.quantile(r, keep)
+        if not 1.0 / max_gain <= g <= max_gain:
+            return image
+        out[..., c] = g * out[..., c] + b
+    return np.clip(out + 0.5, 0, 255).astype(np.uint8)
+
+
 def color_cue_mask(render_b: np.ndarray, warped_b: np.ndarray, valid: np.ndarray, threshold: float,
-                   close_px: int) -> np.ndarray:
+                   close_px: int, normalize: bool = True) -> np.ndarray:
     """(H, W) bool: pixels of ``valid`` where the blurred images (uint8 (H, W, 3) each) differ by
     at least ``threshold`` (mean absolute RGB difference, `changed_pixels`), closed by a
-    ``close_px`` square."""
+    ``close_px`` square; with ``normalize`` the capture's exposure is matched to the render's
+    first (`match_exposure`)."""
+    if normalize:
+        warped_b = match_exposure(warped_b, render_b, valid)
     cue = changed_pixels(render_b, warped_b, valid, threshold).astype(np.uint8)
     cue = cv2.morphologyEx(cue, cv2.MORPH_CLOSE, np.ones((close_px, close_px), np.uint8))
     return cue.astype(bool) & valid
@@ -327,7 +358,8 @@ def detect_changes(render_rgb: np.ndarray, capture_rgb: np.ndarray, segmenter, m
     sim = similarity_map(segmenter.dense_embedding(emb_rb, H, W), segmenter.dense_embedding(emb_cb, H, W))
     change, t = otsu_change_mask(sim, valid, p.similarity_ceiling)
     if p.color_cue is not None:
-        change |= color_cue_mask(render_b, warped_b, valid, p.color_cue, max(1, blur_kernel_size(W, p.blur_frac) // 3))
+        change |= color_cue_mask(render_b, warped_b, valid, p.color_cue, max(1, blur_kernel_size(W, p.blur_frac) // 3),
+                                 p.color_cue_normalize)
     boxes = contour_boxes(change, p.min_area_frac)
     if p.box_expand:
         boxes = expand_boxes(boxes, p.box_expand, H, W)

@@ -104,6 +104,13 @@ class Segment3DParams:
     passes, the hull keeps a wedge (demo: the inserted box's hull edges, 906 of 2,224 error
     pixels), and the textured captures show the object's surface behind it. None = off (authors;
     the stage's default is 0.02)."""
+    inserted_min_coverage: float | None = None
+    """Inserted objects: no grid unless its silhouette covers at least this fraction of one of
+    its move-in masks (`mask_coverage`). Why: the hull of one object's masks projects onto each
+    of them (0.97-1.0 of some mask on every inserted object of the demo and seeds 1-4); masks
+    of different objects grouped together intersect in a phantom that covers only parts of each
+    (swap seed 2 with the colour cue: 0.53, 0.36, 0.66), which projects beside the objects in
+    new views. None = keep every grid (authors; the stage's default is 0.8)."""
     stereo_planes: int = 64
     """Stereo: depth hypotheses per view over the hull's depth range (uniform in inverse depth)."""
     stereo_window: int = 7
@@ -340,7 +347,32 @@ def segment_inserted(
         from scipy.ndimage import binary_erosion
 
         grid = VoxelGrid(binary_erosion(grid.occupancy, iterations=params.inserted_erosion), grid.bbox_min, grid.bbox_max)
+    if params.inserted_min_coverage is not None:
+        cover = mask_coverage(grid, masks, Ks, w2cs)
+        if not len(cover) or cover.max() < params.inserted_min_coverage:
+            best = f"{cover.max():.2f}" if len(cover) else "none"
+            return Segment3DResult(None, np.arange(V), masks, None,
+                                   f"its masks are not of one object: the grid's silhouette covers at most {best} of one")
     return Segment3DResult(grid, np.arange(V), masks, None)
+
+
+def mask_coverage(grid: VoxelGrid, masks: Sequence[np.ndarray], Ks: np.ndarray, w2cs: np.ndarray,
+                  max_points: int = 4000) -> np.ndarray:
+    """(V,) fraction of each (H_v, W_v) bool mask's pixels that the grid's silhouette covers
+    (its surface nodes projected, each a square that closes the gaps between them; as
+    `gscd.change.pairing.silhouette`). 0 for an empty grid or mask."""
+    from gscd.change.pairing import footprint_radius, silhouette, surface_points
+
+    pts, n_surface = surface_points(grid.occupancy, grid.bbox_min, grid.spacing, max_points)
+    out = np.zeros(len(masks))
+    for v, m in enumerate(masks):
+        m = np.asarray(m, bool)
+        if len(pts) == 0 or not m.any():
+            continue
+        r = footprint_radius(pts, float(grid.spacing.max()), Ks[v], w2cs[v], len(pts), n_surface)
+        sil = silhouette(pts, Ks[v], w2cs[v], m.shape[0], m.shape[1], r)
+        out[v] = (sil & m).sum() / m.sum()
+    return out
 
 
 def carve_seen_through(grid: VoxelGrid, images: Sequence[np.ndarray], masks: Sequence[np.ndarray], Ks: np.ndarray,

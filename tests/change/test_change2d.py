@@ -63,6 +63,26 @@ def test_color_cue_marks_a_recoloured_patch_not_blur():
     assert not c2.color_cue_mask(rb, cb, valid, 20.0, 3)[:, 40:].any()
 
 
+def test_color_cue_ignores_another_exposure():
+    rng = np.random.default_rng(1)
+    render = rng.integers(40, 170, (60, 80, 3)).astype(np.uint8)
+    capture = render.copy()
+    capture[20:40, 30:50] = np.clip(render[20:40, 30:50].astype(int) + [60, -60, 60], 0, 255)
+    # The whole capture brighter and warmer (auto exposure / white balance): gain 1.3, offset +10 in red.
+    capture = np.clip(capture.astype(np.float32) * 1.3 + [10, 0, 0], 0, 255).astype(np.uint8)
+    rb, cb = c2.blur(render), c2.blur(capture)
+    valid = np.ones((60, 80), bool)
+    raw = c2.color_cue_mask(rb, cb, valid, 20.0, 1, normalize=False)
+    assert raw.mean() > 0.9  # without matching, everything looks changed
+    cue = c2.color_cue_mask(rb, cb, valid, 20.0, 1)
+    assert cue[24:36, 34:46].all() and cue.mean() < 0.15
+    matched = c2.match_exposure(cb, rb, valid)
+    assert np.abs(matched[:15].astype(int) - rb[:15]).mean() < 3.0  # 1.3x gain: within a few levels
+    # An implausible gain (a black capture) leaves the image as it is.
+    black = np.zeros_like(cb)
+    assert np.array_equal(c2.match_exposure(black, rb, valid), black)
+
+
 def test_contour_boxes_and_components():
     H, W = 100, 200
     m = np.zeros((H, W), bool)

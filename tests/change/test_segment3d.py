@@ -1,3 +1,5 @@
+from dataclasses import replace
+
 import numpy as np
 import pytest
 import torch
@@ -7,6 +9,7 @@ from gscd.change.segment3d import (
     Segment3DParams,
     gaussians_inside,
     grow_box,
+    mask_coverage,
     segment_inserted,
     segment_objects,
 )
@@ -209,6 +212,31 @@ def test_inserted_erosion_trims_the_hull_surface():
     assert outside(plain) > 0.1 * truth.sum()  # the hull overshoots the cube
     assert outside(eroded) < 0.8 * outside(plain)
     assert (eroded.occupancy & truth).sum() > 0.8 * truth.sum()
+
+
+def test_inserted_masks_of_no_one_object_give_no_grid():
+    """The hull of one object's masks covers each mask; masks that disagree (here alternate
+    halves of the cube's silhouette, as masks of different objects grouped together) intersect
+    in a phantom that covers only part of each, and with ``inserted_min_coverage`` it is dropped."""
+    Ks, w2cs = _views()
+    Ks, w2cs = Ks[[0, 3, 5, 8]], w2cs[[0, 3, 5, 8]]
+    box = (np.array([-1.0, -1, -1]), np.array([1.0, 1, 1]))
+    params = Segment3DParams(resolution=48, dilation=0, inserted_samples=100_000, seed=1, inserted_min_views=3,
+                             inserted_min_coverage=0.8)
+    whole = [box_mask(*CUBE, K, T, W, H) for K, T in zip(Ks, w2cs)]
+    res = segment_inserted(whole, Ks, w2cs, *box, params)
+    assert res.grid is not None and mask_coverage(res.grid, whole, Ks, w2cs).min() > 0.97
+    halves = []
+    for i, m in enumerate(whole):
+        cx = int(np.median(np.nonzero(m)[1]))
+        h = m.copy()
+        h[:, cx:] = False if i % 2 == 0 else h[:, cx:]
+        h[:, :cx] = h[:, :cx] if i % 2 == 0 else False
+        halves.append(h)
+    off = segment_inserted(halves, Ks, w2cs, *box, replace(params, inserted_min_coverage=None))
+    assert off.grid is not None and mask_coverage(off.grid, halves, Ks, w2cs).max() < 0.7
+    dropped = segment_inserted(halves, Ks, w2cs, *box, params)
+    assert dropped.grid is None and "not of one object" in dropped.reason
 
 
 def test_mask_ray_samples_lie_on_mask_rays_inside_the_box():
