@@ -269,9 +269,9 @@ def match_exposure(image: np.ndarray, reference: np.ndarray, valid: np.ndarray, 
     taken with another exposure or white balance differs from the render everywhere, which a
     colour-difference test would read as change. Gains outside [1 / max_gain, max_gain] and
     fewer than 100 valid pixels leave the image as it is."""
-    out = image.astype(np.float32).copy()
     if valid.sum() < 100:
         return image
+    out = image.astype(np.float32)
     for c in range(3):
         x, y = out[..., c][valid], reference[..., c][valid].astype(np.float32)
         sel = np.ones(len(x), bool)

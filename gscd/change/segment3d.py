@@ -348,11 +348,10 @@ def segment_inserted(
 
         grid = VoxelGrid(binary_erosion(grid.occupancy, iterations=params.inserted_erosion), grid.bbox_min, grid.bbox_max)
     if params.inserted_min_coverage is not None:
-        cover = mask_coverage(grid, masks, Ks, w2cs)
-        if not len(cover) or cover.max() < params.inserted_min_coverage:
-            best = f"{cover.max():.2f}" if len(cover) else "none"
+        best = float(mask_coverage(grid, masks, Ks, w2cs).max())  # V >= 1 here
+        if best < params.inserted_min_coverage:
             return Segment3DResult(None, np.arange(V), masks, None,
-                                   f"its masks are not of one object: the grid's silhouette covers at most {best} of one")
+                                   f"its masks are not of one object: the grid's silhouette covers at most {best:.2f} of one")
     return Segment3DResult(grid, np.arange(V), masks, None)
 
 

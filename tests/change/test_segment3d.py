@@ -230,8 +230,10 @@ def test_inserted_masks_of_no_one_object_give_no_grid():
     for i, m in enumerate(whole):
         cx = int(np.median(np.nonzero(m)[1]))
         h = m.copy()
-        h[:, cx:] = False if i % 2 == 0 else h[:, cx:]
-        h[:, :cx] = h[:, :cx] if i % 2 == 0 else False
+        if i % 2 == 0:
+            h[:, cx:] = False
+        else:
+            h[:, :cx] = False
         halves.append(h)
     off = segment_inserted(halves, Ks, w2cs, *box, replace(params, inserted_min_coverage=None))
     assert off.grid is not None and mask_coverage(off.grid, halves, Ks, w2cs).max() < 0.7
