@@ -52,6 +52,13 @@ class PairStageParams:
     becomes removed (its old place did change). False: moved objects keep their groups.
     Measured after the check: right PnP poses 0.31-0.45, wrong ones 0.89-1.01 (swap seeds 1 and
     4, multi_move seed 4, where a can sat at another can's new place, 31.7 deg / 786 mm off)."""
+    unexplained_take_inserted: bool = True
+    """... and such a moved object is itself tried on the inserted objects' groups, as a removed
+    object is; one that pairs takes that group and pose, and the group it held becomes an
+    inserted object (with no grid: segment3d has run). Why: between look-alike objects PnP can
+    hand a template the other object's place while its own new place is left as an inserted
+    object (swap seed 3: can_1's grid fits the inserted group at silhouette IoU 0.94 and ratio
+    0.45, its own at 0.99 / 0.84). False: unexplained moved objects only give their groups away."""
     yaw_steps: int = 24
     """Turns about the support-plane normal tried from scratch."""
     max_points: int = 4000
@@ -62,7 +69,7 @@ class PairStageParams:
 
 @stage(
     name="pair",
-    version="5",
+    version="6",
     params=PairStageParams,
     inputs={
         "objects": "classify.objects", "grids": "segment3d.grids", "gaussians": "segment3d.gaussians",
@@ -158,39 +165,48 @@ def pair(ctx: Ctx, params: PairStageParams, objects, grids, gaussians, move_in_g
         # Moved objects explained badly at both poses: their groups are offered like inserted ones.
         unexplained = [c[0] for c in checks if params.offer_unexplained and min(c[1], c[2]) > params.max_appearance_ratio]
         targets = inserted + unexplained
-        for kr in ctx.progress(removed if targets else [], total=len(removed) if targets else 0, desc="pair"):
-            for ki in targets:
+        # An unexplained moved object tries the inserted groups only (its own group is its bad fit).
+        takers = [k for k in unexplained if params.unexplained_take_inserted]
+        sources = [(kr, targets) for kr in removed] + [(km, inserted) for km in takers]
+        for kr, tried in ctx.progress(sources if targets else [], total=len(sources) if targets else 0, desc="pair"):
+            for ki in tried:
                 sc = scores(kr, objs[ki].move_in_group)
                 if sc is None:
                     continue
                 pts, sil, app, center = sc
                 dT, s, a = pg.best_pose(pts, center, sil, app, up, lib)
                 results.append(pg.PairResult(kr, ki, dT, s, a))
-                ctx.log(f"removed {ids[kr]} + {objs[ki].cls} {ids[ki]}'s group: silhouette IoU {s:.3f}, "
+                ctx.log(f"{objs[kr].cls} {ids[kr]} + {objs[ki].cls} {ids[ki]}'s group: silhouette IoU {s:.3f}, "
                         f"appearance ratio {a:.3f}")
         pg.greedy_pairs(results, lib)
     out = list(objs)
-    drop, demoted = set(), set()
-    for r in results:
-        if r.accepted:
-            o, i = objs[r.removed], objs[r.inserted]
-            out[r.removed] = ChangedObject("moved", r.dT, 0, sorted(set(o.views) | set(i.views)), o.template,
-                                           i.move_in_group, -1)
-            if i.cls == "inserted":
-                drop.add(r.inserted)
-                ctx.log(f"objects {ids[r.removed]} (removed) and {ids[r.inserted]} (inserted): one object, moved")
-            else:  # an unexplained moved object gives its group away; its old place did change
-                out[r.inserted] = ChangedObject("removed", np.eye(4), 0, i.views, i.template, -1, -1)
-                demoted.add(r.inserted)
-                ctx.log(f"object {ids[r.removed]} (removed) takes moved {ids[r.inserted]}'s group; "
-                        f"{ids[r.inserted]} becomes removed")
+    drop, demoted, extra = set(), set(), []
+    accepted = [r for r in results if r.accepted]
+    took = {r.removed for r in accepted}
+    for r in accepted:
+        o, i = objs[r.removed], objs[r.inserted]
+        out[r.removed] = ChangedObject("moved", r.dT, 0, sorted(set(o.views) | set(i.views)), o.template,
+                                       i.move_in_group, -1)
+        if o.cls == "moved":  # an unexplained moved object takes an inserted group
+            ctx.log(f"moved {ids[r.removed]} takes inserted {ids[r.inserted]}'s group")
+            if not any(q.inserted == r.removed for q in accepted):  # nobody took the group it held
+                extra.append(ChangedObject("inserted", np.eye(4), 0, o.views, -1, o.move_in_group, -1))
+        if i.cls == "inserted":
+            drop.add(r.inserted)
+            ctx.log(f"objects {ids[r.removed]} ({o.cls}) and {ids[r.inserted]} (inserted): one object, moved")
+        elif r.inserted not in took:  # an unexplained moved object gives its group away; its old place did change
+            out[r.inserted] = ChangedObject("removed", np.eye(4), 0, i.views, i.template, -1, -1)
+            demoted.add(r.inserted)
+            ctx.log(f"object {ids[r.removed]} (removed) takes moved {ids[r.inserted]}'s group; "
+                    f"{ids[r.inserted]} becomes removed")
     for km, _, _, _, better, dT in checks:
         if better and km not in demoted:
             o = objs[km]
             out[km] = ChangedObject("moved", dT, o.inliers, o.views, o.template, o.move_in_group, o.best_view)
     keep = [k for k in range(len(out)) if k not in drop]
-    table = objects_table([out[k] for k in keep])
-    table = table.set_column(0, "id", pa.array([ids[k] for k in keep], pa.int64()))
+    table = objects_table([out[k] for k in keep] + extra)
+    new_ids = list(range(max(ids, default=-1) + 1, max(ids, default=-1) + 1 + len(extra)))
+    table = table.set_column(0, "id", pa.array([ids[k] for k in keep] + new_ids, pa.int64()))
     pairs = pa.table({
         "removed": pa.array([ids[r.removed] for r in results], pa.int64()),
         "inserted": pa.array([ids[r.inserted] for r in results], pa.int64()),

@@ -247,3 +247,43 @@ def test_pair_stage_gives_an_unexplained_moved_objects_group_to_the_removed_obje
     assert e.rotation_deg < 4.0 and e.center_displacement < 0.02, e
     off_out = pair(_Ctx(), PairStageParams(offer_unexplained=False), **inputs)["objects"].to_pydict()
     assert off_out["class"] == ["moved", "removed"]
+
+
+def test_pair_stage_moves_an_unexplained_moved_object_to_the_inserted_group_that_fits():
+    # Box A's PnP pose put it on a differently coloured box C (group 0); A's true new place is an
+    # inserted object (group 1). A takes group 1 and its pose; group 0 stays an inserted object.
+    from stages.pair import PairStageParams, pair
+
+    inputs, dT_true = _inputs(same_object=True)
+    cams = CameraSet.from_table(inputs["post_cameras"])
+    g = Gaussians.from_arrays(inputs["model"])
+    floor = g.subset(np.arange(18 * 18))
+    box = _box_surface()
+    a_new = _gaussians(box @ dT_true[:3, :3].T + dT_true[:3, 3], 0.025, g.subset(np.arange(18 * 18, len(g))).sh[:, 0].numpy() * 0.2821 + 0.5)
+    p2 = np.array([0.15, -0.65, 0.0])
+    c_box = _gaussians(box + p2, 0.025, np.random.default_rng(5).uniform(0.0, 1.0, (len(box), 3)))
+    post_rgb, _ = _render(_cat(_cat(floor, a_new), c_box), cams.w2c, cams.K)
+    _, alpha_a = _render(a_new, cams.w2c[:3], cams.K[:3])
+    _, alpha_c = _render(c_box, cams.w2c[:3], cams.K[:3])
+    seen = [v for v in range(3) if (alpha_c[v] > 0.5).sum() > 20]
+    assert len(seen) >= 2  # C is in view of the detection cameras
+    inputs["post_images"] = np.round(post_rgb * 255).astype(np.uint8)
+    inputs["move_in"] = np.concatenate([(alpha_c[seen] > 0.5), (alpha_a > 0.5)]).astype(np.uint8)
+    inputs["masks"] = pa.table({"index": list(range(len(seen) + 3)), "view": seen + [0, 1, 2],
+                                "kind": ["move_in"] * (len(seen) + 3)})
+    inputs["move_in_groups"] = {"g0.views": np.array(seen), "g0.mask_index": np.zeros(len(seen), int),
+                                "g1.views": np.array([0, 1, 2]),
+                                "g1.mask_index": np.array([1 if v in seen else 0 for v in range(3)])}
+    wrong = np.eye(4)
+    wrong[:3, 3] = p2  # A placed on C
+    inputs["objects"] = objects_table([ChangedObject("moved", wrong, 12, seen, 0, 0, seen[0]),
+                                       ChangedObject("inserted", np.eye(4), 0, [0, 1, 2], -1, 1, -1)])
+    out = pair(_Ctx(), PairStageParams(), **inputs)
+    checks = out["pose_checks"].to_pydict()
+    assert min(checks["appearance_pnp"][0], checks["appearance_search"][0]) > 0.65  # A explains C badly
+    t = out["objects"].to_pydict()
+    assert t["class"] == ["moved", "inserted"] and t["move_in_group"] == [1, 0] and t["id"] == [0, 2]
+    e = _error(np.asarray(t["dT"][0]).reshape(4, 4), dT_true)
+    assert e.rotation_deg < 4.0 and e.center_displacement < 0.02, e
+    off = pair(_Ctx(), PairStageParams(unexplained_take_inserted=False), **inputs)["objects"].to_pydict()
+    assert off["class"] == ["moved", "inserted"] and off["move_in_group"] == [0, 1]
