@@ -13,7 +13,8 @@ such step (method notes step 6): ``enabled = false`` passes classify's table thr
 Each moved object's PnP pose change is checked the same way (``check_moved``): a fresh search
 from where PnP puts the object replaces it when it explains the captures clearly better. A
 moved object explained badly at both poses offers its move-in group to the removed objects
-(``offer_unexplained``), as an inserted object does.
+(``offer_unexplained``), as an inserted object does, and is itself tried on the inserted
+objects' groups (``unexplained_take_inserted``): one that fits takes that group and pose.
 
 Outputs: ``objects`` (the `gscd.objects` schema of `classify.objects`, ids kept), ``pairs`` (one
 row per pair tried), ``pose_checks`` (one row per moved object checked), ``stats``.
