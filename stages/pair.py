@@ -16,7 +16,8 @@ moved object explained badly at both poses offers its move-in group to the remov
 (``offer_unexplained``), as an inserted object does, and is itself tried on the inserted
 objects' groups (``unexplained_take_inserted``): one that fits takes that group and pose.
 
-Outputs: ``objects`` (the `gscd.objects` schema of `classify.objects`, ids kept), ``pairs`` (one
+Outputs: ``objects`` (the `gscd.objects` schema of `classify.objects`, ids kept; a group a
+moved object gave up is a new inserted row, with the next free id), ``pairs`` (one
 row per pair tried), ``pose_checks`` (one row per moved object checked), ``stats``.
 """
 
@@ -70,7 +71,7 @@ class PairStageParams:
 
 @stage(
     name="pair",
-    version="6",
+    version="7",
     params=PairStageParams,
     inputs={
         "objects": "classify.objects", "grids": "segment3d.grids", "gaussians": "segment3d.gaussians",
@@ -164,10 +165,11 @@ def pair(ctx: Ctx, params: PairStageParams, objects, grids, gaussians, move_in_g
                     + (" -> the search's pose" if better else ""))
 
         # Moved objects explained badly at both poses: their groups are offered like inserted ones.
-        unexplained = [c[0] for c in checks if params.offer_unexplained and min(c[1], c[2]) > params.max_appearance_ratio]
+        bad = [c[0] for c in checks if min(c[1], c[2]) > params.max_appearance_ratio]
+        unexplained = bad if params.offer_unexplained else []
         targets = inserted + unexplained
-        # An unexplained moved object tries the inserted groups only (its own group is its bad fit).
-        takers = [k for k in unexplained if params.unexplained_take_inserted]
+        # A badly explained moved object tries the inserted groups only (its own group is its bad fit).
+        takers = bad if params.unexplained_take_inserted else []
         sources = [(kr, targets) for kr in removed] + [(km, inserted) for km in takers]
         for kr, tried in ctx.progress(sources if targets else [], total=len(sources) if targets else 0, desc="pair"):
             for ki in tried:
@@ -183,18 +185,20 @@ def pair(ctx: Ctx, params: PairStageParams, objects, grids, gaussians, move_in_g
     out = list(objs)
     drop, demoted, extra = set(), set(), []
     accepted = [r for r in results if r.accepted]
-    took = {r.removed for r in accepted}
+    took = {r.removed for r in accepted}  # objects that took a group
+    took_by_others = {r.inserted for r in accepted}  # objects whose group was taken
     for r in accepted:
         o, i = objs[r.removed], objs[r.inserted]
         out[r.removed] = ChangedObject("moved", r.dT, 0, sorted(set(o.views) | set(i.views)), o.template,
                                        i.move_in_group, -1)
-        if o.cls == "moved":  # an unexplained moved object takes an inserted group
-            ctx.log(f"moved {ids[r.removed]} takes inserted {ids[r.inserted]}'s group")
-            if not any(q.inserted == r.removed for q in accepted):  # nobody took the group it held
-                extra.append(ChangedObject("inserted", np.eye(4), 0, o.views, -1, o.move_in_group, -1))
+        if o.cls == "moved" and r.removed not in took_by_others:  # the group it held stays an inserted object
+            g = o.move_in_group
+            extra.append(ChangedObject("inserted", np.eye(4), 0, [int(v) for v in move_in_groups[f"g{g}.views"]],
+                                       -1, g, -1))
         if i.cls == "inserted":
             drop.add(r.inserted)
-            ctx.log(f"objects {ids[r.removed]} ({o.cls}) and {ids[r.inserted]} (inserted): one object, moved")
+            ctx.log(f"objects {ids[r.removed]} ({o.cls}) and {ids[r.inserted]} (inserted): one object, moved"
+                    + (f"; group {o.move_in_group} stays an inserted object" if o.cls == "moved" else ""))
         elif r.inserted not in took:  # an unexplained moved object gives its group away; its old place did change
             out[r.inserted] = ChangedObject("removed", np.eye(4), 0, i.views, i.template, -1, -1)
             demoted.add(r.inserted)
@@ -226,7 +230,8 @@ def pair(ctx: Ctx, params: PairStageParams, objects, grids, gaussians, move_in_g
     })
     return {"objects": table, "pairs": pairs, "pose_checks": pose_checks,
             "stats": {"enabled": params.enabled, "tried": len(results), "accepted": int(sum(r.accepted for r in results)),
-                      "poses_replaced": int(sum(c[4] for c in checks)), "demoted": len(demoted)}}
+                      "poses_replaced": int(sum(c[4] for c in checks)), "demoted": len(demoted),
+                      "groups_given_up": len(extra)}}
 
 
 def _one_view_center(points, mask, K, w2c):

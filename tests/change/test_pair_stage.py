@@ -283,6 +283,7 @@ def test_pair_stage_moves_an_unexplained_moved_object_to_the_inserted_group_that
     assert min(checks["appearance_pnp"][0], checks["appearance_search"][0]) > 0.65  # A explains C badly
     t = out["objects"].to_pydict()
     assert t["class"] == ["moved", "inserted"] and t["move_in_group"] == [1, 0] and t["id"] == [0, 2]
+    assert t["views"][1] == seen and out["stats"]["groups_given_up"] == 1
     e = _error(np.asarray(t["dT"][0]).reshape(4, 4), dT_true)
     assert e.rotation_deg < 4.0 and e.center_displacement < 0.02, e
     off = pair(_Ctx(), PairStageParams(unexplained_take_inserted=False), **inputs)["objects"].to_pydict()
