@@ -23,6 +23,11 @@ class AssociateParams:
     """Embedding cosine similarity a geometric match must exceed (also groups move-in masks)."""
     min_view_fraction: float = 0.25
     """Templates seen in this fraction of detection views or fewer are dropped."""
+    hidden_fraction: float | None = 0.8
+    """A view where this fraction of a template's cloud falls inside its move-in masks does not
+    count in that fraction's views: a new object hides whether the old one left (mix seed 2: a
+    can moved from behind an inserted can shows its move-out in one view of four). None =
+    every detection view counts (authors)."""
     cloud_percentile: float = 98.0
     """Per-mask clouds keep points within this percentile of distance to their median."""
     depth_mad_k: float | None = 3.0
@@ -136,7 +141,7 @@ def geometric_groups(obs_in, ins, render_depth, render_alpha, cams, params: Asso
 
 @stage(
     name="associate",
-    version="6",
+    version="8",
     params=AssociateParams,
     inputs={
         "move_out": "change2d.move_out",
@@ -165,6 +170,8 @@ def associate(ctx: Ctx, params: AssociateParams, move_out, move_in, masks, rende
 
     if not 0.0 <= params.min_view_fraction < 1.0:
         raise InputError(f"associate.min_view_fraction: {params.min_view_fraction} must be in [0, 1)")
+    if params.hidden_fraction is not None and not 0.0 < params.hidden_fraction <= 1.0:
+        raise InputError(f"associate.hidden_fraction: {params.hidden_fraction} must be in (0, 1] or None")
     if not -1.0 <= params.min_similarity <= 1.0:
         raise InputError(f"associate.min_similarity: {params.min_similarity} must be in [-1, 1]")
     n = len(render_depth)
@@ -218,7 +225,10 @@ def associate(ctx: Ctx, params: AssociateParams, move_out, move_in, masks, rende
             row = [move_in_observation(v, j, m, emb, f.keypoints, f.descriptors, lib) for j, m in enumerate(ins[v])]
         obs_in.append(row)
 
-    kept, every = associate_move_out(obs_out, lib)
+    kept, every = associate_move_out(obs_out, lib, [(ins[v], cams.K[v], cams.w2c[v]) for v in range(n)])
+    for t in kept:
+        if len(t.views) <= params.min_view_fraction * n:
+            ctx.log(f"template seen in views {t.views} only kept: move-in masks cover its place in the others")
     n_geometric = 0
     if params.move_in_grouping == "geometry":
         groups = geometric_groups(obs_in, ins, render_depth, render_alpha, cams, params)

@@ -50,6 +50,12 @@ class AssociationParams:
     """A geometric match is accepted only if the embedding cosine similarity exceeds this."""
     min_view_fraction: float = 0.25
     """Templates seen in this fraction of the detection views or fewer are dropped."""
+    hidden_fraction: float | None = None
+    """A detection view where at least this fraction of a template's cloud (of its points that
+    land in the image) falls inside that view's move-in masks does not count in the views
+    ``min_view_fraction`` divides: something new stands in front of the object's old place
+    there, so the capture cannot show whether it left (`hidden_views`). None = every detection
+    view counts (authors)."""
     cloud_percentile: float = 98.0
     """Per-mask clouds keep points within this percentile of distance to their median."""
     depth_mad_k: float | None = 3.0
@@ -285,19 +291,65 @@ def reprojection_cost(template: Template, obs: MaskObservation, n_max: int) -> f
     return 1.0 - float(np.mean(parts)) if parts else 1.0
 
 
-def keep_frequent(templates: list[Template], n_views: int, min_view_fraction: float) -> list[int]:
-    """Indices of templates seen in more than ``min_view_fraction * n_views`` distinct views."""
-    return [i for i, t in enumerate(templates) if len(t.views) > min_view_fraction * n_views]
+def keep_frequent(templates: list[Template], n_views: int, min_view_fraction: float,
+                  hidden: list[list[int]] | None = None) -> list[int]:
+    """Indices of templates seen in more than ``min_view_fraction`` of the distinct views that
+    could show them: ``n_views`` less the views ``hidden[i]`` (None: none) where template i is
+    hidden."""
+    hidden = hidden or [[] for _ in templates]
+    return [i for i, t in enumerate(templates) if len(t.views) > min_view_fraction * (n_views - len(hidden[i]))]
+
+
+def hidden_views(template: Template, move_in: list[tuple[np.ndarray, np.ndarray, np.ndarray]], min_hidden: float,
+                 n_max: int = 20000, min_points: int = 20) -> list[int]:
+    """Detection views, other than the template's own, whose move-in masks cover its old place.
+
+    Args:
+        template: a move-out template (its ``cloud`` in world coordinates).
+        move_in: per detection view, (masks (L, H, W) bool, K (3, 3), w2c (4, 4)).
+        min_hidden: fraction of the cloud's in-image points that must fall inside the union of
+            a view's move-in masks for it to be covered there.
+    Returns:
+        Sorted view indices; none unless one of the template's own views shows its place
+        uncovered. Why: an object that left from behind where a new object now stands shows as
+        a move-out mask only in the views that see past the newcomer (mix seed 2: a can moved
+        away from behind an inserted can, its move-out in one view of four); in the others it
+        cannot be told from an unchanged object hidden behind it, so they neither confirm nor
+        deny it. A move-out mask covered by a move-in mask in its own view too is more likely
+        what the newcomer hides there (insert_only seed 4: a patch of table behind an inserted
+        box), and keeps the plain rule.
+    """
+    pts = _strided(template.cloud, n_max)
+    if len(pts) == 0:
+        return []
+    own = set(template.views)
+    covered = {}
+    for v, (masks, K, w2c) in enumerate(move_in):
+        masks = np.asarray(masks, bool)
+        if masks.ndim != 3 or not len(masks):
+            covered[v] = False
+            continue
+        H, W = masks.shape[1:]
+        rows, cols, ok = pixel_index(pts, K, w2c, W, H)
+        if ok.sum() < min_points:
+            covered[v] = False
+            continue
+        covered[v] = bool(masks.any(0)[rows[ok], cols[ok]].mean() >= min_hidden)
+    if all(covered.get(v, False) for v in own):
+        return []
+    return [v for v in range(len(move_in)) if v not in own and covered[v]]
 
 
 def associate_move_out(
-    observations: list[list[MaskObservation]], params: AssociationParams
+    observations: list[list[MaskObservation]], params: AssociationParams,
+    move_in: list[tuple[np.ndarray, np.ndarray, np.ndarray]] | None = None,
 ) -> tuple[list[Template], list[Template]]:
     """Associate move-out masks across views into object templates.
 
     observations: per detection view (in order), that view's move-out observations (may be
-    empty). Returns (kept templates, all templates before the visibility filter). With a single
-    view every mask is its own template and is kept.
+    empty). move_in: per detection view (move-in masks (L, H, W), K, w2c), used with
+    ``params.hidden_fraction`` (`hidden_views`). Returns (kept templates, all templates before
+    the visibility filter). With a single view every mask is its own template and is kept.
     """
     n_views = len(observations)
     if n_views == 0:
@@ -318,7 +370,12 @@ def associate_move_out(
             ).reshape(len(templates), len(obs))
             null_cost = np.array([cloud_diameter(c) for c in clouds])
         _assign_view(templates, obs, cost, null_cost, params.min_similarity)
-    kept = keep_frequent(templates, n_views, params.min_view_fraction)
+    hidden = None
+    if params.hidden_fraction is not None and move_in is not None:
+        if len(move_in) != n_views:
+            raise ValueError(f"associate_move_out: move-in masks of {len(move_in)} views for {n_views} views")
+        hidden = [hidden_views(t, move_in, params.hidden_fraction, params.max_cloud_points) for t in templates]
+    kept = keep_frequent(templates, n_views, params.min_view_fraction, hidden)
     return [templates[i] for i in kept], templates
 
 

@@ -247,3 +247,44 @@ def test_reprojection_cost_new_object_and_no_evidence():
     assert sorted((tuple(tt.views), len(tt.observations)) for tt in every) == [((0, 1), 2), ((1,), 1)]
     with pytest.raises(ValueError, match="no mask/camera"):
         mask_overlap(a0.cloud, MaskObservation(0, 0, emb(0), np.zeros((0, 2)), np.zeros((0, C))))
+
+
+def _masks_over(points, K, w2c, H, W, cover=True):
+    """(1, H, W) move-in mask: the pixels ``points`` land in, grown by 2 px (empty if not cover)."""
+    from scipy.ndimage import binary_dilation
+
+    from gscd.change.voxels import pixel_index
+
+    m = np.zeros((H, W), bool)
+    if cover:
+        r, c, ok = pixel_index(points, K, w2c, W, H)
+        m[r[ok], c[ok]] = True
+        m = binary_dilation(m, iterations=2)
+    return m[None]
+
+
+def test_views_where_move_in_masks_cover_a_template_do_not_count():
+    from gscd.cameras import look_at_w2c
+    from gscd.change.associate import hidden_views
+
+    H, W = 60, 80
+    K = make_K(70.0, 70.0, 40.0, 30.0)
+    spurious = [0.5, 1.0, 0.0]
+    w2cs = [look_at_w2c([0.5 + 2 * np.cos(a), 1.0 + 2 * np.sin(a), 1.0], spurious) for a in (-2.0, -1.5, -1.0, -0.5)]
+    views = two_objects_views()  # view 3's template (seen there alone) is 1 view of 4: dropped
+    cloud = views[3][0].cloud
+    params = AssociationParams(cloud_distance="min_nn", hidden_fraction=0.8)
+    # Move-in masks over its place in views 0-2: a new object stands in front of it there.
+    move_in = [(_masks_over(cloud, K, w, H, W, v < 3), K, w) for v, w in enumerate(w2cs)]
+    kept, every = associate_move_out(views, params, move_in)
+    assert hidden_views(every[2], move_in, 0.8) == [0, 1, 2]
+    assert len(kept) == 3 and kept[2].views == [3]
+    # Masks elsewhere (or none) leave every view able to show it: dropped as before.
+    off = [(_masks_over(cloud + [0.3, 0, 0], K, w, H, W), K, w) for w in w2cs]
+    assert hidden_views(every[2], off, 0.8) == []
+    assert len(associate_move_out(views, params, off)[0]) == 2
+    assert len(associate_move_out(views, CLOUD, move_in)[0]) == 2  # hidden_fraction None: authors' rule
+    # Covered in its own view too: what a new object hides there (e.g. the table behind it).
+    everywhere = [(_masks_over(cloud, K, w, H, W), K, w) for w in w2cs]
+    assert hidden_views(every[2], everywhere, 0.8) == []
+    assert len(associate_move_out(views, params, everywhere)[0]) == 2
