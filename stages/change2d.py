@@ -78,7 +78,7 @@ class Change2dStageParams:
     """Point prompts: keep a candidate mask only above this predicted IoU."""
     point_inside_change: float = 0.8
     """Point prompts: ... and with at least this fraction inside the (grown) change mask."""
-    point_min_area_frac: float = 0.005
+    point_min_area_frac: float = 0.004
     """Point prompts: smallest kept mask, as a fraction of H W."""
     point_refinements: int = 2
     """Point prompts: background points added where a candidate merged unchanged pixels."""

@@ -71,7 +71,7 @@ class PairStageParams:
 
 @stage(
     name="pair",
-    version="7",
+    version="10",
     params=PairStageParams,
     inputs={
         "objects": "classify.objects", "grids": "segment3d.grids", "gaussians": "segment3d.gaussians",

@@ -94,6 +94,10 @@ class Segment3dStageParams:
     """Inserted objects: no grid unless its silhouette covers at least this fraction of one of its
     move-in masks (masks of different objects grouped together intersect in a phantom that
     covers only parts of each). None = keep every grid (authors)."""
+    inserted_median_coverage: float | None = 0.6
+    """... and at least this fraction of half of them (the median): a phantom where two views'
+    cones of one object cross a third view's mask of another covers that mask whole and little
+    of the others. None = off (authors)."""
     stereo_planes: int = 64
     """Stereo: depth hypotheses per view over the hull's depth range."""
     stereo_window: int = 7
@@ -162,7 +166,7 @@ def depth_without(model, drop: np.ndarray, cams, backend: str, depth_max_scale: 
 
 @stage(
     name="segment3d",
-    version="9",
+    version="10",
     params=Segment3dStageParams,
     inputs={
         "objects": "classify.objects", "templates": "associate.templates",
@@ -203,6 +207,8 @@ def segment3d(ctx: Ctx, params: Segment3dStageParams, objects, templates, move_i
         raise InputError(f"segment3d.inserted_stereo_margin: {params.inserted_stereo_margin}; expected in [0, 1) or None")
     if params.inserted_min_coverage is not None and not 0 <= params.inserted_min_coverage <= 1:
         raise InputError(f"segment3d.inserted_min_coverage: {params.inserted_min_coverage}; expected in [0, 1] or None")
+    if params.inserted_median_coverage is not None and not 0 <= params.inserted_median_coverage <= 1:
+        raise InputError(f"segment3d.inserted_median_coverage: {params.inserted_median_coverage}; expected in [0, 1] or None")
     if params.stereo_window < 3 or params.stereo_window % 2 == 0:
         raise InputError(f"segment3d.stereo_window: {params.stereo_window}; expected an odd size >= 3")
     if params.stereo_planes < 2 or params.stereo_top_k < 1:

@@ -104,10 +104,12 @@ class Change2dParams:
     """A point-prompted candidate is kept only above this predicted IoU. Points score lower than
     boxes (SAM's automatic mask generator keeps single points above 0.88), and lower again with
     a background point added; the inside-change and colour tests do the filtering."""
-    point_min_area_frac: float = 0.005
+    point_min_area_frac: float = 0.004
     """Smallest point-prompted mask (and part of one), as a fraction of H W. Why lower than
     ``min_area_frac``: that bound rejects the contours of noise, while a point mask is a whole
-    object that passed the colour test, and the far objects of a 320x240 view cover 0.5-1 %."""
+    object that passed the colour test, and the far objects of a 320x240 view cover 0.45-1 %
+    (mix seed 2: a moved can 350 pixels in one view, 0.46 %; at 0.005 it lost the view's mask,
+    and the can's new place its group)."""
     point_inside_change: float = 0.8
     """... and only with at least this fraction of it inside the change mask grown by the blur
     kernel (a point on a changed object's neighbour returns the neighbour, or the table)."""

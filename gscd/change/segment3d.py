@@ -111,6 +111,13 @@ class Segment3DParams:
     of different objects grouped together intersect in a phantom that covers only parts of each
     (swap seed 2 with the colour cue: 0.53, 0.36, 0.66), which projects beside the objects in
     new views. None = keep every grid (authors; the stage's default is 0.8)."""
+    inserted_median_coverage: float | None = None
+    """... and the median of those fractions over its masks must reach this. Why: where the
+    cones of one object's masks in two views cross a third view's mask of another object, the
+    phantom covers that mask whole and little of the others (swap seed 4: 0.30, 0.97, 0.34),
+    while one object's hull covers most of its masks (median 0.95-1.0 over every inserted object
+    of seeds 1-4; single masks as low as 0.26 where the object is half hidden). None = off (the
+    stage's default is 0.6)."""
     stereo_planes: int = 64
     """Stereo: depth hypotheses per view over the hull's depth range (uniform in inverse depth)."""
     stereo_window: int = 7
@@ -347,11 +354,16 @@ def segment_inserted(
         from scipy.ndimage import binary_erosion
 
         grid = VoxelGrid(binary_erosion(grid.occupancy, iterations=params.inserted_erosion), grid.bbox_min, grid.bbox_max)
-    if params.inserted_min_coverage is not None:
-        best = float(mask_coverage(grid, masks, Ks, w2cs).max())  # V >= 1 here
-        if best < params.inserted_min_coverage:
+    if params.inserted_min_coverage is not None or params.inserted_median_coverage is not None:
+        cover = mask_coverage(grid, masks, Ks, w2cs)  # V >= 1 here
+        best, median = float(cover.max()), float(np.median(cover))
+        if params.inserted_min_coverage is not None and best < params.inserted_min_coverage:
             return Segment3DResult(None, np.arange(V), masks, None,
                                    f"its masks are not of one object: the grid's silhouette covers at most {best:.2f} of one")
+        if params.inserted_median_coverage is not None and median < params.inserted_median_coverage:
+            return Segment3DResult(None, np.arange(V), masks, None,
+                                   f"its masks are not of one object: the grid's silhouette covers "
+                                   f"{', '.join(f'{c:.2f}' for c in cover)} of them (median {median:.2f})")
     return Segment3DResult(grid, np.arange(V), masks, None)
 
 

@@ -300,3 +300,27 @@ def test_a_template_spilling_past_its_object_still_gets_a_grid():
     (off,) = segment_objects([cloud], Ks, w2cs, np.tile([W, H], (V, 1)), segment_fn,
                              Segment3DParams(resolution=48, dilation=0, relative_in_mask=None))
     assert off.grid is None
+
+
+def test_inserted_phantom_covering_one_mask_only_gives_no_grid():
+    """Two views' masks of one object and a third view's mask of a smaller object seen across
+    it: the hull is where the third cone crosses the first two, covers that mask whole and
+    little of the others; with ``inserted_median_coverage`` it is dropped."""
+    Ks, w2cs = _views()
+    Ks, w2cs = Ks[[0, 3, 5]], w2cs[[0, 3, 5]]
+    box = (np.array([-1.0, -1, -1]), np.array([1.0, 1, 1]))
+    params = Segment3DParams(resolution=48, dilation=0, inserted_samples=100_000, seed=1, inserted_min_views=3,
+                             inserted_min_coverage=0.8, inserted_median_coverage=0.6)
+    whole = [box_mask(*CUBE, K, T, W, H) for K, T in zip(Ks, w2cs)]
+    res = segment_inserted(whole, Ks, w2cs, *box, params)
+    assert res.grid is not None and np.median(mask_coverage(res.grid, whole, Ks, w2cs)) > 0.95
+    ys, xs = np.nonzero(whole[2])
+    cy, cx, r = int(np.median(ys)), int(np.median(xs)), max(2, (xs.max() - xs.min()) // 6)
+    patch = np.zeros_like(whole[2])
+    patch[cy - r:cy + r, cx - r:cx + r] = True
+    masks = whole[:2] + [patch]
+    off = segment_inserted(masks, Ks, w2cs, *box, replace(params, inserted_median_coverage=None))
+    cover = mask_coverage(off.grid, masks, Ks, w2cs)
+    assert off.grid is not None and cover.max() > 0.8 and np.median(cover) < 0.6, cover
+    dropped = segment_inserted(masks, Ks, w2cs, *box, params)
+    assert dropped.grid is None and "median" in dropped.reason
