@@ -61,6 +61,13 @@ class PairStageParams:
     hand a template the other object's place while its own new place is left as an inserted
     object (swap seed 3: can_1's grid fits the inserted group at silhouette IoU 0.94 and ratio
     0.45, its own at 0.99 / 0.84). False: unexplained moved objects only give their groups away."""
+    drop_maskless_inserted: bool = True
+    """Leave out of the table the inserted objects segment3d gave no 3D mask (their masks are not
+    of one object, or no sampled point agrees with them) that pair with nothing, and the group a
+    moved object gives up when another object holds that group too. Why: such a row has no place
+    to project or export; every one in seeds 1-4 was a phantom or a duplicate (swap seed 4: a
+    phantom and can_2's own group, counted as two false objects). `stats` lists them. False:
+    they stay, as classify (and the give-up) made them."""
     yaw_steps: int = 24
     """Turns about the support-plane normal tried from scratch."""
     max_points: int = 4000
@@ -71,7 +78,7 @@ class PairStageParams:
 
 @stage(
     name="pair",
-    version="10",
+    version="11",
     params=PairStageParams,
     inputs={
         "objects": "classify.objects", "grids": "segment3d.grids", "gaussians": "segment3d.gaussians",
@@ -208,6 +215,21 @@ def pair(ctx: Ctx, params: PairStageParams, objects, grids, gaussians, move_in_g
         if better and km not in demoted:
             o = objs[km]
             out[km] = ChangedObject("moved", dT, o.inliers, o.views, o.template, o.move_in_group, o.best_view)
+    maskless = []
+    if params.enabled and params.drop_maskless_inserted:
+        from stages.segment3d import read_grids
+
+        has_mask = {i for i, g in read_grids(grids, ids).items() if g.occupancy.any()}
+        for k, o in enumerate(out):
+            if k not in drop and o.cls == "inserted" and ids[k] not in has_mask:
+                drop.add(k)
+                maskless.append(ids[k])
+                ctx.log(f"inserted object {ids[k]} has no 3D mask (segment3d.objects says why): left out")
+        held = {out[k].move_in_group for k in range(len(out)) if k not in drop}
+        for e in extra:
+            if e.move_in_group in held:
+                ctx.log(f"group {e.move_in_group}, given up, is held by another object: no inserted row for it")
+        extra = [e for e in extra if e.move_in_group not in held]
     keep = [k for k in range(len(out)) if k not in drop]
     table = objects_table([out[k] for k in keep] + extra)
     new_ids = list(range(max(ids, default=-1) + 1, max(ids, default=-1) + 1 + len(extra)))
@@ -231,7 +253,8 @@ def pair(ctx: Ctx, params: PairStageParams, objects, grids, gaussians, move_in_g
     return {"objects": table, "pairs": pairs, "pose_checks": pose_checks,
             "stats": {"enabled": params.enabled, "tried": len(results), "accepted": int(sum(r.accepted for r in results)),
                       "poses_replaced": int(sum(c[4] for c in checks)), "demoted": len(demoted),
-                      "groups_given_up": len(extra)}}
+                      "groups_given_up": len(extra),
+                      "inserted_without_mask": maskless}}
 
 
 def _one_view_center(points, mask, K, w2c):

@@ -6,7 +6,7 @@ import pyarrow as pa
 import pytest
 import torch
 
-from cd2_geometry import look_at_w2c, orbit_cameras
+from cd2_geometry import box_corners, look_at_w2c, orbit_cameras
 from gscd.cameras import CameraSet, make_K
 from gscd.change.classify import ChangedObject, objects_table
 from gscd.change.metrics import pose_error
@@ -90,6 +90,13 @@ def _inputs(same_object=True):
     blo, bhi = expand_box(LO, HI, 1.8)
     nodes = grid_nodes(blo, bhi, 30)
     grids = {"o0.grid": np.all((nodes >= LO) & (nodes <= HI), -1).astype(np.uint8), "o0.box": np.stack([blo, bhi])}
+    # The inserted object's hull: the box around the moved box (segment3d gives inserted objects
+    # a grid in the post-change frame).
+    moved_c = box_corners(LO, HI) @ dT[:3, :3].T + dT[:3, 3]
+    nlo, nhi = expand_box(moved_c.min(0), moved_c.max(0), 1.8)
+    nn = grid_nodes(nlo, nhi, 30)
+    grids["o1.grid"] = np.all((nn >= moved_c.min(0)) & (nn <= moved_c.max(0)), -1).astype(np.uint8)
+    grids["o1.box"] = np.stack([nlo, nhi])
     pre_K, pre_w2c = orbit_cameras(8, 1.8, [1.0], W=W, H=H)
     pre = CameraSet([f"rgb/{i}.png" for i in range(8)], [W] * 8, [H] * 8, list(pre_K), list(pre_w2c), [True] * 8)
     points = pa.table({"x": floor[:, 0], "y": floor[:, 1], "z": floor[:, 2]})
@@ -288,3 +295,26 @@ def test_pair_stage_moves_an_unexplained_moved_object_to_the_inserted_group_that
     assert e.rotation_deg < 4.0 and e.center_displacement < 0.02, e
     off = pair(_Ctx(), PairStageParams(unexplained_take_inserted=False), **inputs)["objects"].to_pydict()
     assert off["class"] == ["moved", "inserted"] and off["move_in_group"] == [0, 1]
+    # Another object holding group 0 too: the group A gives up gets no second row.
+    inputs["objects"] = objects_table([ChangedObject("moved", wrong, 12, seen, 0, 0, seen[0]),
+                                       ChangedObject("inserted", np.eye(4), 0, [0, 1, 2], -1, 1, -1),
+                                       ChangedObject("inserted", np.eye(4), 0, seen, -1, 0, -1)])
+    inputs["grids"]["o2.grid"], inputs["grids"]["o2.box"] = inputs["grids"]["o1.grid"], inputs["grids"]["o1.box"]
+    out = pair(_Ctx(), PairStageParams(), **inputs)
+    t = out["objects"].to_pydict()
+    assert t["class"] == ["moved", "inserted"] and t["move_in_group"] == [1, 0] and t["id"] == [0, 2]
+    assert out["stats"]["groups_given_up"] == 0
+
+
+def test_pair_stage_leaves_out_inserted_objects_without_a_3d_mask():
+    # The removed box (another colour) pairs with nothing; the inserted object's grid is empty
+    # (segment3d found its masks not of one object): it is left out unless switched on.
+    from stages.pair import PairStageParams, pair
+
+    inputs, _ = _inputs(same_object=False)
+    inputs["grids"]["o1.grid"] = np.zeros_like(inputs["grids"]["o1.grid"])
+    out = pair(_Ctx(), PairStageParams(), **inputs)
+    t = out["objects"].to_pydict()
+    assert t["class"] == ["removed"] and t["id"] == [0] and out["stats"]["inserted_without_mask"] == [1]
+    kept = pair(_Ctx(), PairStageParams(drop_maskless_inserted=False), **inputs)["objects"].to_pydict()
+    assert kept["class"] == ["removed", "inserted"]
