@@ -61,6 +61,14 @@ class PairStageParams:
     hand a template the other object's place while its own new place is left as an inserted
     object (swap seed 3: can_1's grid fits the inserted group at silhouette IoU 0.94 and ratio
     0.45, its own at 0.99 / 0.84). False: unexplained moved objects only give their groups away."""
+    restart_fitting_silhouettes: bool = True
+    """When a pair's silhouettes fit (median IoU >= `min_silhouette_iou`) but its appearance does
+    not, search again from the masks' centre with each view left out in turn (groups of three
+    or more views) and keep the best. Why: the silhouette score is piecewise constant in the
+    translation and its descent stops where no step changes a pixel, so a start biased by one
+    view's mask that merges two objects can end beside the right pose (swap seed 1: box_2 on its
+    true new place at IoU 0.54 / ratio 0.83 from all masks' centre, 0.91 / 0.45 with the merged
+    view left out). Costs a search per view only on such pairs (none on the demo)."""
     drop_maskless_inserted: bool = True
     """Leave out of the table the inserted objects segment3d gave no 3D mask (their masks are not
     of one object, or no sampled point agrees with them) that pair with nothing, and the group a
@@ -78,7 +86,7 @@ class PairStageParams:
 
 @stage(
     name="pair",
-    version="11",
+    version="12",
     params=PairStageParams,
     inputs={
         "objects": "classify.objects", "grids": "segment3d.grids", "gaussians": "segment3d.gaussians",
@@ -132,8 +140,9 @@ def pair(ctx: Ctx, params: PairStageParams, objects, grids, gaussians, move_in_g
         surfaces: dict[int, tuple] = {}
 
         def scores(k_obj, group):
-            """(points, silhouette score, appearance score, move-in masks' centre) of object row
-            k_obj against move-in group ``group``; None when there is nothing to compare."""
+            """(points, silhouette score, appearance score, move-in masks' centre, a function
+            giving the centres with each view left out) of object row k_obj against move-in
+            group ``group``; None when there is nothing to compare."""
             g = gr.get(ids[k_obj])
             if g is None:
                 return None
@@ -154,13 +163,24 @@ def pair(ctx: Ctx, params: PairStageParams, objects, grids, gaussians, move_in_g
             except ValueError:
                 return None
             app = scene.appearance(ids[k_obj], np.asarray(gaussians[f"o{ids[k_obj]}"], np.int64), views, ms)
-            return pts, pg.SilhouetteScore(pts, Ks, w2cs, ms, radii), app, center
+            def other_centers():
+                """Ray centres of the masks with each view left out (three or more views)."""
+                out = []
+                for v in range(len(views) if len(views) >= 3 else 0):
+                    keep = [j for j in range(len(views)) if j != v]
+                    try:
+                        out.append(pg.ray_center(ms[keep], Ks[keep], w2cs[keep]))
+                    except ValueError:
+                        pass
+                return out
+
+            return pts, pg.SilhouetteScore(pts, Ks, w2cs, ms, radii), app, center, other_centers
 
         for km in (moved if params.check_moved else []):
             sc = scores(km, objs[km].move_in_group)
             if sc is None:
                 continue
-            pts, sil, app, _ = sc
+            pts, sil, app = sc[:3]
             dT0 = objs[km].dT
             a0 = app(dT0)
             # Search from where the PnP pose puts the object.
@@ -183,8 +203,13 @@ def pair(ctx: Ctx, params: PairStageParams, objects, grids, gaussians, move_in_g
                 sc = scores(kr, objs[ki].move_in_group)
                 if sc is None:
                     continue
-                pts, sil, app, center = sc
+                pts, sil, app, center, other_centers = sc
                 dT, s, a = pg.best_pose(pts, center, sil, app, up, lib)
+                if params.restart_fitting_silhouettes and s >= lib.min_silhouette_iou and a > lib.max_appearance_ratio:
+                    for c2 in other_centers():
+                        dT2, s2, a2 = pg.best_pose(pts, c2, sil, app, up, lib)
+                        if s2 >= lib.min_silhouette_iou and a2 < a:
+                            dT, s, a = dT2, s2, a2
                 results.append(pg.PairResult(kr, ki, dT, s, a))
                 ctx.log(f"{objs[kr].cls} {ids[kr]} + {objs[ki].cls} {ids[ki]}'s group: silhouette IoU {s:.3f}, "
                         f"appearance ratio {a:.3f}")

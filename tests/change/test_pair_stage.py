@@ -318,3 +318,29 @@ def test_pair_stage_leaves_out_inserted_objects_without_a_3d_mask():
     assert t["class"] == ["removed"] and t["id"] == [0] and out["stats"]["inserted_without_mask"] == [1]
     kept = pair(_Ctx(), PairStageParams(drop_maskless_inserted=False), **inputs)["objects"].to_pydict()
     assert kept["class"] == ["removed", "inserted"]
+
+
+@pytest.mark.parametrize("restart", [True, False])
+def test_pair_stage_searches_again_when_silhouettes_fit_but_appearance_does_not(restart, monkeypatch):
+    # The first search (from all masks' centre) ends with fitting silhouettes and a bad ratio,
+    # as where a merged mask biased its start; the searches from the centres with one view left
+    # out find the pose. Only with the restart is the pair accepted.
+    from gscd.change import pairing as pg
+    from stages.pair import PairStageParams, pair
+
+    inputs, dT_true = _inputs(same_object=True)
+    starts = []
+
+    def fake_best_pose(points, center, sil, app, up, params):
+        starts.append(np.asarray(center))
+        return (dT_true, 0.6, 0.9) if len(starts) == 1 else (dT_true, 0.9, 0.3)
+
+    monkeypatch.setattr(pg, "best_pose", fake_best_pose)
+    out = pair(_Ctx(), PairStageParams(restart_fitting_silhouettes=restart), **inputs)
+    t = out["objects"].to_pydict()
+    if restart:
+        assert len(starts) == 1 + 3  # all views, then each of the three left out
+        assert all(np.linalg.norm(c - starts[0]) > 0 for c in starts[1:])
+        assert t["class"] == ["moved"] and out["pairs"].to_pydict()["appearance_ratio"] == [0.3]
+    else:
+        assert len(starts) == 1 and t["class"] == ["removed", "inserted"]
