@@ -15,6 +15,8 @@ from where PnP puts the object replaces it when it explains the captures clearly
 moved object explained badly at both poses offers its move-in group to the removed objects
 (``offer_unexplained``), as an inserted object does, and is itself tried on the inserted
 objects' groups (``unexplained_take_inserted``): one that fits takes that group and pose.
+Inserted objects segment3d gave no 3D mask that pair with nothing leave the table
+(``drop_maskless_inserted``).
 
 Outputs: ``objects`` (the `gscd.objects` schema of `classify.objects`, ids kept; a group a
 moved object gave up is a new inserted row, with the next free id), ``pairs`` (one
@@ -123,6 +125,7 @@ def pair(ctx: Ctx, params: PairStageParams, objects, grids, gaussians, move_in_g
     inserted = [k for k, o in enumerate(objs) if o.cls == "inserted"]
     moved = [k for k, o in enumerate(objs) if o.cls == "moved" and f"o{ids[k]}" in gaussians and o.move_in_group >= 0]
     results, checks = [], []
+    gr = read_grids(grids, ids) if params.enabled else {}
     lib = pg.PairParams(params.min_silhouette_iou, params.max_appearance_ratio,
                         align=pg.AlignParams(yaw_steps=params.yaw_steps))
     if params.enabled and ((removed and inserted) or (params.check_moved and moved)):
@@ -131,7 +134,6 @@ def pair(ctx: Ctx, params: PairStageParams, objects, grids, gaussians, move_in_g
         if len(post_images) != len(cams):
             raise InputError(f"ingest.post_images has {len(post_images)} frames, localize.cameras {len(cams)} rows")
         per_view = masks_per_view(move_in, masks, "move_in", len(det))
-        gr = read_grids(grids, ids)
         pre = CameraSet.from_table(pre_cameras)
         xyz = np.stack([points.column(c).to_numpy() for c in "xyz"], 1).astype(np.float64)
         up = pg.support_normal(xyz, pg.up_axis(pre.w2c[pre.has_pose]))
@@ -163,6 +165,7 @@ def pair(ctx: Ctx, params: PairStageParams, objects, grids, gaussians, move_in_g
             except ValueError:
                 return None
             app = scene.appearance(ids[k_obj], np.asarray(gaussians[f"o{ids[k_obj]}"], np.int64), views, ms)
+
             def other_centers():
                 """Ray centres of the masks with each view left out (three or more views)."""
                 out = []
@@ -242,9 +245,7 @@ def pair(ctx: Ctx, params: PairStageParams, objects, grids, gaussians, move_in_g
             out[km] = ChangedObject("moved", dT, o.inliers, o.views, o.template, o.move_in_group, o.best_view)
     maskless = []
     if params.enabled and params.drop_maskless_inserted:
-        from stages.segment3d import read_grids
-
-        has_mask = {i for i, g in read_grids(grids, ids).items() if g.occupancy.any()}
+        has_mask = {i for i, g in gr.items() if g.occupancy.any()}
         for k, o in enumerate(out):
             if k not in drop and o.cls == "inserted" and ids[k] not in has_mask:
                 drop.add(k)
