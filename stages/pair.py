@@ -165,19 +165,8 @@ def pair(ctx: Ctx, params: PairStageParams, objects, grids, gaussians, move_in_g
             except ValueError:
                 return None
             app = scene.appearance(ids[k_obj], np.asarray(gaussians[f"o{ids[k_obj]}"], np.int64), views, ms)
-
-            def other_centers():
-                """Ray centres of the masks with each view left out (three or more views)."""
-                out = []
-                for v in range(len(views) if len(views) >= 3 else 0):
-                    keep = [j for j in range(len(views)) if j != v]
-                    try:
-                        out.append(pg.ray_center(ms[keep], Ks[keep], w2cs[keep]))
-                    except ValueError:
-                        pass
-                return out
-
-            return pts, pg.SilhouetteScore(pts, Ks, w2cs, ms, radii), app, center, other_centers
+            return (pts, pg.SilhouetteScore(pts, Ks, w2cs, ms, radii), app, center,
+                    lambda: pg.leave_one_out_centers(ms, Ks, w2cs))
 
         for km in (moved if params.check_moved else []):
             sc = scores(km, objs[km].move_in_group)
@@ -207,12 +196,10 @@ def pair(ctx: Ctx, params: PairStageParams, objects, grids, gaussians, move_in_g
                 if sc is None:
                     continue
                 pts, sil, app, center, other_centers = sc
-                dT, s, a = pg.best_pose(pts, center, sil, app, up, lib)
-                if params.restart_fitting_silhouettes and s >= lib.min_silhouette_iou and a > lib.max_appearance_ratio:
-                    for c2 in other_centers():
-                        dT2, s2, a2 = pg.best_pose(pts, c2, sil, app, up, lib)
-                        if s2 >= lib.min_silhouette_iou and a2 < a:
-                            dT, s, a = dT2, s2, a2
+                if params.restart_fitting_silhouettes:
+                    dT, s, a = pg.best_pose_restarted(pts, center, other_centers, sil, app, up, lib)
+                else:
+                    dT, s, a = pg.best_pose(pts, center, sil, app, up, lib)
                 results.append(pg.PairResult(kr, ki, dT, s, a))
                 ctx.log(f"{objs[kr].cls} {ids[kr]} + {objs[ki].cls} {ids[ki]}'s group: silhouette IoU {s:.3f}, "
                         f"appearance ratio {a:.3f}")

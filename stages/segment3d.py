@@ -205,10 +205,10 @@ def segment3d(ctx: Ctx, params: Segment3dStageParams, objects, templates, move_i
         raise InputError(f"segment3d.relative_in_mask: {params.relative_in_mask}; expected in (0, 1] or None")
     if params.inserted_stereo_margin is not None and not 0 <= params.inserted_stereo_margin < 1:
         raise InputError(f"segment3d.inserted_stereo_margin: {params.inserted_stereo_margin}; expected in [0, 1) or None")
-    if params.inserted_min_coverage is not None and not 0 <= params.inserted_min_coverage <= 1:
-        raise InputError(f"segment3d.inserted_min_coverage: {params.inserted_min_coverage}; expected in [0, 1] or None")
-    if params.inserted_median_coverage is not None and not 0 <= params.inserted_median_coverage <= 1:
-        raise InputError(f"segment3d.inserted_median_coverage: {params.inserted_median_coverage}; expected in [0, 1] or None")
+    for name in ("inserted_min_coverage", "inserted_median_coverage"):
+        value = getattr(params, name)
+        if value is not None and not 0 <= value <= 1:
+            raise InputError(f"segment3d.{name}: {value}; expected in [0, 1] or None")
     if params.stereo_window < 3 or params.stereo_window % 2 == 0:
         raise InputError(f"segment3d.stereo_window: {params.stereo_window}; expected an odd size >= 3")
     if params.stereo_planes < 2 or params.stereo_top_k < 1:

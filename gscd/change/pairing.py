@@ -200,6 +200,19 @@ def ray_center(masks: np.ndarray, Ks: np.ndarray, w2cs: np.ndarray) -> np.ndarra
     return np.linalg.solve(A, b)
 
 
+def leave_one_out_centers(masks: np.ndarray, Ks: np.ndarray, w2cs: np.ndarray) -> list[np.ndarray]:
+    """`ray_center` of (V, H, W) masks with each view left out in turn (V >= 3; [] otherwise, and
+    without the subsets whose rays are degenerate)."""
+    out = []
+    for v in range(len(masks) if len(masks) >= 3 else 0):
+        keep = [j for j in range(len(masks)) if j != v]
+        try:
+            out.append(ray_center(masks[keep], Ks[keep], w2cs[keep]))
+        except ValueError:
+            pass
+    return out
+
+
 def yaw_candidates(points: np.ndarray, target_center: np.ndarray, score: SilhouetteScore, up: np.ndarray,
                    params: AlignParams = AlignParams()) -> list[tuple[np.ndarray, float]]:
     """One pose change per yaw about ``up`` (``params.yaw_steps`` of them), its translation
@@ -305,6 +318,23 @@ def best_pose(points, target_center, silhouette_score: SilhouetteScore, appearan
     best = min((polish(appearance_score, dT, app, pts, up, params.polish_steps) for app, dT in scored[:params.polish_best]),
                key=lambda x: x[1])
     return best[0], float(silhouette_score(best[0])), float(best[1])
+
+
+def best_pose_restarted(points, target_center, other_centers, silhouette_score: SilhouetteScore, appearance_score,
+                        up, params: PairParams) -> tuple[np.ndarray, float, float]:
+    """`best_pose` from ``target_center``; when its silhouettes fit (>= ``min_silhouette_iou``)
+    and its appearance does not (> ``max_appearance_ratio``), again from each of
+    ``other_centers()`` (a callable: computed only then), keeping the lowest ratio that still fits.
+    Why: the silhouette score is piecewise constant in the translation and its descent stops
+    where no step changes a pixel, so a start biased by one view's mask that merges two objects
+    can end beside the right pose (see `leave_one_out_centers`)."""
+    dT, s, a = best_pose(points, target_center, silhouette_score, appearance_score, up, params)
+    if s >= params.min_silhouette_iou and a > params.max_appearance_ratio:
+        for c in other_centers():
+            dT2, s2, a2 = best_pose(points, c, silhouette_score, appearance_score, up, params)
+            if s2 >= params.min_silhouette_iou and a2 < a:
+                dT, s, a = dT2, s2, a2
+    return dT, s, a
 
 
 def polish(appearance_score, dT: np.ndarray, value: float, points: np.ndarray, up: np.ndarray,
