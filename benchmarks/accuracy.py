@@ -4,7 +4,9 @@ Usage: python benchmarks/accuracy.py [--base demo|tiny] [--seeds 1 2] [--scenari
        [--cache DIR] [--set STAGE.PARAM=VALUE ...]
 Runs the whole DAG (`workflows/cd.toml`) on the base scene TOML with ``synth.scenario`` and
 ``synth.seed`` overridden, then prints per scene the pooled P/R/F1/IoU, classification
-accuracy, objects found, and the largest moved-object rotation / translation errors. Stages
+accuracy, objects found, the largest moved-object rotation / translation errors after refine
+and before it (the pose classify or pair gave), and the lowest IoU of change2d's masks with the
+true change masks over the detection views. Stages
 already cached in ``--cache`` are reused, so a rerun only prints.
 """
 
@@ -57,7 +59,8 @@ def main() -> None:
             s["seconds"] = round(time.perf_counter() - t0, 1)
             rows.append((scenario, seed, s))
             print(f"{scenario} seed {seed}: {json.dumps(s)}", flush=True)
-    head = f"{'scene':<16} {'P':>6} {'R':>6} {'F1':>6} {'IoU':>6} {'class':>6} {'found':>6} {'rot°':>6} {'mm':>6} {'s':>6}"
+    head = (f"{'scene':<16} {'P':>6} {'R':>6} {'F1':>6} {'IoU':>6} {'class':>6} {'found':>6} {'rot°':>6} {'mm':>6} "
+            f"{'rot0°':>6} {'mm0':>6} {'detIoU':>6} {'s':>6}")
     print("\n" + head + "\n" + "-" * len(head))
     for scenario, seed, s in rows:
         if "error" in s:
@@ -67,7 +70,9 @@ def main() -> None:
         print(f"{scenario + ' ' + str(seed):<16} {fmt(s.get('precision'))} {fmt(s.get('recall'))} {fmt(s.get('f1'))} "
               f"{fmt(s.get('iou'))} {fmt(s.get('classification_accuracy'), '.2f'):>6} {found:>6} "
               f"{fmt(s.get('max_rotation_error_deg'), '.2f'):>6} {fmt(s.get('max_translation_error_mm'), '.1f'):>6} "
-              f"{s['seconds']:6.0f}")
+              f"{fmt(s.get('max_initial_rotation_error_deg'), '.2f'):>6} "
+              f"{fmt(s.get('max_initial_translation_error_mm'), '.1f'):>6} "
+              f"{fmt(s.get('min_detection_view_iou'), '.2f'):>6} {s['seconds']:6.0f}")
     if a.json:
         with open(a.json, "w") as f:
             json.dump([{"scenario": sc, "seed": sd, **s} for sc, sd, s in rows], f, indent=1)

@@ -8,7 +8,11 @@ each predicted object is associated to the ground-truth object whose surface poi
 normalised by `sfm.normalization`) fall most inside its 3D mask; classes are compared and, for
 moved objects, the refined pose change is mapped back to the input frame
 (``dT_in = N^-1 dT_norm N``, N = norm_from_input) and compared with the true one (degrees; mm
-at the object's centre, the ground truth being in metres).
+at the object's centre, the ground truth being in metres), both for the pose that entered
+`refine` (``dT_initial``: classify's PnP pose or the pose pair's search found) and the refined one.
+Detection views (synthetic scenes, whose folder holds ``gt/move_out_%05d.png`` and
+``gt/move_in_%05d.png`` at every post view): `change2d`'s move-out | move-in masks per view
+against the true move-out | move-in, before association drops any (issue 6's 2D check).
 """
 
 from __future__ import annotations
@@ -64,6 +68,28 @@ def associate_gt(pred: list[tuple[int, str]], grids: dict, gt_objects: list[dict
     return match, ov
 
 
+def detection_gt_masks(root: Path | None, numbers) -> np.ndarray | None:
+    """(V, H, W) bool true change masks (move-out | move-in) of the detection frames ``numbers``
+    from a synthetic scene folder's ``gt/``; None when the scene has none (captured scenes)."""
+    import cv2
+
+    if root is None:
+        return None
+    out = []
+    for n in numbers:
+        paths = [Path(root) / "gt" / f"move_{k}_{n:05d}.png" for k in ("out", "in")]
+        if not all(p.exists() for p in paths):
+            return None
+        ms = [cv2.imread(str(p), cv2.IMREAD_GRAYSCALE) for p in paths]
+        for p, m in zip(paths, ms):
+            if m is None:
+                raise InputError(f"{p}: unreadable (expected a 0/255 PNG)")
+        if ms[0].shape != ms[1].shape:
+            raise InputError(f"{paths[1]}: shape {ms[1].shape} differs from {paths[0]}'s {ms[0].shape}")
+        out.append((ms[0] > 0) | (ms[1] > 0))
+    return np.stack(out) if out else None
+
+
 def overlay(image: np.ndarray, pred: np.ndarray, gt: np.ndarray, alpha: float) -> np.ndarray:
     """(H, W, 3) uint8 RGB with TP green, FP red, FN blue blended in."""
     out = image.astype(np.float32).copy()
@@ -74,22 +100,24 @@ def overlay(image: np.ndarray, pred: np.ndarray, gt: np.ndarray, alpha: float) -
 
 @stage(
     name="evaluate",
-    version="2",
+    version="3",
     params=EvaluateParams,
     inputs={
         "masks": "project.masks", "gt_masks": "ingest.gt_masks", "gt": "ingest.gt",
         "post_images": "ingest.post_images", "cameras": "refine.cameras", "objects": "refine.objects",
         "grids": "segment3d.grids", "normalization": "sfm.normalization", "synth_scene": "?synth.scene",
+        "det_move_out": "change2d.move_out", "det_move_in": "change2d.move_in", "det_masks": "change2d.masks",
     },
     outputs={"metrics": "table", "objects": "table", "summary": "json", "overlays": "dir", "pred_masks": "arrays"},
 )
 def evaluate(ctx: Ctx, params: EvaluateParams, masks, gt_masks, gt, post_images, cameras, objects, grids,
-             normalization, synth_scene=None) -> dict:
+             normalization, det_move_out, det_move_in, det_masks, synth_scene=None) -> dict:
     import cv2
     import pyarrow as pa
 
     from gscd.cameras import CameraSet
     from gscd.change.metrics import evaluate_masks, pose_error
+    from stages.associate import masks_per_view
     from stages.project import frame_number, read_masks
     from stages.segment3d import read_grids
 
@@ -124,32 +152,50 @@ def evaluate(ctx: Ctx, params: EvaluateParams, masks, gt_masks, gt, post_images,
     ids = [int(i) for i in d["id"]]
     cls = dict(zip(ids, d["class"]))
     orow = {k: [] for k in ("id", "class", "gt_id", "gt_name", "gt_class", "overlap", "class_correct",
-                            "rotation_error_deg", "translation_error_mm")}
+                            "rotation_error_deg", "translation_error_mm",
+                            "initial_rotation_error_deg", "initial_translation_error_mm")}
     summary["objects"] = {c: sum(v == c for v in cls.values()) for c in ("moved", "removed", "inserted")}
     gt_objs = [o for o in (gt or {}).get("objects", []) if o.get("change") not in (None, "unchanged")]
+    # `?synth.scene` arrives as the synthesised folder (a Path) or, like `scene`, a SceneRef.
+    src = synth_scene if synth_scene is not None else ctx.scene
+    root = src if isinstance(src, Path) else getattr(src, "path", None)
+    det = [k for k, s in enumerate(cams.split) if s == "det"]
+    det_gt = detection_gt_masks(root, [frame_number(cams.names[k]) for k in det])
+    if det_gt is not None:
+        outs = masks_per_view(det_move_out, det_masks, "move_out", len(det))
+        ins = masks_per_view(det_move_in, det_masks, "move_in", len(det))
+        preds = [np.concatenate([o, i]).any(0) if len(o) + len(i) else np.zeros(g.shape, bool)
+                 for o, i, g in zip(outs, ins, det_gt)]
+        if any(p.shape != g.shape for p, g in zip(preds, det_gt)):
+            raise InputError(f"change2d masks {preds[0].shape} and the scene's gt/move_*.png {det_gt[0].shape} differ in size")
+        dm = evaluate_masks(preds, list(det_gt))
+        summary["detection_view_iou"] = [round(s.iou, 4) for s in dm.per_view]
+        summary["min_detection_view_iou"] = round(min(s.iou for s in dm.per_view), 4)
     if gt_objs:
         N = np.asarray(normalization["norm_from_input"], np.float64)
-        # `?synth.scene` arrives as the synthesised folder (a Path) or, like `scene`, a SceneRef.
-        src = synth_scene if synth_scene is not None else ctx.scene
-        root = src if isinstance(src, Path) else getattr(src, "path", None)
         gr = read_grids(grids, ids)
         match, ov = associate_gt([(i, cls[i]) for i in ids], gr, gt_objs, root, N, params.min_overlap)
-        rot, trans = [], []
+        errors = {"dT": ([], []), "dT_initial": ([], [])}
         for pi, i in enumerate(ids):
             g = match.get(i)
             o = gt_objs[g] if g is not None else None
-            r = t = float("nan")
-            if o is not None and cls[i] == "moved" and o["change"] == "moved" and o.get("dT") is not None:
-                # N is a similarity (scale s), not rigid: a general inverse.
-                dT_in = np.linalg.inv(N) @ np.asarray(d["dT"][pi], np.float64).reshape(4, 4) @ N
-                e = pose_error(dT_in, np.asarray(o["dT"]), center=np.asarray(o["T_pre"])[:3, 3])
-                r, t = e.rotation_deg, e.center_displacement * 1000.0
-                rot.append(r)
-                trans.append(t)
+            errs = []
+            for col, (rot, trans) in errors.items():
+                r = t = float("nan")
+                if (o is not None and cls[i] == "moved" and o["change"] == "moved" and o.get("dT") is not None
+                        and col in d):
+                    # N is a similarity (scale s), not rigid: a general inverse.
+                    dT_in = np.linalg.inv(N) @ np.asarray(d[col][pi], np.float64).reshape(4, 4) @ N
+                    e = pose_error(dT_in, np.asarray(o["dT"]), center=np.asarray(o["T_pre"])[:3, 3])
+                    r, t = e.rotation_deg, e.center_displacement * 1000.0
+                    rot.append(r)
+                    trans.append(t)
+                errs += [r, t]
             for key, val in zip(orow, (i, cls[i], -1 if o is None else int(o["id"]), "" if o is None else o.get("name", ""),
                                        "" if o is None else o["change"], float(ov[pi, g]) if g is not None else 0.0,
-                                       o is not None and o["change"] == cls[i], r, t)):
+                                       o is not None and o["change"] == cls[i], *errs)):
                 orow[key].append(val)
+        (rot, trans), (rot0, trans0) = errors["dT"], errors["dT_initial"]
         found = {g for g in match.values()}
         correct = sum(1 for i, g in match.items() if gt_objs[g]["change"] == cls[i])
         summary.update({
@@ -158,6 +204,8 @@ def evaluate(ctx: Ctx, params: EvaluateParams, masks, gt_masks, gt, post_images,
             "false_objects": len(ids) - len(match),
             "max_rotation_error_deg": round(max(rot), 3) if rot else None,
             "max_translation_error_mm": round(max(trans), 2) if trans else None,
+            "max_initial_rotation_error_deg": round(max(rot0), 3) if rot0 else None,
+            "max_initial_translation_error_mm": round(max(trans0), 2) if trans0 else None,
         })
         missed = [o.get("name", o["id"]) for k, o in enumerate(gt_objs) if k not in found]
         if missed:

@@ -86,6 +86,23 @@ def test_exported_masks_layout_and_pooled_metrics_recomputed(run, tmp_path):
     assert (m["tp"][-1], m["fp"][-1], m["fn"][-1]) == (tp, fp, fn)
     summary = _read(cache, results, "evaluate", "summary", "json")
     assert summary["gt_changed_objects"] == 3  # the mix scenario: one moved, one removed, one inserted
+
+    # change2d's masks at the detection views against the synthetic scene's gt/move_*.png.
+    from stages.associate import masks_per_view
+
+    scene = Path(_read(cache, results, "synth", "scene", "dir"))
+    det = [int(re.findall(r"\d+", Path(n).stem)[-1]) for n, s in zip(cams.names, cams.split) if s == "det"]
+    table = _read(cache, results, "change2d", "masks", "table")
+    ious = []
+    for v, n in enumerate(det):
+        pred = np.zeros(gt.shape[1:], bool)
+        for kind in ("move_out", "move_in"):
+            ms = masks_per_view(_read(cache, results, "change2d", kind, "array"), table, kind, len(det))[v]
+            pred |= ms.any(0) if len(ms) else False
+        true = (cv2.imread(str(scene / f"gt/move_out_{n:05d}.png"), 0) > 0) | (cv2.imread(str(scene / f"gt/move_in_{n:05d}.png"), 0) > 0)
+        ious.append((pred & true).sum() / max((pred | true).sum(), 1))
+    assert summary["detection_view_iou"] == pytest.approx(ious, abs=1e-3)
+    assert summary["min_detection_view_iou"] == pytest.approx(min(ious), abs=1e-3)
     if tp + fp:
         assert summary["precision"] == pytest.approx(tp / (tp + fp), abs=1e-3)
 

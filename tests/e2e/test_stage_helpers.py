@@ -89,6 +89,27 @@ def test_overlay_colours():
     assert o[1, 0].tolist() == [0, 0, 255] and o[1, 1].tolist() == [0, 0, 0]
 
 
+def test_detection_gt_masks_union_and_missing(tmp_path):
+    import cv2
+
+    from gscd.engine import InputError
+    from stages.evaluate import detection_gt_masks
+
+    (tmp_path / "gt").mkdir()
+    out, new = np.zeros((3, 4), np.uint8), np.zeros((3, 4), np.uint8)
+    out[0, 0], new[2, 3] = 255, 255
+    for n in (0, 2):
+        cv2.imwrite(str(tmp_path / f"gt/move_out_{n:05d}.png"), out)
+        cv2.imwrite(str(tmp_path / f"gt/move_in_{n:05d}.png"), new)
+    m = detection_gt_masks(tmp_path, [0, 2])
+    assert m.shape == (2, 3, 4) and m.sum() == 4 and m[1, 0, 0] and m[1, 2, 3]
+    assert detection_gt_masks(tmp_path, [0, 4]) is None  # a frame without ground truth
+    assert detection_gt_masks(None, [0]) is None
+    cv2.imwrite(str(tmp_path / "gt/move_in_00002.png"), np.zeros((5, 4), np.uint8))
+    with pytest.raises(InputError, match="move_in_00002.png"):
+        detection_gt_masks(tmp_path, [2])
+
+
 def test_scene_box_is_robust():
     from stages.segment3d import scene_box
 
