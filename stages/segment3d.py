@@ -85,11 +85,14 @@ class Segment3dStageParams:
     depth, with them). Why: an inserted object may stand behind where a moved or removed one
     stood (demo: the moved box's old place is in front of the inserted box in two views, and the
     test hollowed the inserted grid out, 7 % of its core left)."""
-    inserted_stereo_margin: float | None = 0.02
+    inserted_stereo_margin: float | None = 0.005
     """Inserted objects: carve the hull nodes a detection view sees through (in front of the
     plane-sweep stereo depth of its capture inside the move-in mask, by more than this fraction
     of that depth; gscd.change.stereo). The silhouettes leave wedges along the edges no view's
-    outline passes. None = off (authors)."""
+    outline passes. None = off (authors). 0.005 (5 mm at 1 m, where the stereo puts 80-90 % of
+    its depths) against 0.02: the wedges thinner than 2 cm went too, insert_only seeds 1-4
+    0.937 -> 0.954, 0.931 -> 0.940, 0.962 -> 0.964, 0.927 -> 0.931; 0.0025 carved tunnels
+    where depths were wrong (seed 3 0.958)."""
     inserted_min_coverage: float | None = 0.8
     """Inserted objects: no grid unless its silhouette covers at least this fraction of one of its
     move-in masks (masks of different objects grouped together intersect in a phantom that
