@@ -28,6 +28,13 @@ class AssociateParams:
     count in that fraction's views: a new object hides whether the old one left (mix seed 2: a
     can moved from behind an inserted can shows its move-out in one view of four). None =
     every detection view counts (authors)."""
+    foreign_depth_tolerance: float | None = 0.03
+    """Drop from each template's cloud the points another of its views sees (z-depth within this
+    fraction of the rendered depth there) inside a different move-out mask of that view and
+    outside the template's own (`gscd.change.foreign_points`). Why: a mask that merges two
+    changed objects in one view puts part of the other object into the template, and
+    segment3d's prompt box then spans both (swap seed 3: two cans side by side in view 0, apart
+    in view 1). None = keep the clouds whole (authors)."""
     cloud_percentile: float = 98.0
     """Per-mask clouds keep points within this percentile of distance to their median."""
     depth_mad_k: float | None = 3.0
@@ -116,6 +123,8 @@ def check_grouping(params: AssociateParams) -> None:
             raise InputError(f"associate.{name}: {getattr(params, name)} must be in [0, 1]")
     if params.group_depth_tolerance < 0:
         raise InputError(f"associate.group_depth_tolerance: {params.group_depth_tolerance} must be >= 0")
+    if params.foreign_depth_tolerance is not None and params.foreign_depth_tolerance < 0:
+        raise InputError(f"associate.foreign_depth_tolerance: {params.foreign_depth_tolerance} must be >= 0 or None")
 
 
 def geometric_groups(obs_in, ins, render_depth, render_alpha, cams, params: AssociateParams):
@@ -141,7 +150,7 @@ def geometric_groups(obs_in, ins, render_depth, render_alpha, cams, params: Asso
 
 @stage(
     name="associate",
-    version="8",
+    version="9",
     params=AssociateParams,
     inputs={
         "move_out": "change2d.move_out",
@@ -226,6 +235,22 @@ def associate(ctx: Ctx, params: AssociateParams, move_out, move_in, masks, rende
         obs_in.append(row)
 
     kept, every = associate_move_out(obs_out, lib, [(ins[v], cams.K[v], cams.w2c[v]) for v in range(n)])
+    dropped_views = [t.views for t in every if not any(t is k for k in kept)]
+    n_foreign = 0
+    if params.foreign_depth_tolerance is not None:
+        from gscd.change.foreign_points import drop_foreign_points
+
+        depths = [np.where(np.asarray(render_alpha[v]) > params.min_alpha, np.asarray(render_depth[v], np.float64), np.nan)
+                  for v in range(n)]
+        carved = []
+        for t in kept:
+            t2, k = drop_foreign_points(t, obs_out, depths, params.foreign_depth_tolerance)
+            if k:
+                ctx.log(f"template seen in views {t.views}: {k} cloud points another of its views shows in a "
+                        f"different move-out mask dropped")
+            n_foreign += k
+            carved.append(t2)
+        kept = carved
     for t in kept:
         if len(t.views) <= params.min_view_fraction * n:
             ctx.log(f"template seen in views {t.views} only kept: move-in masks cover its place in the others")
@@ -250,7 +275,7 @@ def associate(ctx: Ctx, params: AssociateParams, move_out, move_in, masks, rende
     ctx.log(f"{len(kept)} templates kept of {len(every)}, {len(groups)} move-in groups "
             f"({n_geometric} by geometry) over {n} views")
     stats = {"n_views": n, "templates_before_filter": len(every), "templates": len(kept),
-             "dropped_views": [t.views for t in every if not any(t is k for k in kept)], "move_in_groups": len(groups),
+             "dropped_views": dropped_views, "foreign_points_dropped": n_foreign, "move_in_groups": len(groups),
              "geometric_groups": n_geometric}
     return {
         "templates": templates_to_arrays(kept, "t"),
