@@ -46,6 +46,14 @@ class PairStageParams:
     """Also test each moved object's PnP pose change against a fresh search from its new centre
     and keep the search's pose when it explains the captures clearly better (multi_move seed 1:
     a 38 deg / 50 mm PnP pose, ratio 0.80, becomes 1 deg / 12 mm, ratio 0.51)."""
+    check_moved_from_masks: bool = True
+    """When the search from where PnP puts a moved object does not explain its masks either
+    (ratio > `max_appearance_ratio`), search again from the masks' ray centre, as a removed
+    object is placed (with `restart_fitting_silhouettes`' leave-one-out starts). Why: PnP
+    between look-alike faces can put the object far from its masks (swap seed 1 on one
+    machine's models: box_2 at 69 deg / 173 mm from 25 inliers, and the search from there stops
+    at ratio 0.81), and its right pose is then found from the masks alone. False: the search
+    starts only from the PnP pose."""
     min_improvement: float = 0.1
     """... by at least this much lower appearance ratio (and within max_appearance_ratio)."""
     offer_unexplained: bool = True
@@ -88,7 +96,7 @@ class PairStageParams:
 
 @stage(
     name="pair",
-    version="12",
+    version="13",
     params=PairStageParams,
     inputs={
         "objects": "classify.objects", "grids": "segment3d.grids", "gaussians": "segment3d.gaussians",
@@ -178,6 +186,12 @@ def pair(ctx: Ctx, params: PairStageParams, objects, grids, gaussians, move_in_g
             # Search from where the PnP pose puts the object.
             center = dT0[:3, :3] @ pts.mean(0) + dT0[:3, 3]
             dT, s, a = pg.best_pose(pts, center, sil, app, up, lib)
+            if params.check_moved_from_masks and a > params.max_appearance_ratio:
+                # PnP may have put the object elsewhere: search from the masks' centre too.
+                dT2, s2, a2 = pg.best_pose_restarted(pts, sc[3], sc[4], sil, app, up, lib)
+                ctx.log(f"moved {ids[km]}: search from the masks' centre {a2:.3f} (from the PnP pose {a:.3f})")
+                if a2 < a:
+                    dT, s, a = dT2, s2, a2
             better = a <= params.max_appearance_ratio and a < a0 - params.min_improvement
             checks.append((km, a0, a, s, better, dT))
             ctx.log(f"moved {ids[km]}: PnP pose appearance ratio {a0:.3f}, search {a:.3f}"

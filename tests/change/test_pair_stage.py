@@ -344,3 +344,24 @@ def test_pair_stage_searches_again_when_silhouettes_fit_but_appearance_does_not(
         assert t["class"] == ["moved"] and out["pairs"].to_pydict()["appearance_ratio"] == [0.3]
     else:
         assert len(starts) == 1 and t["class"] == ["removed", "inserted"]
+
+
+@pytest.mark.parametrize("from_masks", [True, False])
+def test_pair_stage_searches_a_badly_placed_moved_object_from_its_masks(from_masks):
+    # PnP put the box 30 cm beside its masks: the search from there sees no mask, the search
+    # from the masks' centre finds the pose.
+    from stages.pair import PairStageParams, pair
+
+    inputs, dT_true = _inputs()
+    off = np.eye(4)
+    off[:3, :3] = rotation([0, 0, 1], np.radians(70.0))
+    off[:3, 3] = [0.3, 0.0, 0.0]
+    inputs["objects"] = objects_table([ChangedObject("moved", off @ dT_true, 12, [0, 1, 2], 0, 0, 1)])
+    out = pair(_Ctx(), PairStageParams(check_moved_from_masks=from_masks), **inputs)
+    checks = out["pose_checks"].to_pydict()
+    assert checks["replaced"] == [from_masks]
+    e = _error(np.asarray(out["objects"].to_pydict()["dT"][0]).reshape(4, 4), dT_true)
+    if from_masks:
+        assert e.rotation_deg < 4.0 and e.center_displacement < 0.02, e
+    else:
+        assert e.center_displacement > 0.1, e
