@@ -11,7 +11,8 @@ found and the inserted row's move-in group); the inserted row goes. The 3DGS-CD 
 such step (method notes step 6): ``enabled = false`` passes classify's table through unchanged.
 
 Each moved object's PnP pose change is checked the same way (``check_moved``): a fresh search
-from where PnP puts the object replaces it when it explains the captures clearly better. A
+from where PnP puts the object (and, when that explains the captures badly too, from its masks'
+centre: ``check_moved_from_masks``) replaces it when it explains the captures clearly better. A
 moved object explained badly at both poses offers its move-in group to the removed objects
 (``offer_unexplained``), as an inserted object does, and is itself tried on the inserted
 objects' groups (``unexplained_take_inserted``): one that fits takes that group and pose.
