@@ -50,7 +50,8 @@ class PairStageParams:
     check_moved_from_masks: bool = True
     """When the search from where PnP puts a moved object does not explain its masks either
     (ratio > `max_appearance_ratio`), search again from the masks' ray centre, as a removed
-    object is placed (with `restart_fitting_silhouettes`' leave-one-out starts). Why: PnP
+    object is placed (with `restart_fitting_silhouettes`' leave-one-out starts); its result
+    counts only where its silhouettes fit (median IoU >= `min_silhouette_iou`). Why: PnP
     between look-alike faces can put the object far from its masks (swap seed 1 on one
     machine's models: box_2 at 69 deg / 173 mm from 25 inliers, and the search from there stops
     at ratio 0.81), and its right pose is then found from the masks alone. False: the search
@@ -97,7 +98,7 @@ class PairStageParams:
 
 @stage(
     name="pair",
-    version="13",
+    version="14",
     params=PairStageParams,
     inputs={
         "objects": "classify.objects", "grids": "segment3d.grids", "gaussians": "segment3d.gaussians",
@@ -191,7 +192,7 @@ def pair(ctx: Ctx, params: PairStageParams, objects, grids, gaussians, move_in_g
                 # PnP may have put the object elsewhere: search from the masks' centre too.
                 dT2, s2, a2 = pg.best_pose_restarted(pts, sc[3], sc[4], sil, app, up, lib)
                 ctx.log(f"moved {ids[km]}: search from the masks' centre {a2:.3f} (from the PnP pose {a:.3f})")
-                if a2 < a:
+                if s2 >= params.min_silhouette_iou and a2 < a:  # its silhouettes must fit, as a pair's
                     dT, s, a = dT2, s2, a2
             better = a <= params.max_appearance_ratio and a < a0 - params.min_improvement
             checks.append((km, a0, a, s, better, dT))
