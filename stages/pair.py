@@ -182,7 +182,7 @@ def pair(ctx: Ctx, params: PairStageParams, objects, grids, gaussians, move_in_g
             sc = scores(km, objs[km].move_in_group)
             if sc is None:
                 continue
-            pts, sil, app = sc[:3]
+            pts, sil, app, mask_center, other_centers = sc
             dT0 = objs[km].dT
             a0 = app(dT0)
             # Search from where the PnP pose puts the object.
@@ -190,7 +190,7 @@ def pair(ctx: Ctx, params: PairStageParams, objects, grids, gaussians, move_in_g
             dT, s, a = pg.best_pose(pts, center, sil, app, up, lib)
             if params.check_moved_from_masks and a > params.max_appearance_ratio:
                 # PnP may have put the object elsewhere: search from the masks' centre too.
-                dT2, s2, a2 = pg.best_pose_restarted(pts, sc[3], sc[4], sil, app, up, lib)
+                dT2, s2, a2 = pg.best_pose_restarted(pts, mask_center, other_centers, sil, app, up, lib)
                 ctx.log(f"moved {ids[km]}: search from the masks' centre {a2:.3f} (from the PnP pose {a:.3f})")
                 if s2 >= params.min_silhouette_iou and a2 < a:  # its silhouettes must fit, as a pair's
                     dT, s, a = dT2, s2, a2
