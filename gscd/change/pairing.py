@@ -20,6 +20,7 @@ Conventions: `gscd.cameras` (OpenCV axes, world-to-camera 4x4, +0.5 pixel centre
 
 from __future__ import annotations
 
+import itertools
 from dataclasses import dataclass, field
 
 import cv2
@@ -289,6 +290,12 @@ class PairParams:
     polish_best: int = 3
     """Candidates polished: with masks that mix two objects the silhouette fit puts the right
     turn a little off, where it can rank below a wrong one before polishing."""
+    polish_diagonal: bool = True
+    """The best polished candidate is polished again with the 20 diagonal translations (sums
+    of two or three axis steps) tried after the axis ones. Why: a pose off along a detection
+    camera's ray (lower and further, say) lies in a valley across the axes, where every axis
+    step alone looks worse; multi_move seed 2's box_2 stopped 40 mm off at ratio 0.54 against
+    0.44 at its true pose, and reached 4.8 mm with them. False: axis steps only."""
     align: AlignParams = field(default_factory=AlignParams)
     """Parameters of the silhouette search."""
 
@@ -317,6 +324,8 @@ def best_pose(points, target_center, silhouette_score: SilhouetteScore, appearan
     pts = np.asarray(points, np.float64)
     best = min((polish(appearance_score, dT, app, pts, up, params.polish_steps) for app, dT in scored[:params.polish_best]),
                key=lambda x: x[1])
+    if params.polish_diagonal:
+        best = polish(appearance_score, best[0], best[1], pts, up, params.polish_steps, diagonal=True)
     return best[0], float(silhouette_score(best[0])), float(best[1])
 
 
@@ -337,11 +346,18 @@ def best_pose_restarted(points, target_center, other_centers, silhouette_score: 
     return dT, s, a
 
 
+# Unit directions that are sums of two or three signed axes (12 + 8).
+_DIAGONALS = [np.array(v, np.float64) / np.linalg.norm(v) for v in itertools.product((-1, 0, 1), repeat=3)
+              if sum(map(abs, v)) > 1]
+
+
 def polish(appearance_score, dT: np.ndarray, value: float, points: np.ndarray, up: np.ndarray,
-           steps: tuple[tuple[float, float], ...]) -> tuple[np.ndarray, float]:
+           steps: tuple[tuple[float, float], ...], diagonal: bool = False) -> tuple[np.ndarray, float]:
     """Coordinate descent of the appearance ratio from dT: translations along the world axes by
     a fraction of the object's size and turns about ``up`` through its moved centre, one
-    (fraction, degrees) pair per step size. Returns (dT, ratio)."""
+    (fraction, degrees) pair per step size; with ``diagonal`` also translations of that length
+    along the 20 diagonals (tried last: each costs a render). The first move that lowers the
+    ratio is taken. Returns (dT, ratio)."""
     size = float(np.linalg.norm(points.max(0) - points.min(0)))
     c_old = points.mean(0)
     for frac, deg in steps:
@@ -351,6 +367,8 @@ def polish(appearance_score, dT: np.ndarray, value: float, points: np.ndarray, u
             c = dT[:3, :3] @ c_old + dT[:3, 3]
             moves = [_about(np.eye(3), c, a * s * frac * size) for a in np.eye(3) for s in (1, -1)]
             moves += [_about(rotation(up, np.radians(s * deg)), c, np.zeros(3)) for s in (1, -1)]
+            if diagonal:
+                moves += [_about(np.eye(3), c, d * frac * size) for d in _DIAGONALS]
             for m in moves:
                 cand = m @ dT
                 val = appearance_score(cand)

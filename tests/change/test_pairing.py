@@ -149,3 +149,24 @@ def test_windowed_silhouette_iou_equals_the_whole_image_one():
             whole.append((s & masks[v]).sum() / max((s | masks[v]).sum(), 1))
         np.testing.assert_allclose(score.per_view(cand), whole, atol=1e-12)
     assert score.per_view(dT).min() > 0.8
+
+
+def test_diagonal_polish_descends_a_valley_across_the_axes():
+    """An appearance ratio whose valley runs along (1, 1, 0) (a pose off along a camera ray):
+    every axis step from the start raises it, so axis steps stall where they start; diagonal
+    steps follow the valley to the true pose."""
+    u, w = np.array([1.0, 1.0, 0.0]) / np.sqrt(2), np.array([1.0, -1.0, 0.0]) / np.sqrt(2)
+
+    def ratio(dT):
+        t = dT[:3, 3]
+        return 0.4 + 0.5 * (u @ t) ** 2 + 500.0 * (w @ t) ** 2 + 50.0 * t[2] ** 2 + 0.1 * (1 - dT[0, 0])
+
+    pts = np.array([[0.0, 0, 0], [0.1, 0, 0], [0, 0.1, 0], [0, 0, 0.1]])  # size 0.1414
+    start = _dT(0, 0.3 * u)
+    steps = ((0.04, 4.0), (0.02, 2.0), (0.01, 1.0))
+    up = np.array([0.0, 0.0, 1.0])
+    dT_ax, r_ax = pg.polish(ratio, start, ratio(start), pts, up, steps)
+    dT_dg, r_dg = pg.polish(ratio, start, ratio(start), pts, up, steps, diagonal=True)
+    assert np.linalg.norm(dT_ax[:3, 3] - start[:3, 3]) < 1e-12  # stalled where it started
+    assert r_dg < r_ax - 0.02
+    assert np.linalg.norm(dT_dg[:3, 3]) < 0.02   # within a step of the valley's floor at 0
