@@ -34,9 +34,42 @@ def torch_threads() -> int:
     return n
 
 
+_M_TRIM_THRESHOLD, _M_MMAP_THRESHOLD = -1, -3  # glibc's mallopt parameter numbers
+_allocator_tuned: bool | None = None
+
+
+def tune_allocator() -> bool:
+    """Make glibc's malloc keep freed blocks of up to 1 GiB for reuse (``mallopt`` of its mmap and
+    trim thresholds), once per process. Returns whether the settings are in force; False off
+    glibc or with env ``GSCD_MALLOC_TUNE=0``.
+
+    Why: by default every block above 32 MiB is a fresh ``mmap`` and goes back to the OS when
+    freed, so each large tensor (MobileSAM's first stage holds 64 MiB activations) pays its page
+    faults and zeroing again. Measured on the 2-core machine, one thread: a MobileSAM embedding
+    2.24 s -> 1.70 s, peak memory +0.1 GB. Results do not change (only where memory comes from)."""
+    global _allocator_tuned
+    if _allocator_tuned is not None:
+        return _allocator_tuned
+    _allocator_tuned = False
+    if os.environ.get("GSCD_MALLOC_TUNE", "1").strip() == "0" or not sys.platform.startswith("linux"):
+        return False
+    import ctypes
+
+    try:
+        libc = ctypes.CDLL("libc.so.6")
+        mallopt = libc.mallopt
+    except (OSError, AttributeError):  # not glibc (musl has no mallopt)
+        return False
+    # Both, or the trim threshold alone would switch off glibc's growing mmap threshold.
+    _allocator_tuned = bool(mallopt(_M_MMAP_THRESHOLD, 1 << 30)) and bool(mallopt(_M_TRIM_THRESHOLD, 1 << 30))
+    return _allocator_tuned
+
+
 def configure_threads(import_torch: bool = False) -> int | None:
     """Set ``torch.set_num_threads(torch_threads())`` if torch is already imported (or
-    ``import_torch``). Returns the thread count set, or None when torch is not loaded."""
+    ``import_torch``), and tune the allocator (`tune_allocator`). Returns the thread count set,
+    or None when torch is not loaded."""
+    tune_allocator()
     if "torch" not in sys.modules and not import_torch:
         return None
     import torch

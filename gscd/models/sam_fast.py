@@ -3,21 +3,26 @@
 ``accelerate_sam(model)`` changes the model in place:
 - image encoder (TinyViT): every ``ConvBN`` (convolution then eval-mode batch norm) becomes one
   convolution with the norm folded into its weight and bias; every window ``Attention`` runs
-  ``F.scaled_dot_product_attention`` with its relative-position bias gathered once, instead of
-  materialising ``q @ k^T``, the bias lookup and the softmax on every call; the weights go to
-  channels-last, the layout oneDNN's CPU convolutions are fastest in;
-- mask decoder: its two-way transformer's attention layers run the same fused attention.
+  the operations of ``F.scaled_dot_product_attention``'s CPU path with its relative-position
+  bias gathered once, instead of gathering the bias on every call, and without that path's check
+  for fully masked rows; every GELU writes over its input; the weights go to channels-last, the
+  layout oneDNN's CPU convolutions are fastest in;
+- mask decoder: its two-way transformer's attention layers run fused attention.
 
 Measured on the 2-core machine (a 320x240 image, 1024x1024 encoder input), run alternately
 with the unchanged model: 2 threads 2.13-2.19 s -> 1.59-1.76 s per embedding and 0.085 s ->
-0.072 s per box prompt; one thread gains less (2.36 -> 2.04 s). Outputs agree with the unchanged
-modules to ~5e-6 relative (float rounding; ``tests/models/test_sam_fast.py`` compares them).
+0.072 s per box prompt; one thread gains less (2.36 -> 2.04 s). The attention without the
+masked-row check and the in-place GELU (a session later, one thread, with
+`gscd.runtime.tune_allocator`): 1.61-1.62 s -> 1.52-1.53 s, embeddings bit for bit equal.
+Outputs agree with the unchanged modules to ~5e-6 relative (float rounding of the folded norms;
+``tests/models/test_sam_fast.py`` compares them).
 Modules it does not recognise are left as they are, so a kornia that renames them loses speed,
 not correctness.
 """
 
 from __future__ import annotations
 
+import math
 import types
 
 import torch
@@ -47,7 +52,13 @@ def _window_attention(self, x: torch.Tensor) -> torch.Tensor:
     B, N, _ = x.shape
     qkv = self.qkv(self.norm(x)).unflatten(-1, (self.num_heads, -1)).permute(0, 2, 1, 3)
     q, k, v = qkv.split([self.key_dim, self.key_dim, self.d], dim=3)
-    out = F.scaled_dot_product_attention(q, k, v, attn_mask=self._bias_nn, scale=self.scale)
+    # The operations of F.scaled_dot_product_attention's CPU path with a float mask, in its order
+    # (so bit for bit its result), less the check for rows masked out everywhere (the bias is
+    # finite): that check (all / where / isneginf) took 40 % of the attention's time.
+    f = math.sqrt(self.scale)
+    attn = torch.matmul(q * f, k.transpose(-2, -1) * f)
+    attn.add_(self._bias_nn)
+    out = torch.matmul(attn.softmax(-1), v)
     return self.proj(out.transpose(1, 2).reshape(B, N, self.dh))
 
 
@@ -62,6 +73,26 @@ def _decoder_attention(self, q: torch.Tensor, k: torch.Tensor, v: torch.Tensor) 
 
     out = F.scaled_dot_product_attention(heads(q), heads(k), heads(v))
     return self.out_proj(out.transpose(1, 2).reshape(B, Nq, C))
+
+
+class _GeluInPlace(nn.Module):
+    """Exact (erf) GELU written over its input: saves a fresh output buffer per call (the first
+    stage's are 64 MiB). Only where nothing else reads the input, which holds for every GELU
+    module of TinyViT (each takes a fresh convolution, linear or sum output)."""
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return torch.ops.aten.gelu_(x)
+
+
+def _gelu_in_place(module: nn.Module) -> int:
+    """Swap every exact ``nn.GELU`` child module for `_GeluInPlace`; returns the count."""
+    n = 0
+    for m in list(module.modules()):
+        for name, child in list(m.named_children()):
+            if type(child) is nn.GELU and child.approximate == "none":
+                setattr(m, name, _GeluInPlace())
+                n += 1
+    return n
 
 
 def _gather_bias(m: nn.Module) -> None:
@@ -89,7 +120,8 @@ def accelerate_tiny_vit(encoder: nn.Module) -> dict[str, int]:
     """
     assert not encoder.training, "accelerate_tiny_vit: call encoder.eval() first"
     counts = {"conv_bn": _fold_conv_bn(encoder),
-              "attention": _swap_attention(encoder, _WINDOW_ATTN_FIELDS, _window_attention, _gather_bias)}
+              "attention": _swap_attention(encoder, _WINDOW_ATTN_FIELDS, _window_attention, _gather_bias),
+              "gelu": _gelu_in_place(encoder)}
     encoder.to(memory_format=torch.channels_last)
     return counts
 
@@ -105,5 +137,5 @@ def accelerate_sam(model: nn.Module) -> dict[str, int]:
     """Both speed-ups on a kornia ``Sam`` model (``image_encoder``, ``mask_decoder``)."""
     enc = accelerate_tiny_vit(model.image_encoder)
     dec = accelerate_mask_decoder(model.mask_decoder)
-    return {"encoder_conv_bn": enc["conv_bn"], "encoder_attention": enc["attention"],
+    return {"encoder_conv_bn": enc["conv_bn"], "encoder_attention": enc["attention"], "encoder_gelu": enc["gelu"],
             "decoder_attention": dec["attention"]}

@@ -37,11 +37,30 @@ def test_accelerated_encoder_matches_reference():
     ref = _random_mobile_sam_encoder()
     fast = copy.deepcopy(ref)
     counts = accelerate_tiny_vit(fast)
-    assert counts == {"conv_bn": 27, "attention": 10}  # MobileSAM's TinyViT-5M
+    assert counts == {"conv_bn": 27, "attention": 10, "gelu": 23}  # MobileSAM's TinyViT-5M
     x = torch.randn(1, 3, 1024, 1024)
     a, b = ref(x), fast(x)
     assert a.shape == b.shape == (1, 256, 64, 64)
     assert ((a - b).abs().max() / a.abs().max()) < 1e-4
+
+
+@torch.no_grad()
+def test_window_attention_equals_fused_attention_bit_for_bit():
+    """The window attention without the masked-row check gives F.scaled_dot_product_attention's
+    result exactly (the speed-up must not change any artifact)."""
+    import torch.nn.functional as F
+
+    from gscd.models import sam_fast
+
+    att = next(m for m in _random_mobile_sam_encoder().modules() if type(m).__name__ == "Attention")
+    sam_fast._gather_bias(att)
+    B, N, C = 4, att.attention_bias_idxs.shape[0], att.qkv.in_features
+    x = torch.randn(B, N, C)
+    qkv = att.qkv(att.norm(x)).unflatten(-1, (att.num_heads, -1)).permute(0, 2, 1, 3)
+    q, k, v = qkv.split([att.key_dim, att.key_dim, att.d], dim=3)
+    fused = F.scaled_dot_product_attention(q, k, v, attn_mask=att._bias_nn, scale=att.scale)
+    want = att.proj(fused.transpose(1, 2).reshape(B, N, att.dh))
+    assert torch.equal(sam_fast._window_attention(att, x), want)
 
 
 @torch.no_grad()
