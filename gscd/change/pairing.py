@@ -290,12 +290,14 @@ class PairParams:
     polish_best: int = 3
     """Candidates polished: with masks that mix two objects the silhouette fit puts the right
     turn a little off, where it can rank below a wrong one before polishing."""
-    polish_diagonal: bool = True
-    """The best polished candidate is polished again with the 20 diagonal translations (sums
-    of two or three axis steps) tried after the axis ones. Why: a pose off along a detection
-    camera's ray (lower and further, say) lies in a valley across the axes, where every axis
-    step alone looks worse; multi_move seed 2's box_2 stopped 40 mm off at ratio 0.54 against
-    0.44 at its true pose, and reached 4.8 mm with them. False: axis steps only."""
+    polish_diagonal_below: float = 0.8
+    """The best polished candidate, when its ratio is below this, is polished again with the 20
+    diagonal translations (sums of two or three axis steps) tried after the axis ones. Why: a
+    pose off along a detection camera's ray (lower and further, say) lies in a valley across
+    the axes, where every axis step alone looks worse; multi_move seed 2's box_2 stopped 40 mm
+    off at ratio 0.54 against 0.44 at its true pose, and reached 4.8 mm with them. A pose above
+    it is another object or far off (0.81-0.87 on the demo), which a polish does not bring to
+    acceptance, and each pass costs ~80 renders. 0: axis steps only."""
     align: AlignParams = field(default_factory=AlignParams)
     """Parameters of the silhouette search."""
 
@@ -324,7 +326,7 @@ def best_pose(points, target_center, silhouette_score: SilhouetteScore, appearan
     pts = np.asarray(points, np.float64)
     best = min((polish(appearance_score, dT, app, pts, up, params.polish_steps) for app, dT in scored[:params.polish_best]),
                key=lambda x: x[1])
-    if params.polish_diagonal:
+    if best[1] < params.polish_diagonal_below:
         best = polish(appearance_score, best[0], best[1], pts, up, params.polish_steps, diagonal=True)
     return best[0], float(silhouette_score(best[0])), float(best[1])
 
