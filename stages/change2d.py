@@ -65,6 +65,10 @@ class Change2dStageParams:
     min_changed_fraction: float = 0.7
     """... and unless this fraction of its pixels differ that much (0.5 = median test): drops
     whole-object masks of unchanged objects that a moved object now partly hides or reveals."""
+    max_surround_change: float | None = 3.0
+    """Drop a mask whose surroundings (a ring outside it, less the other masks) differ between the
+    blurred render and capture by a median above this (0-255): masks where the pre-change model
+    is poorly reconstructed, not changed (`gscd.change.change2d.Change2dParams`). None = keep all."""
     reprompt_rounds: int = 1
     """Rounds of re-prompting the changed pixels no kept mask covers (a contour spanning several
     objects gives one mask per box); 0 = the authors' single pass."""
@@ -97,6 +101,8 @@ def _check(p: Change2dStageParams) -> None:
         raise InputError(f"change2d.min_color_change: expected in [0, 255] or None, got {p.min_color_change}")
     if p.color_cue is not None and not 0 < p.color_cue <= 255:
         raise InputError(f"change2d.color_cue: expected in (0, 255] or None, got {p.color_cue}")
+    if p.max_surround_change is not None and not 0 <= p.max_surround_change <= 255:
+        raise InputError(f"change2d.max_surround_change: expected in [0, 255] or None, got {p.max_surround_change}")
     if not 0 < p.min_changed_fraction <= 1:
         raise InputError(f"change2d.min_changed_fraction: expected in (0, 1], got {p.min_changed_fraction}")
     if p.reprompt_rounds < 0:
@@ -121,7 +127,7 @@ def _check(p: Change2dStageParams) -> None:
 
 @stage(
     name="change2d",
-    version="9",
+    version="11",
     params=Change2dStageParams,
     inputs={"rgb": "render_post.rgb", "post_images": "ingest.post_images", "cameras": "localize.cameras"},
     outputs={"similarity": "array", "valid": "array", "change_mask": "array", "move_out": "array",
@@ -189,10 +195,12 @@ def change2d(ctx: Ctx, params: Change2dStageParams, rgb, post_images, cameras) -
                 stack.append(m.astype(np.uint8))
         stats.append({"view": v, "frame": f, "name": cams.names[f], "homography": r.homography.tolist(),
                       **{k: r.stats[k] for k in ("homography_inliers", "otsu_threshold", "n_boxes", "n_move_out", "n_move_in",
-                                             "dropped_color_out", "dropped_color_in")}})
+                                             "dropped_color_out", "dropped_color_in", "dropped_surround_out",
+                                             "dropped_surround_in")}})
         ctx.log(f"{cams.names[f]}: {len(r.boxes)} boxes, {len(r.points)} points, {len(r.move_out_masks)} move-out, "
                 f"{len(r.move_in_masks)} move-in ({r.stats['dropped_color_out']} + {r.stats['dropped_color_in']} "
-                "dropped as colour-unchanged)")
+                f"dropped as colour-unchanged, {r.stats['dropped_surround_out']} + {r.stats['dropped_surround_in']} "
+                "for changed surroundings)")
     H, W = rgb.shape[1:3]
     empty = np.zeros((0, H, W), np.uint8)
     meta = {"gscd.schema": "gscd.change2d_masks", "gscd.schema_version": "1"}

@@ -13,7 +13,7 @@ Homographies map continuous +0.5 coordinates.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import cv2
 import numpy as np
@@ -82,6 +82,18 @@ class Change2dParams:
     into object templates and move-in groups. Measured on the demo scene (seed 0): masks of
     changed objects 0.75-1.00 of their pixels changed, masks of partly covered unchanged
     objects 0.55-0.65."""
+    max_surround_change: float | None = 3.0
+    """Drop a move-out / move-in mask whose surroundings differ between render and capture: the
+    median per-pixel mean absolute RGB difference (0-255, the blurred aligned pair, the
+    exposures matched as for the colour cue) over a ring from half the blur kernel to 1.5
+    kernels outside the mask, less the view's other kept masks, above this. Why: where the
+    pre-change model is poorly reconstructed (a wall far from the training views renders
+    blurred, a floor patch is missing), the similarity map and the colour test see a 'change'
+    that is the model's error, and the segmenter returns masks there; a real change stands on
+    surroundings the model renders right. The ring starts outside the blur's halo of the
+    object's own edge. Measured over the 235 detection-view masks of the demo and 16
+    synthetic scenes: masks on a true change (>= 50 % inside it) 0.3-2.3, masks on no change
+    1.3-9.3, 12 of those 20 above 3.0. None: keep all (authors)."""
     reprompt_rounds: int = 1
     """Rounds of re-prompting: the changed pixels no kept mask covers (the masks grown by the
     blur kernel, the rest opened by it) are split into parts >= min_area_frac H W whose boxes
@@ -418,9 +430,16 @@ def detect_changes(render_rgb: np.ndarray, capture_rgb: np.ndarray, segmenter, m
         parts.extend(more)
         box_s_r.append(more.scores_r), box_s_c.append(more.scores_c)
     s_out, s_in = np.concatenate(box_s_r), np.concatenate(box_s_c)
+    n_surround = (0, 0)
+    if p.max_surround_change is not None:  # after every prompt: the ring leaves out all kept masks
+        # Exposures matched first: a photo under other light differs from the render everywhere.
+        sref = replace(ref, warped_b=match_exposure(ref.warped_b, ref.render_b, ref.valid_r),
+                       render_in_cap_b=match_exposure(ref.render_in_cap_b, ref.capture_b, ref.valid_c))
+        n_surround = parts.drop_unsteady_surrounds(sref, Hcv, kb // 2, kb // 2 + kb - 1, p.max_surround_change)
     mo, so, bo, mi, si, bi = parts.out_m, parts.out_s, parts.out_b, parts.in_m, parts.in_s, parts.in_b
     n_dropped = parts.dropped
-    stats = {"dropped_color_out": n_dropped[0], "dropped_color_in": n_dropped[1], "homography_inliers": n_inl,
+    stats = {"dropped_color_out": n_dropped[0], "dropped_color_in": n_dropped[1],
+             "dropped_surround_out": n_surround[0], "dropped_surround_in": n_surround[1], "homography_inliers": n_inl,
              "otsu_threshold": t, "n_boxes": len(boxes), "n_reprompt_boxes": n_reprompt, "n_points": len(points),
              "n_move_out": len(mo), "n_move_in": len(mi),
              "box_scores_render": s_out.tolist(), "box_scores_capture": s_in.tolist()}

@@ -61,6 +61,31 @@ def color_change(image_a: np.ndarray, image_b: np.ndarray, mask: np.ndarray, val
     return float(np.quantile(d, 1.0 - changed_fraction))
 
 
+def surround_change(image_a: np.ndarray, image_b: np.ndarray, mask: np.ndarray, exclude: np.ndarray,
+                    valid: np.ndarray, inner: int, outer: int) -> float:
+    """Median per-pixel mean absolute RGB difference of two aligned images over the ring from
+    ``inner`` to ``outer`` pixels outside ``mask`` (elliptic dilations), less ``exclude`` and the
+    pixels outside ``valid``.
+
+    Args: image_a, image_b (H, W, 3) (0-255); mask, exclude, valid (H, W) bool; 0 <= inner < outer.
+    Returns: float in [0, 255]; -1 when the ring is empty.
+    """
+    assert 0 <= inner < outer, (inner, outer)
+    assert image_a.shape == image_b.shape and mask.shape == exclude.shape == valid.shape == image_a.shape[:2]
+
+    def grown(r):
+        if r == 0:
+            return mask
+        k = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1))
+        return cv2.dilate(mask.astype(np.uint8), k) > 0
+
+    ring = grown(outer) & ~grown(inner) & ~exclude & valid
+    if not ring.any():
+        return -1.0
+    d = np.abs(image_a[ring].astype(np.float32) - image_b[ring].astype(np.float32)).mean(-1)
+    return float(np.median(d))
+
+
 def mask_box(mask: np.ndarray) -> tuple[float, float, float, float]:
     """Tight xyxy pixel-edge box of a non-empty (H, W) bool mask."""
     ys, xs = np.nonzero(mask)
@@ -150,6 +175,32 @@ class MaskParts:
             keep = frac <= max_overlap
             for f in ("m", "s", "b"):
                 setattr(self, f"{kind}_{f}", getattr(self, f"{kind}_{f}")[keep])
+
+    def drop_unsteady_surrounds(self, ref: "ColorRef", Hcv: np.ndarray, inner: int, outer: int,
+                                max_change: float) -> tuple[int, int]:
+        """Drop masks whose surroundings (`surround_change` over the ring from ``inner`` to
+        ``outer`` pixels, less every kept mask of the view) differ between the blurred render and
+        capture by more than ``max_change``: move-out masks on the render against the warped
+        capture, move-in masks on the capture against the render brought there. ``Hcv``:
+        capture -> render homography (OpenCV convention). Returns the (move-out, move-in) counts
+        dropped."""
+        H, W = self.seen_out.shape
+        Hinv = np.linalg.inv(Hcv)
+        warp = lambda m, Hx: cv2.warpPerspective(m.astype(np.uint8), Hx, (W, H), flags=cv2.INTER_NEAREST,
+                                                 borderValue=0) > 0
+        excl_r = self.seen_out | warp(self.seen_in, Hcv)
+        excl_c = self.seen_in | warp(self.seen_out, Hinv)
+        dropped = []
+        for kind, a, b, excl, valid in (("out", ref.render_b, ref.warped_b, excl_r, ref.valid_r),
+                                        ("in", ref.capture_b, ref.render_in_cap_b, excl_c, ref.valid_c)):
+            m = getattr(self, f"{kind}_m")
+            keep = np.array([surround_change(a, b, x, excl, valid, inner, outer) <= max_change for x in m], bool)
+            for f in ("m", "s", "b"):
+                setattr(self, f"{kind}_{f}", getattr(self, f"{kind}_{f}")[keep] if len(m) else getattr(self, f"{kind}_{f}"))
+            dropped.append(int((~keep).sum()) if len(m) else 0)
+        self.seen_out = self.out_m.any(0) if len(self.out_m) else np.zeros((H, W), bool)
+        self.seen_in = self.in_m.any(0) if len(self.in_m) else np.zeros((H, W), bool)
+        return dropped[0], dropped[1]
 
     def extend(self, more: "MaskParts") -> None:
         """Append ``more``'s masks (its prompt indices are already offset)."""

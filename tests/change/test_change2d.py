@@ -282,3 +282,50 @@ def test_color_change_fraction_rejects_a_partly_covered_object():
     assert color_change(render, capture, a, changed_fraction=0.7) == 0.0
     assert color_change(render, capture, b, changed_fraction=0.7) > 90
     assert color_change(render, capture, b) == color_change(render, capture, b, changed_fraction=0.5)
+
+
+def _surround_scene():
+    """Render and capture (H, W) = (120, 160): a box left at (72:98, 22:48) on a surface the
+    model renders right, and a 'change' at (40:60, 100:130) inside a patch the model renders
+    wrong (its colours off by 40 out to 15 px around it), plus a true mask next to the box."""
+    H, W = 120, 160
+    capture = np.full((H, W, 3), 90, np.uint8)
+    render = capture.copy()
+    render[70:100, 20:50] = (200, 30, 30)  # the box the capture no longer shows
+    render[25:75, 85:145] = (130, 130, 130)  # a badly reconstructed patch ...
+    render[40:60, 100:130] = (20, 20, 20)  # ... with a blob that is not in the capture
+    gone = np.zeros((H, W), bool)
+    gone[70:100, 20:50] = True
+    blob = np.zeros((H, W), bool)
+    blob[40:60, 100:130] = True
+    return render, capture, gone, blob
+
+
+def test_surround_change_separates_a_change_from_a_badly_rendered_patch():
+    from gscd.change.prompts import surround_change
+
+    render, capture, gone, blob = _surround_scene()
+    none, every = np.zeros(gone.shape, bool), np.ones(gone.shape, bool)
+    assert surround_change(render, capture, gone, none, every, 4, 12) == 0.0
+    assert surround_change(render, capture, blob, none, every, 4, 12) == 40.0
+    # The other masks leave the ring: a mask inside the box's has the box all around it.
+    inside = np.zeros(gone.shape, bool)
+    inside[80:90, 30:40] = True
+    assert surround_change(render, capture, inside, none, every, 1, 6) > 50
+    assert surround_change(render, capture, inside, gone, every, 1, 6) == -1.0
+    assert surround_change(render, capture, blob, none, none, 4, 12) == -1.0  # nothing valid
+
+
+def test_unsteady_surrounds_drop_only_the_mask_on_a_badly_rendered_patch():
+    from gscd.change.prompts import ColorRef, MaskParts
+
+    render, capture, gone, blob = _surround_scene()
+    H, W = gone.shape
+    every = np.ones((H, W), bool)
+    ref = ColorRef(render, capture, every, capture, render, every)
+    stack = np.stack([gone, blob])
+    parts = MaskParts(stack, np.array([0.99, 0.98], np.float32), np.array([0, 1]), stack[1:], np.array([0.97], np.float32),
+                      np.array([1]), stack.any(0), blob, np.zeros(2, np.float32), np.zeros(2, np.float32), [0, 0])
+    assert parts.drop_unsteady_surrounds(ref, np.eye(3), 4, 12, 3.0) == (1, 1)
+    assert len(parts.out_m) == 1 and (parts.out_m[0] == gone).all() and list(parts.out_b) == [0]
+    assert len(parts.in_m) == 0 and not parts.seen_in.any() and (parts.seen_out == gone).all()

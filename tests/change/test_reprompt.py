@@ -166,3 +166,42 @@ def test_point_prompts_find_an_arrival_merged_with_an_unchanged_neighbour(monkey
     # Without the correction the point's candidates are the merged region or a 3x3 part.
     r = c2.detect_changes(render, capture, seg, None, c2.Change2dParams(prealign=False, point_refinements=0))
     assert len(r.move_in_masks) == 0
+
+
+class _BackgroundSegmenter(_ColourSegmenter):
+    """`_ColourSegmenter` whose background is each image's most frequent colour (any exposure)."""
+
+    def segment(self, image, boxes, embedding=None):
+        cols, counts = np.unique(image.reshape(-1, 3), axis=0, return_counts=True)
+        bg = tuple(int(x) for x in cols[counts.argmax()])
+        masks, scores = np.zeros((len(boxes), H, W), bool), np.zeros(len(boxes), np.float32)
+        for k, (x1, y1, x2, y2) in enumerate(np.asarray(boxes, int)):
+            best, n_best = None, 0
+            for c in cols:
+                m = np.all(image == c, -1)
+                n = m[y1:y2, x1:x2].sum()
+                if tuple(int(x) for x in c) != bg and n > n_best:
+                    best, n_best = m, n
+            if best is not None:
+                masks[k], scores[k] = best, 0.99
+        return masks, scores
+
+
+def test_surround_test_matches_exposures_first(monkeypatch):
+    """A capture 1.3x brighter than the render differs all around an arrived object; the
+    surround test compares after matching the exposures, so the object's mask stays."""
+    from gscd.change.prompts import surround_change
+
+    render = np.full((H, W, 3), GRAY, np.uint8)
+    capture = np.full((H, W, 3), 117, np.uint8)  # 90 x 1.3
+    capture[40:70, 40:70] = (220, 40, 40)
+    blob = np.zeros((H, W), bool)
+    blob[38:72, 38:72] = True
+    monkeypatch.setattr(c2, "otsu_change_mask", lambda sim, valid, ceiling: (blob & valid, 0.5))
+    p = c2.Change2dParams(prealign=False, reprompt_rounds=0, max_point_prompts=0, color_cue=None)
+    r = c2.detect_changes(render, capture, _BackgroundSegmenter(), None, p)
+    assert len(r.move_in_masks) == 1 and r.move_in_masks[0].sum() == 30 * 30
+    assert r.stats["dropped_surround_in"] == 0
+    mask = r.move_in_masks[0]
+    none, every = np.zeros((H, W), bool), np.ones((H, W), bool)
+    assert surround_change(c2.blur(capture), c2.blur(render), mask, none, every, 4, 12) > 20  # raw: dropped
