@@ -60,7 +60,8 @@ def tune_allocator() -> bool:
         mallopt = libc.mallopt
     except (OSError, AttributeError):  # not glibc (musl has no mallopt)
         return False
-    # Both, or the trim threshold alone would switch off glibc's growing mmap threshold.
+    # Either setting switches off glibc's dynamic mmap threshold, so both are set: the trim
+    # threshold alone left every block above 128 KiB to mmap (3.7 s per embedding).
     _allocator_tuned = bool(mallopt(_M_MMAP_THRESHOLD, 1 << 30)) and bool(mallopt(_M_TRIM_THRESHOLD, 1 << 30))
     return _allocator_tuned
 
