@@ -88,11 +88,12 @@ class PairStageParams:
     to project or export; every one in seeds 1-4 was a phantom or a duplicate (swap seed 4: a
     phantom and can_2's own group, counted as two false objects). `stats` lists them. False:
     they stay, as classify (and the give-up) made them."""
-    polish_diagonal_below: float = 0.8
-    """Polish a best pose whose appearance ratio is below this with diagonal translation steps
-    too (`gscd.change.pairing.PairParams`): a pose off along a detection camera's ray sits in a
-    valley that axis steps cannot descend (multi_move seed 2's box_2: 40 mm off before, 4.8 mm
-    with them, at a lower ratio). 0: axis steps only."""
+    final_polish_below: float = 0.8
+    """Polish a best pose whose appearance ratio is below this once more, with diagonal
+    translation steps and half-degree turns (`gscd.change.pairing.PairParams.final_polish_steps`):
+    a pose off along a detection camera's ray sits in a valley that axis steps cannot descend
+    (multi_move seed 2's box_2: 40 mm off before, 4.8 mm with them), and 1-degree turns leave a
+    can up to a degree off. 0: no final polish."""
     yaw_steps: int = 24
     """Turns about the support-plane normal tried from scratch."""
     max_points: int = 4000
@@ -103,7 +104,7 @@ class PairStageParams:
 
 @stage(
     name="pair",
-    version="16",
+    version="18",
     params=PairStageParams,
     inputs={
         "objects": "classify.objects", "grids": "segment3d.grids", "gaussians": "segment3d.gaussians",
@@ -142,7 +143,7 @@ def pair(ctx: Ctx, params: PairStageParams, objects, grids, gaussians, move_in_g
     results, checks = [], []
     gr = read_grids(grids, ids) if params.enabled else {}
     lib = pg.PairParams(params.min_silhouette_iou, params.max_appearance_ratio,
-                        polish_diagonal_below=params.polish_diagonal_below,
+                        final_polish_below=params.final_polish_below,
                         align=pg.AlignParams(yaw_steps=params.yaw_steps))
     if params.enabled and ((removed and inserted) or (params.check_moved and moved)):
         cams = CameraSet.from_table(post_cameras)

@@ -290,14 +290,18 @@ class PairParams:
     polish_best: int = 3
     """Candidates polished: with masks that mix two objects the silhouette fit puts the right
     turn a little off, where it can rank below a wrong one before polishing."""
-    polish_diagonal_below: float = 0.8
-    """The best polished candidate, when its ratio is below this, is polished again with the 20
-    diagonal translations (sums of two or three axis steps) tried after the axis ones. Why: a
-    pose off along a detection camera's ray (lower and further, say) lies in a valley across
-    the axes, where every axis step alone looks worse; multi_move seed 2's box_2 stopped 40 mm
-    off at ratio 0.54 against 0.44 at its true pose, and reached 4.8 mm with them. A pose above
-    it is another object or far off (0.81-0.87 on the demo), which a polish does not bring to
-    acceptance, and each pass costs ~80 renders. 0: axis steps only."""
+    final_polish_steps: tuple[tuple[float, float], ...] = ((0.04, 4.0), (0.02, 2.0), (0.01, 1.0), (0.005, 0.5))
+    """The best polished candidate is polished again with these steps, the 20 diagonal
+    translations (sums of two or three axis steps) tried after the axis ones. Why: a pose off
+    along a detection camera's ray (lower and further, say) lies in a valley across the axes,
+    where every axis step alone looks worse (multi_move seed 2's box_2 stopped 40 mm off at
+    ratio 0.54 against 0.44 at its true pose, and reached 4.8 mm with them); and 1-degree turns
+    leave a can up to a degree off about its axis, which refine does not take back (mix seed 3:
+    1.7 deg)."""
+    final_polish_below: float = 0.8
+    """... only when its ratio is below this: a pose at 0.8 or above is another object or far
+    off (0.81-0.87 on the demo), which a polish does not bring to acceptance, and each pass
+    costs ~100 renders. 0: no final polish."""
     align: AlignParams = field(default_factory=AlignParams)
     """Parameters of the silhouette search."""
 
@@ -326,8 +330,8 @@ def best_pose(points, target_center, silhouette_score: SilhouetteScore, appearan
     pts = np.asarray(points, np.float64)
     best = min((polish(appearance_score, dT, app, pts, up, params.polish_steps) for app, dT in scored[:params.polish_best]),
                key=lambda x: x[1])
-    if best[1] < params.polish_diagonal_below:
-        best = polish(appearance_score, best[0], best[1], pts, up, params.polish_steps, diagonal=True)
+    if best[1] < params.final_polish_below:
+        best = polish(appearance_score, best[0], best[1], pts, up, params.final_polish_steps, diagonal=True)
     return best[0], float(silhouette_score(best[0])), float(best[1])
 
 
