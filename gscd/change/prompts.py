@@ -185,21 +185,22 @@ class MaskParts:
         capture -> render homography (OpenCV convention). Returns the (move-out, move-in) counts
         dropped."""
         H, W = self.seen_out.shape
-        Hinv = np.linalg.inv(Hcv)
-        warp = lambda m, Hx: cv2.warpPerspective(m.astype(np.uint8), Hx, (W, H), flags=cv2.INTER_NEAREST,
-                                                 borderValue=0) > 0
+
+        def warp(m, Hx):
+            return cv2.warpPerspective(m.astype(np.uint8), Hx, (W, H), flags=cv2.INTER_NEAREST, borderValue=0) > 0
+
         excl_r = self.seen_out | warp(self.seen_in, Hcv)
-        excl_c = self.seen_in | warp(self.seen_out, Hinv)
+        excl_c = self.seen_in | warp(self.seen_out, np.linalg.inv(Hcv))
         dropped = []
         for kind, a, b, excl, valid in (("out", ref.render_b, ref.warped_b, excl_r, ref.valid_r),
                                         ("in", ref.capture_b, ref.render_in_cap_b, excl_c, ref.valid_c)):
-            m = getattr(self, f"{kind}_m")
-            keep = np.array([surround_change(a, b, x, excl, valid, inner, outer) <= max_change for x in m], bool)
+            keep = np.array([surround_change(a, b, x, excl, valid, inner, outer) <= max_change
+                             for x in getattr(self, f"{kind}_m")], bool)
             for f in ("m", "s", "b"):
-                setattr(self, f"{kind}_{f}", getattr(self, f"{kind}_{f}")[keep] if len(m) else getattr(self, f"{kind}_{f}"))
-            dropped.append(int((~keep).sum()) if len(m) else 0)
-        self.seen_out = self.out_m.any(0) if len(self.out_m) else np.zeros((H, W), bool)
-        self.seen_in = self.in_m.any(0) if len(self.in_m) else np.zeros((H, W), bool)
+                setattr(self, f"{kind}_{f}", getattr(self, f"{kind}_{f}")[keep])
+            dropped.append(int((~keep).sum()))
+        self.seen_out = self.out_m.any(0)
+        self.seen_in = self.in_m.any(0)
         return dropped[0], dropped[1]
 
     def extend(self, more: "MaskParts") -> None:
