@@ -127,6 +127,14 @@ def check_grouping(params: AssociateParams) -> None:
         raise InputError(f"associate.foreign_depth_tolerance: {params.foreign_depth_tolerance} must be >= 0 or None")
 
 
+def covered_depth(depth, alpha, min_alpha: float) -> np.ndarray:
+    """(H, W) float64 rendered depth, inf where the render's alpha is at most ``min_alpha``
+    (nothing of the model there to bound a ray)."""
+    d = np.asarray(depth, np.float64).copy()
+    d[np.asarray(alpha) <= min_alpha] = np.inf
+    return d
+
+
 def geometric_groups(obs_in, ins, render_depth, render_alpha, cams, params: AssociateParams):
     """Move-in observations grouped by `gscd.change.grouping.group_move_in` -> Templates.
 
@@ -140,11 +148,8 @@ def geometric_groups(obs_in, ins, render_depth, render_alpha, cams, params: Asso
     gp = GroupingParams(min_hit_fraction=params.group_min_hit_fraction, depth_tolerance=params.group_depth_tolerance,
                         min_signature_fraction=params.group_min_signature_fraction,
                         min_visible_share=params.group_min_visible_share)
-    views = []
-    for v in range(len(ins)):
-        d = np.asarray(render_depth[v], np.float64).copy()
-        d[np.asarray(render_alpha[v]) <= params.min_alpha] = np.inf
-        views.append(ViewData(ins[v], d, cams.K[v], cams.w2c[v]))
+    views = [ViewData(ins[v], covered_depth(render_depth[v], render_alpha[v], params.min_alpha), cams.K[v], cams.w2c[v])
+             for v in range(len(ins))]
     return [Template([obs_in[v][j] for v, j in members]) for members in group_move_in(views, gp)]
 
 
@@ -240,8 +245,7 @@ def associate(ctx: Ctx, params: AssociateParams, move_out, move_in, masks, rende
     if params.foreign_depth_tolerance is not None:
         from gscd.change.foreign_points import drop_foreign_points
 
-        depths = [np.where(np.asarray(render_alpha[v]) > params.min_alpha, np.asarray(render_depth[v], np.float64), np.nan)
-                  for v in range(n)]
+        depths = [covered_depth(render_depth[v], render_alpha[v], params.min_alpha) for v in range(n)]
         carved = []
         for t in kept:
             t2, k = drop_foreign_points(t, obs_out, depths, params.foreign_depth_tolerance)

@@ -68,6 +68,12 @@ def drop_foreign_points(template, observations: Sequence[Sequence], depths: Sequ
     """
     if len(template.views) < 2:
         return template, 0
+    # Per member b: the union of its view's other masks, once (every other member tests against it).
+    other_union = {}
+    for b in template.observations:
+        others = [o.mask for o in observations[b.view] if o is not b and o.mask is not None]
+        if others:
+            other_union[id(b)] = np.logical_or.reduce(np.asarray(others, bool))[None]
     members, dropped = [], 0
     for a in template.observations:
         cloud = a.cloud
@@ -76,12 +82,9 @@ def drop_foreign_points(template, observations: Sequence[Sequence], depths: Sequ
             continue
         drop = np.zeros(len(cloud), bool)
         for b in template.observations:
-            if b.view == a.view:
+            if b.view == a.view or id(b) not in other_union:
                 continue
-            others = [o.mask for o in observations[b.view] if o is not b and o.mask is not None]
-            if not others:
-                continue
-            drop |= foreign_points(cloud, b.mask, np.stack(others), depths[b.view], b.K, b.w2c, depth_tolerance)
+            drop |= foreign_points(cloud, b.mask, other_union[id(b)], depths[b.view], b.K, b.w2c, depth_tolerance)
         if drop.any() and (~drop).mean() >= min_keep:
             members.append(replace(a, cloud=cloud[~drop]))
             dropped += int(drop.sum())
