@@ -27,17 +27,26 @@ class RefineStageParams:
     the first epoch doubled the demo's loss."""
     lr_final: float | None = 2e-5
     """Learning rate at the last epoch, decayed exponentially from `lr` (None: constant, the authors')."""
+    object_lr_scale: float = 3.0
+    """The moved objects' twists learn at this multiple of `lr` (1: one rate, the authors'). Why:
+    Adam steps each coordinate by about the rate, and the localised cameras sit within ~3e-5 of
+    their optimum (the demo's loss rises 0.6 % at 1e-4 steps), while a moved object starts up
+    to a degree or 5 mm off; at one rate 20 decaying epochs move it at most ~0.1 deg. 5 gave
+    multi_move seed 2 0.36 deg (0.51 at 1) but swap seed 1 0.43 (0.12): noisier at the end."""
     batch: bool = True
     """One Adam step per epoch on all views at once (False: one step per view, in a seeded order)."""
-    epochs: int = 20
-    """Largest number of epochs of the joint refinement (authors: 50; the decaying rate has
-    settled by 20: multi_move seed 1 loss 0.0317 -> 0.0310, as 50 epochs from 1e-3 reach)."""
+    epochs: int = 12
+    """Largest number of epochs of the joint refinement (authors: 50). With `object_lr_scale` 3,
+    12 epochs leave the moved objects as close as 20 at one rate did (over the 13 synthetic
+    scenes with moved objects: summed worst rotation errors 4.15 against 4.21 deg, translations
+    10.3 against 9.4 mm, F1 within 0.001) in 60 % of the time."""
     patience: int = 20
     """Stop after this many epochs without a lower epoch loss."""
     ssim_lambda: float = 0.2
     """Loss = (1 - l) L1 + l (1 - SSIM)."""
-    eval_epochs: int = 20
-    """Largest number of epochs of the evaluation-camera refinement (0: keep localize's poses)."""
+    eval_epochs: int = 12
+    """Largest number of epochs of the evaluation-camera refinement (0: keep localize's poses; 20
+    before: F1 within 0.001 on all 17 synthetic scenes)."""
     refine_objects: bool = True
     """Optimise the moved objects' pose changes (False: keep classify's)."""
     refine_cameras: bool = True
@@ -125,6 +134,8 @@ def refine(ctx: Ctx, params: RefineStageParams, model, grids, gaussians, objects
     if params.lr <= 0 or params.epochs < 0 or params.eval_epochs < 0 or params.patience < 1:
         raise InputError(f"refine: lr {params.lr} must be > 0, epochs {params.epochs}/{params.eval_epochs} >= 0, "
                          f"patience {params.patience} >= 1")
+    if not params.object_lr_scale > 0:
+        raise InputError(f"refine.object_lr_scale: expected > 0, got {params.object_lr_scale}")
     if params.lr_final is not None and not params.lr_final > 0:
         raise InputError(f"refine.lr_final: expected > 0 or None, got {params.lr_final}")
     try:

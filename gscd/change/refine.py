@@ -41,6 +41,8 @@ class RefineParams:
     """Adam learning rate of the twists at the first epoch (the authors' ``pose_refine_lr`` is 1e-3)."""
     lr_final: float | None = 2e-5
     """Learning rate at the last epoch, reached by exponential decay (None: constant ``lr``, the authors')."""
+    object_lr_scale: float = 1.0
+    """The objects' twists learn at this multiple of the cameras' rate (1: one rate for all, the authors')."""
     batch: bool = True
     """One Adam step per epoch on all views (True), or one per view in a seeded random order (False)."""
     epochs: int = 20
@@ -83,9 +85,13 @@ class Adam:
     the 2-core machine. ``tests/change/test_refine.py`` checks the two take the same steps.
     """
 
-    def __init__(self, params: Sequence[torch.Tensor], lr: float, betas=(0.9, 0.999), eps: float = 1e-8) -> None:
+    def __init__(self, params: Sequence[torch.Tensor], lr: float, betas=(0.9, 0.999), eps: float = 1e-8,
+                 scales: Sequence[float] | None = None) -> None:
         self.params = list(params)
         self.lr, self.betas, self.eps = lr, betas, eps
+        # Per-tensor multiples of ``lr`` (torch.optim's parameter groups with lr = scale * lr).
+        self.scales = [1.0] * len(self.params) if scales is None else [float(x) for x in scales]
+        assert len(self.scales) == len(self.params), "Adam: one scale per parameter tensor"
         self.t = 0
         self.m = [torch.zeros_like(p) for p in self.params]
         self.v = [torch.zeros_like(p) for p in self.params]
@@ -99,14 +105,14 @@ class Adam:
         self.t += 1
         b1, b2 = self.betas
         bc1, bc2 = 1 - b1 ** self.t, 1 - b2 ** self.t
-        for p, m, v in zip(self.params, self.m, self.v):
+        for p, m, v, scale in zip(self.params, self.m, self.v, self.scales):
             if p.grad is None:
                 continue
             g = p.grad
             m.lerp_(g, 1 - b1)
             v.mul_(b2).addcmul_(g, g, value=1 - b2)
             denom = (v.sqrt() / bc2 ** 0.5).add_(self.eps)
-            p.addcdiv_(m, denom, value=-self.lr / bc1)
+            p.addcdiv_(m, denom, value=-self.lr * scale / bc1)
 
 
 def move_gaussians(g: Gaussians, object_masks: Sequence[torch.Tensor], dTs: torch.Tensor) -> Gaussians:
@@ -181,7 +187,9 @@ def refine_poses(
 
     xi_obj = torch.zeros(K_obj, 6, dtype=torch.float64, requires_grad=True)
     xi_cam = torch.zeros(C, 6, dtype=torch.float64, requires_grad=True)
-    train = [p for p, on in ((xi_obj, params.refine_objects and K_obj > 0), (xi_cam, params.refine_cameras)) if on]
+    groups = ((xi_obj, params.object_lr_scale, params.refine_objects and K_obj > 0), (xi_cam, 1.0, params.refine_cameras))
+    train = [p for p, _, on in groups if on]
+    scales = [s for _, s, on in groups if on]
 
     def current_poses():
         dT = dT0.clone()
@@ -204,7 +212,7 @@ def refine_poses(
     curve: list[float] = []
     best = (float("inf"), -1, xi_obj.detach().clone(), xi_cam.detach().clone())
     if train:
-        opt = Adam(train, lr=params.lr)
+        opt = Adam(train, lr=params.lr, scales=scales)
         rng = np.random.default_rng(params.seed)
         epochs = range(params.epochs)
         if progress is not None:

@@ -116,6 +116,23 @@ def test_adam_takes_torch_adams_steps():
     assert not torch.allclose(a, torch.zeros_like(a))
 
 
+def test_adam_scales_are_torch_parameter_groups():
+    target = torch.tensor([0.3, -1.2, 2.0], dtype=torch.float64)
+    a1, a2 = (torch.zeros(3, dtype=torch.float64, requires_grad=True) for _ in range(2))
+    b1, b2 = (torch.zeros(3, dtype=torch.float64, requires_grad=True) for _ in range(2))
+    ours = Adam([a1, a2], lr=0.01, scales=[1.0, 4.0])
+    ref = torch.optim.Adam([{"params": [b1], "lr": 0.01}, {"params": [b2], "lr": 0.04}])
+    for step in range(30):
+        for xs, opt in (((a1, a2), ours), ((b1, b2), ref)):
+            opt.zero_grad()
+            (((xs[0] - target) ** 2).sum() + ((xs[1] + target) ** 2).sum()).backward()
+            opt.step()
+        torch.testing.assert_close(a1, b1, rtol=1e-12, atol=1e-14)
+        torch.testing.assert_close(a2, b2, rtol=1e-12, atol=1e-14)
+        if step == 0:  # Adam's first step is lr * sign(grad) per coordinate: 4x as long
+            torch.testing.assert_close(a2.abs(), 4.0 * a1.abs(), rtol=1e-6, atol=0.0)
+
+
 def test_refine_checks_inputs():
     g, mask, w2cs, Ks = _scene()
     images = np.zeros((4, H, W, 3), np.uint8)
