@@ -48,6 +48,13 @@ class Segment3dStageParams:
     """A node is occupied when inside the mask in at least this fraction of the views seeing it."""
     min_views: int = 1
     """A node must be seen by at least this many fused views to be occupied."""
+    vote_hidden_margin: float | None = None
+    """Moved and removed objects: a pre view does not vote on a node outside its mask that lies
+    behind the pre-change model's surface there (rendered depth, as `depth_max_scale`) by more
+    than this fraction of that depth: another object hides it, so the mask says nothing there.
+    None = every view that frames a node votes (authors)."""
+    vote_max_hidden: float = 0.5
+    """... and a node hidden so in more than this fraction of the views framing it is empty."""
     dilation: int = 0
     """Dilation passes (26-neighbourhood) of the fused grid (authors: 1 at 300 nodes per axis,
     a third of a pixel at 320x240; at 96 a pass is a pixel of fringe around every moved and
@@ -254,7 +261,11 @@ def segment3d(ctx: Ctx, params: Segment3dStageParams, objects, templates, move_i
             return seg.segment(np.asarray(pre_images[f]), boxes, embedding=np.asarray(embeddings[f], np.float32))
 
         sizes = np.stack([pre.width[posed], pre.height[posed]], 1)
-        res = segment_objects(clouds, pre.K[posed], pre.w2c[posed], sizes, segment_fn, lib)
+        depths = None
+        if params.vote_hidden_margin is not None:  # what hides an object in each pre view
+            depths = depth_without(model, np.zeros(0, np.int64), pre.subset(posed), params.backend,
+                                   params.depth_max_scale, model_scene_scale(pre_cameras))
+        res = segment_objects(clouds, pre.K[posed], pre.w2c[posed], sizes, segment_fn, lib, depths)
         results.update(zip(old, res))
     # The Gaussians inside each moved / removed object's grid (an inserted object's grid is in
     # the post-change frame, where the model has no Gaussians of it).

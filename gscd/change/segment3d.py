@@ -56,6 +56,13 @@ class Segment3DParams:
     """A node is occupied when inside the mask in at least this fraction of the views that see it."""
     min_views: int = 1
     """A node must be seen by at least this many of the fused views to be occupied."""
+    vote_hidden_margin: float | None = None
+    """Moved and removed objects: a view does not vote on a node outside its mask that lies
+    behind the pre-change model's surface there by more than this fraction of its depth (another
+    object hides it; `gscd.change.voxels.vote_grid`). None = every view that frames a node votes
+    (authors)."""
+    vote_max_hidden: float = 0.5
+    """... and a node hidden so in more than this fraction of the views framing it is empty."""
     dilation: int = 1
     """Dilation passes (26-neighbourhood) applied to the fused grid."""
     inserted_dilation: int | None = 0
@@ -204,6 +211,7 @@ def segment_objects(
     sizes: np.ndarray,
     segment_fn: SegmentFn,
     params: Segment3DParams = Segment3DParams(),
+    depths: Sequence[np.ndarray] | None = None,
 ) -> list[Segment3DResult]:
     """3D segmentation of moved/removed objects from pre-change views.
 
@@ -211,6 +219,8 @@ def segment_objects(
         templates: K clouds (M_k, 3) in the pre-change world frame.
         Ks: (V, 3, 3), w2cs: (V, 4, 4) pre-change cameras. sizes: (V, 2) int (W, H) per view.
         segment_fn: box-prompted segmenter, called once per view with all objects' boxes there.
+        depths: optional V (H_v, W_v) z-depth maps of the pre-change model at the views, used
+            by the vote when ``params.vote_hidden_margin`` is set (required then).
     Returns:
         K results, in the order of ``templates``.
     """
@@ -272,8 +282,15 @@ def segment_objects(
         lo, hi = expand_box(t.min(0), t.max(0), params.bbox_expand)
         lo, hi = _nondegenerate(lo, hi)
         masks = [m for _, m in kept[k]]
+        occl = {}
+        if params.vote_hidden_margin is not None:
+            if depths is None:
+                raise ValueError("segment_objects: vote_hidden_margin needs the views' depth maps (depths)")
+            occl = dict(depths=[depths[v] for v in views], hidden_margin=params.vote_hidden_margin,
+                        max_hidden=params.vote_max_hidden)
         grid = vote_grid(
-            lo, hi, params.resolution, masks, Ks[views], w2cs[views], params.vote_threshold, params.min_views, params.dilation
+            lo, hi, params.resolution, masks, Ks[views], w2cs[views], params.vote_threshold, params.min_views, params.dilation,
+            **occl,
         )
         results.append(Segment3DResult(grid, views, masks, check, notes[k]))
     return results

@@ -188,15 +188,26 @@ def vote_grid(
     vote_threshold: float = 0.95,
     min_views: int = 1,
     dilation: int = 1,
+    depths=None,
+    hidden_margin: float = 0.02,
+    max_hidden: float = 0.5,
 ) -> VoxelGrid:
     """Multi-view mask fusion (paper eq. 6) on a grid over a box, then ``dilation`` passes.
 
     A node is occupied when at least ``min_views`` views see it and it lies inside the mask in
     at least ``vote_threshold`` of the views that see it.
 
+    With ``depths`` (V z-depth maps of the scene at the views, each the size of its mask) a view
+    does not vote on a node it cannot see: one outside its mask lying behind the surface at its
+    pixel by more than ``hidden_margin`` x that depth (another object in front hides it, so the
+    mask says nothing there). A node hidden so in more than ``max_hidden`` of the views it
+    projects into is empty (what no view can see, e.g. the inside of the table under an object,
+    is not kept on the word of the few views whose mask covers it).
+
     Args:
         bbox_min, bbox_max: (3,) box corners. resolution: nodes per axis, int or (3,).
         masks: (V, H, W) bool or a list of V (H_v, W_v) bool. Ks: (V, 3, 3). w2cs: (V, 4, 4).
+        depths: None, or (V, H, W) / a list of V (H_v, W_v) float z-depths (<= 0: unknown).
     """
     if not 0.0 < vote_threshold <= 1.0:
         raise ValueError(f"vote_threshold: expected in (0, 1], got {vote_threshold}")
@@ -207,24 +218,39 @@ def vote_grid(
     V = len(masks)
     Ks, w2cs = np.asarray(Ks, np.float64), np.asarray(w2cs, np.float64)
     assert Ks.shape == (V, 3, 3) and w2cs.shape == (V, 4, 4), (V, Ks.shape, w2cs.shape)
+    if depths is not None and len(depths) != V:
+        raise ValueError(f"vote_grid: {len(depths)} depth maps for {V} masks")
     # A node that already failed more than (1 - threshold) V views can never pass
     # (inside >= threshold * seen needs fails <= (1 - threshold) * seen <= (1 - threshold) V):
     # stop projecting it. Most of the grown box empties after a few views (~5x faster).
     max_fail = (1.0 - vote_threshold) * V + 1e-9
     seen = np.zeros(len(nodes), np.int32)
     inside = np.zeros(len(nodes), np.int32)
+    hidden = np.zeros(len(nodes), np.int32)
     active = np.arange(len(nodes))
     for v in range(V):
         m = np.asarray(masks[v])
         assert m.ndim == 2 and m.dtype == bool, (v, m.shape, m.dtype)
         rows, cols, ok = pixel_index(nodes[active], Ks[v], w2cs[v], m.shape[1], m.shape[0])
+        in_mask = ok & m[rows, cols]
+        if depths is not None:
+            d = np.asarray(depths[v])
+            assert d.shape == m.shape, (v, d.shape, m.shape)
+            z = nodes[active] @ w2cs[v, 2, :3] + w2cs[v, 2, 3]
+            dv = d[rows, cols]
+            behind = ok & ~in_mask & (dv > 0) & (z > dv * (1.0 + hidden_margin))
+            hidden[active] += behind
+            ok = ok & ~behind
         seen[active] += ok
-        inside[active] += ok & m[rows, cols]
+        inside[active] += in_mask
         active = active[(seen[active] - inside[active]) <= max_fail]
         if len(active) == 0:
             break
     occ = np.zeros(len(nodes), bool)
     occ[active] = (seen[active] >= max(min_views, 1)) & (inside[active] >= vote_threshold * seen[active] - 1e-9)
+    if depths is not None:
+        framed = seen[active] + hidden[active]
+        occ[active] &= hidden[active] <= max_hidden * framed + 1e-9
     occ = dilate(occ.reshape(res), dilation)
     return VoxelGrid(occ, bbox_min, bbox_max)
 

@@ -68,6 +68,47 @@ def test_vote_threshold_rejects_a_minority_mask():
     assert loose.occupancy[centre_node]
 
 
+def test_vote_with_depths_ignores_views_where_another_object_hides_the_node():
+    # An occluder 1 unit from three cameras hides the cube's lower half there: those masks lack
+    # it. Without depths the three views out-vote the rest (27/30 = 90 % < 95 %); with the depth
+    # maps they do not vote on what they cannot see.
+    masks, Ks, w2cs = _cube_views()
+    V, H, W = masks.shape
+    depths = np.full((V, H, W), 100.0)
+    occluded = [3, 10, 17]
+    for v in occluded:
+        lower = box_mask(CUBE_MIN, np.array([0.2, 0.2, 0.0]), Ks[v], w2cs[v], W, H)
+        masks[v] &= ~lower
+        depths[v][lower] = 1.0
+    lo, hi = expand_box(CUBE_MIN, CUBE_MAX, 1.8)
+    plain = vote_grid(lo, hi, 32, masks, Ks, w2cs, vote_threshold=0.95, dilation=0)
+    aware = vote_grid(lo, hi, 32, masks, Ks, w2cs, vote_threshold=0.95, dilation=0, depths=depths)
+    nodes = plain.node_points()
+    deep_low = np.all(np.abs(nodes) <= 0.2 - plain.spacing, axis=-1) & (nodes[..., 2] < -0.05)
+    assert deep_low.any() and not plain.occupancy[deep_low].any()
+    assert aware.occupancy[deep_low].all()
+    # Nothing outside the cube is gained: the views that see past it still carve.
+    truth = np.all((nodes >= CUBE_MIN - plain.spacing) & (nodes <= CUBE_MAX + plain.spacing), axis=-1)
+    assert not aware.occupancy[~truth].any()
+    with pytest.raises(ValueError, match="depth maps"):
+        vote_grid(lo, hi, 8, masks, Ks, w2cs, depths=depths[:2])
+
+
+def test_vote_with_depths_drops_what_most_views_cannot_see():
+    # A wall in front of the cube in every view; only two views' masks show the cube. Its nodes
+    # are hidden in 28 of the 30 views that frame them: no view could have carved them, and the
+    # two masks' cones are not kept on their own unless max_hidden allows it.
+    masks, Ks, w2cs = _cube_views()
+    masks[2:] = False
+    depths = np.full(masks.shape, 1.0)
+    lo, hi = expand_box(CUBE_MIN, CUBE_MAX, 1.8)
+    strict = vote_grid(lo, hi, 16, masks, Ks, w2cs, dilation=0, depths=depths, max_hidden=0.5)
+    loose = vote_grid(lo, hi, 16, masks, Ks, w2cs, dilation=0, depths=depths, max_hidden=1.0)
+    assert not strict.occupancy.any()
+    nodes = loose.node_points()
+    assert loose.occupancy[np.unravel_index(np.argmin(np.linalg.norm(nodes, axis=-1)), nodes.shape[:3])]
+
+
 def test_mask_votes_counts_views_that_see_the_point():
     masks, Ks, w2cs = _cube_views()
     pts = np.array([[0.0, 0.0, 0.0], [0.0, 0.0, -100.0], [0.35, 0.35, 0.0]])
