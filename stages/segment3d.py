@@ -229,6 +229,10 @@ def segment3d(ctx: Ctx, params: Segment3dStageParams, objects, templates, move_i
                          f"{params.stereo_consistency}; expected >= 0 / > 0 or None")
     if not -1 <= params.stereo_min_ncc <= 1:
         raise InputError(f"segment3d.stereo_min_ncc: {params.stereo_min_ncc}; expected in [-1, 1]")
+    if params.vote_hidden_margin is not None and params.vote_hidden_margin < 0:
+        raise InputError(f"segment3d.vote_hidden_margin: {params.vote_hidden_margin}; expected >= 0 or None")
+    if not 0 <= params.vote_max_hidden <= 1:
+        raise InputError(f"segment3d.vote_max_hidden: {params.vote_max_hidden}; expected in [0, 1]")
     if not 0 < params.vote_threshold <= 1:
         raise InputError(f"segment3d.vote_threshold: {params.vote_threshold}; expected in (0, 1]")
     try:

@@ -324,3 +324,16 @@ def test_inserted_phantom_covering_one_mask_only_gives_no_grid():
     assert off.grid is not None and cover.max() > 0.8 and np.median(cover) < 0.6, cover
     dropped = segment_inserted(masks, Ks, w2cs, *box, params)
     assert dropped.grid is None and "median" in dropped.reason
+
+
+@pytest.mark.parametrize("bad, match", [({"vote_hidden_margin": -0.1}, "vote_hidden_margin"),
+                                        ({"vote_max_hidden": 1.5}, "vote_max_hidden")])
+def test_segment3d_stage_names_a_bad_vote_param(bad, match):
+    # The params are checked before any input is read (the inputs here are placeholders).
+    from gscd.engine import InputError
+    from stages.segment3d import Segment3dStageParams, segment3d
+
+    names = ("objects", "templates", "move_in_groups", "embeddings", "pre_images", "pre_cameras", "points",
+             "model", "move_in", "masks", "post_cameras", "render_depth", "post_images")
+    with pytest.raises(InputError, match=match):
+        segment3d(None, Segment3dStageParams(**bad), **{n: None for n in names})
