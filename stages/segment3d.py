@@ -48,13 +48,22 @@ class Segment3dStageParams:
     """A node is occupied when inside the mask in at least this fraction of the views seeing it."""
     min_views: int = 1
     """A node must be seen by at least this many fused views to be occupied."""
-    vote_hidden_margin: float | None = None
+    vote_hidden_margin: float | None = 0.05
     """Moved and removed objects: a pre view does not vote on a node outside its mask that lies
     behind the pre-change model's surface there (rendered depth, as `depth_max_scale`) by more
     than this fraction of that depth: another object hides it, so the mask says nothing there.
-    None = every view that frames a node votes (authors)."""
+    None = every view that frames a node votes (authors). Why: the 95 % vote dropped what other
+    objects hide in a few pre views (mix seed 2's can_1 lost its bottom quarter: 6 % of its
+    lowest eighth inside the grid; in five of its 57 views under half of its lowest quarter
+    falls in the mask). With `vote_hidden_in_front`: mix seed 2 0.938 -> 0.954, multi_move
+    seeds 2-4 +0.010 / +0.008 / +0.003, mix seed 3's can_1 1.59 -> 0.26 deg; the demo and swap
+    seed 2 -0.001."""
     vote_max_hidden: float = 0.5
     """... and a node hidden so in more than this fraction of the views framing it is empty."""
+    vote_hidden_in_front: bool = True
+    """... and only a surface in front of the whole object hides (nearer than its template
+    cloud's 2nd-percentile depth in that view by `vote_hidden_margin`): a neighbour behind the
+    object, or the table just in front of its foot, still carves."""
     dilation: int = 0
     """Dilation passes (26-neighbourhood) of the fused grid (authors: 1 at 300 nodes per axis,
     a third of a pixel at 320x240; at 96 a pass is a pixel of fringe around every moved and

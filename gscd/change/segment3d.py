@@ -63,6 +63,9 @@ class Segment3DParams:
     (authors)."""
     vote_max_hidden: float = 0.5
     """... and a node hidden so in more than this fraction of the views framing it is empty."""
+    vote_hidden_in_front: bool = True
+    """... and only a surface in front of the whole object hides (nearer than the 2nd percentile
+    of the template cloud's depth in that view by ``vote_hidden_margin``)."""
     dilation: int = 1
     """Dilation passes (26-neighbourhood) applied to the fused grid."""
     inserted_dilation: int | None = 0
@@ -288,6 +291,8 @@ def segment_objects(
                 raise ValueError("segment_objects: vote_hidden_margin needs the views' depth maps (depths)")
             occl = dict(depths=[depths[v] for v in views], hidden_margin=params.vote_hidden_margin,
                         max_hidden=params.vote_max_hidden)
+            if params.vote_hidden_in_front:
+                occl["near"] = [np.percentile(t @ w2cs[v, 2, :3] + w2cs[v, 2, 3], 2) for v in views]
         grid = vote_grid(
             lo, hi, params.resolution, masks, Ks[views], w2cs[views], params.vote_threshold, params.min_views, params.dilation,
             **occl,

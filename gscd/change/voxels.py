@@ -191,6 +191,7 @@ def vote_grid(
     depths=None,
     hidden_margin: float = 0.02,
     max_hidden: float = 0.5,
+    near=None,
 ) -> VoxelGrid:
     """Multi-view mask fusion (paper eq. 6) on a grid over a box, then ``dilation`` passes.
 
@@ -202,7 +203,10 @@ def vote_grid(
     pixel by more than ``hidden_margin`` x that depth (another object in front hides it, so the
     mask says nothing there). A node hidden so in more than ``max_hidden`` of the views it
     projects into is empty (what no view can see, e.g. the inside of the table under an object,
-    is not kept on the word of the few views whose mask covers it).
+    is not kept on the word of the few views whose mask covers it). With ``near`` ((V,) depths of
+    the object's nearest surface per view) only a surface nearer than that by ``hidden_margin``
+    of it hides: a neighbour standing behind the object, or the table just in front of its foot,
+    is not an occluder and its view still carves.
 
     Args:
         bbox_min, bbox_max: (3,) box corners. resolution: nodes per axis, int or (3,).
@@ -220,6 +224,10 @@ def vote_grid(
     assert Ks.shape == (V, 3, 3) and w2cs.shape == (V, 4, 4), (V, Ks.shape, w2cs.shape)
     if depths is not None and len(depths) != V:
         raise ValueError(f"vote_grid: {len(depths)} depth maps for {V} masks")
+    if near is not None:
+        near = np.asarray(near, np.float64).reshape(-1)
+        if depths is None or len(near) != V:
+            raise ValueError(f"vote_grid: near needs depths and one value per view ({V}), got {len(near)}")
     # A node that already failed more than (1 - threshold) V views can never pass
     # (inside >= threshold * seen needs fails <= (1 - threshold) * seen <= (1 - threshold) V):
     # stop projecting it. Most of the grown box empties after a few views (~5x faster).
@@ -239,6 +247,8 @@ def vote_grid(
             z = nodes[active] @ w2cs[v, 2, :3] + w2cs[v, 2, 3]
             dv = d[rows, cols]
             behind = ok & ~in_mask & (dv > 0) & (z > dv * (1.0 + hidden_margin))
+            if near is not None:
+                behind &= dv < near[v] * (1.0 - hidden_margin)
             hidden[active] += behind
             ok = ok & ~behind
         seen[active] += ok

@@ -94,6 +94,28 @@ def test_vote_with_depths_ignores_views_where_another_object_hides_the_node():
         vote_grid(lo, hi, 8, masks, Ks, w2cs, depths=depths[:2])
 
 
+def test_vote_with_near_depths_lets_a_surface_behind_the_object_carve():
+    # A neighbour's surface behind the cube (depth 4, the cube's near side at ~2.8) outside the
+    # cube's masks: it hides the nodes beyond it, but it is no occluder of the cube. With the
+    # cube's near depth per view those views vote there, and a slab of nodes past the cube that
+    # only the masks of views looking through the cube cover is carved.
+    masks, Ks, w2cs = _cube_views()
+    V, H, W = masks.shape
+    depths = np.full((V, H, W), 100.0)
+    # Every view but the first sees a "wall" at depth 3.05 everywhere outside the cube's mask.
+    depths[1:][~masks[1:]] = 3.05
+    lo, hi = expand_box(CUBE_MIN, CUBE_MAX, 1.8)
+    near = [np.min(np.stack(np.meshgrid(*[[-0.2, 0.2]] * 3), -1).reshape(-1, 3) @ T[2, :3] + T[2, 3]) for T in w2cs]
+    plain = vote_grid(lo, hi, 24, masks, Ks, w2cs, dilation=0)
+    any_surface = vote_grid(lo, hi, 24, masks, Ks, w2cs, dilation=0, depths=depths, hidden_margin=0.02, max_hidden=1.0)
+    in_front = vote_grid(lo, hi, 24, masks, Ks, w2cs, dilation=0, depths=depths, hidden_margin=0.02, max_hidden=1.0,
+                         near=near)
+    assert any_surface.occupancy.sum() > plain.occupancy.sum()  # nodes behind the wall escape carving
+    assert np.array_equal(in_front.occupancy, plain.occupancy)  # the wall is behind the cube: no occluder
+    with pytest.raises(ValueError, match="near"):
+        vote_grid(lo, hi, 8, masks, Ks, w2cs, near=near)
+
+
 def test_vote_with_depths_drops_what_most_views_cannot_see():
     # A wall in front of the cube in every view; only two views' masks show the cube. Its nodes
     # are hidden in 28 of the 30 views that frame them: no view could have carved them, and the
