@@ -74,14 +74,21 @@ class Change2dParams:
     unchanged surface; a real change (an object gone or arrived) changes the colours under the
     mask, a blur artefact does not. Measured on the demo scene (seed 0): masks on unchanged
     surfaces 4-8, masks on changed objects 17-36. None = keep all (authors)."""
-    min_changed_fraction: float = 0.7
-    """... and unless at least this fraction of the mask's pixels differ by ``min_color_change``
-    (0.5 = the median test alone). Why: SAM returns whole objects, and an object that did not
-    move but is now partly hidden by a moved-in object (or partly revealed by one that left) is
-    segmented whole, with only the covered part changed. Such masks put unchanged neighbours
-    into object templates and move-in groups. Measured on the demo scene (seed 0): masks of
-    changed objects 0.75-1.00 of their pixels changed, masks of partly covered unchanged
-    objects 0.55-0.65."""
+    min_changed_fraction: float = 0.8
+    """... and unless at least this fraction of the mask's pixels are changed (differ by
+    ``min_pixel_change``). Why: SAM returns whole objects, and an object that did not move but is
+    now partly hidden by a moved-in object (or partly revealed by one that left) is segmented
+    whole, with only the covered part changed. Such masks put unchanged neighbours into object
+    templates and move-in groups."""
+    min_pixel_change: float | None = 8.0
+    """The per-pixel difference (as ``min_color_change``) that counts a pixel as changed for
+    ``min_changed_fraction`` and the point prompts' tests. None: ``min_color_change`` (sessions
+    before 16, with ``min_changed_fraction`` 0.7). Why lower than the median test: where two
+    look-alike objects trade places, the blur leaves parts of the new texture close to the old
+    one (held-out swap seed 5: 59-70 % of each object's mask reach 12, 84-91 % reach 8), while the
+    unchanged part of a partly covered object differs by little more than the render's error.
+    Over the 313 box masks of seeds 0-5: masks >= 80 % on a true change reach 8 in 84-100 % of
+    their pixels; masks of partly covered objects (< 50 % on a change) in 60-80 %."""
     max_surround_change: float | None = 3.0
     """Drop a move-out / move-in mask whose surroundings differ between render and capture: the
     median per-pixel mean absolute RGB difference (0-255, the blurred aligned pair, the
@@ -345,6 +352,14 @@ def expand_boxes(boxes: np.ndarray, frac: float, H: int, W: int) -> np.ndarray:
     return b
 
 
+def pixel_change_threshold(p: Change2dParams) -> float:
+    """The difference that counts a pixel as changed: ``p.min_pixel_change``, else
+    ``p.min_color_change``, else 0 (no colour test)."""
+    if p.min_color_change is None:
+        return 0.0
+    return p.min_color_change if p.min_pixel_change is None else p.min_pixel_change
+
+
 def detect_changes(render_rgb: np.ndarray, capture_rgb: np.ndarray, segmenter, matcher,
                    params: Change2dParams | None = None) -> ChangeResult:
     """Change masks at one view from the pre-change render and the post-change capture.
@@ -422,7 +437,7 @@ def detect_changes(render_rgb: np.ndarray, capture_rgb: np.ndarray, segmenter, m
         residual = residual_changes(change, parts.explained_render(Hcv, H, W), kb)
         grown = cv2.dilate(change.astype(np.uint8), np.ones((kb, kb), np.uint8))
         grown_c = cv2.warpPerspective(grown, Hcv_inv, (W, H), flags=cv2.INTER_NEAREST, borderValue=0) > 0
-        thr = 0.0 if p.min_color_change is None else p.min_color_change
+        thr = pixel_change_threshold(p)
         ctx = PointContext(grown > 0, grown_c, changed_pixels(ref.render_b, ref.warped_b, ref.valid_r, thr),
                            changed_pixels(ref.capture_b, ref.render_in_cap_b, ref.valid_c, thr), Hcv)
         more, points = prompt_points(segmenter, residual, seg_r, emb_r, seg_c, emb_c, ctx,

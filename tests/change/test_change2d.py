@@ -284,6 +284,33 @@ def test_color_change_fraction_rejects_a_partly_covered_object():
     assert color_change(render, capture, b) == color_change(render, capture, b, changed_fraction=0.5)
 
 
+def test_colour_test_keeps_look_alike_objects_that_traded_places():
+    """Where two look-alike objects traded places, 40 % of a mask differs by only 9-11 (the
+    blurred textures are close); the unchanged part of a partly covered object by 0-3. With the
+    per-pixel threshold 8 the first passes and the second does not; at 12 for both (the rule
+    before) the first was dropped too."""
+    from gscd.change.change2d import Change2dParams
+    from gscd.change.prompts import colour_changed
+
+    H, W = 60, 60
+    rng = np.random.default_rng(0)
+    render = np.full((H, W, 3), 100.0)
+    mask = np.zeros((H, W), bool)
+    mask[10:50, 10:50] = True
+    close = rng.random((H, W)) < 0.4
+    swap = render + np.where(close, rng.uniform(9, 11, (H, W)), rng.uniform(14, 30, (H, W)))[..., None]
+    covered = render + np.where(close, rng.uniform(0, 3, (H, W)), rng.uniform(14, 30, (H, W)))[..., None]
+    valid = np.ones((H, W), bool)
+    p = Change2dParams()
+    assert (p.min_color_change, p.min_pixel_change, p.min_changed_fraction) == (12.0, 8.0, 0.8)
+    assert colour_changed(render, swap, mask, valid, p)
+    assert not colour_changed(render, covered, mask, valid, p)
+    before = Change2dParams(min_pixel_change=None, min_changed_fraction=0.7)
+    assert not colour_changed(render, swap, mask, valid, before)
+    quiet = render + 6.0  # every pixel changed a little: fails the median test
+    assert not colour_changed(render, quiet, mask, valid, p)
+
+
 def _surround_scene():
     """Render and capture (H, W) = (120, 160): a box left at (72:98, 22:48) on a surface the
     model renders right, and a 'change' at (40:60, 100:130) inside a patch the model renders
