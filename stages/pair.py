@@ -15,9 +15,11 @@ from where PnP puts the object (and, when that explains the captures badly too, 
 centre: ``check_moved_from_masks``) replaces it when it explains the captures clearly better. A
 moved object explained badly at both poses offers its move-in group to the removed objects
 (``offer_unexplained``), as an inserted object does, and is itself tried on the inserted
-objects' groups (``unexplained_take_inserted``): one that fits takes that group and pose.
-Inserted objects segment3d gave no 3D mask that pair with nothing leave the table
-(``drop_maskless_inserted``).
+objects' groups (``unexplained_take_inserted``) and those of the other badly explained moved
+objects (``unexplained_trade``): one that fits takes that group and pose.
+A moved object that neither cue supports at any pose and that took no other group is reported
+removed (``demote_unsupported``). Inserted objects segment3d gave no 3D mask that pair with
+nothing leave the table (``drop_maskless_inserted``).
 
 Outputs: ``objects`` (the `gscd.objects` schema of `classify.objects`, ids kept; a group a
 moved object gave up is a new inserted row, with the next free id), ``pairs`` (one
@@ -46,7 +48,9 @@ class PairStageParams:
     check_moved: bool = True
     """Also test each moved object's PnP pose change against a fresh search from its new centre
     and keep the search's pose when it explains the captures clearly better (multi_move seed 1:
-    a 38 deg / 50 mm PnP pose, ratio 0.80, becomes 1 deg / 12 mm, ratio 0.51)."""
+    a 38 deg / 50 mm PnP pose, ratio 0.80, becomes 1 deg / 12 mm, ratio 0.51). As a pair's, the
+    search's pose counts only where its silhouettes fit (median IoU >= `min_silhouette_iou`):
+    the ratio reads only the mask pixels the object covers (held-out swap seed 5: 0.30 at IoU 0)."""
     check_moved_from_masks: bool = True
     """When the search from where PnP puts a moved object does not explain its masks either
     (ratio > `max_appearance_ratio`), search again from the masks' ray centre, as a removed
@@ -73,6 +77,24 @@ class PairStageParams:
     hand a template the other object's place while its own new place is left as an inserted
     object (swap seed 3: can_1's grid fits the inserted group at silhouette IoU 0.94 and ratio
     0.45, its own at 0.99 / 0.84). False: unexplained moved objects only give their groups away."""
+    unexplained_trade: bool = True
+    """... and on the groups of the other moved objects explained badly at both poses: an accepted
+    pair takes that group and pose, and two such objects may trade groups. Why: where two
+    look-alike objects traded places, PnP can match each template with the other object at the
+    template's own old place (held-out swap seed 5: a box and a can of one size, 12 and 9
+    inliers, 80 and 113 deg off), and neither group is an inserted one. False: such objects try
+    the inserted groups only."""
+    demote_unsupported: bool = True
+    """A moved object whose template explains its move-in masks badly (ratio above
+    `max_appearance_ratio`) at its PnP pose and after the search, whose silhouettes fit its masks
+    at neither pose (median IoU below `min_silhouette_iou`), and that took no other group, is
+    reported removed: its old place did change, but no cue supports where PnP put it. Its group
+    has no 3D mask and leaves the table as `drop_maskless_inserted` says. Why: a few PnP matches
+    between look-alike faces can give a wrong pose whose masks are then projected in the
+    evaluation views (swap seed 2 with `change2d.min_pixel_change`: box_1 112 deg / 78 mm off from
+    6 inliers, on a group whose view-0 mask is the other box: F1 0.920, 0.975 with it). Both cues are
+    asked so that a right pose under changed lighting (a poor appearance ratio, fitting
+    silhouettes) stays. False: such an object stays moved at its PnP pose."""
     restart_fitting_silhouettes: bool = True
     """When a pair's silhouettes fit (median IoU >= `min_silhouette_iou`) but its appearance does
     not, search again from the masks' centre with each view left out in turn (groups of three
@@ -104,7 +126,7 @@ class PairStageParams:
 
 @stage(
     name="pair",
-    version="18",
+    version="20",
     params=PairStageParams,
     inputs={
         "objects": "classify.objects", "grids": "segment3d.grids", "gaussians": "segment3d.gaussians",
@@ -195,25 +217,30 @@ def pair(ctx: Ctx, params: PairStageParams, objects, grids, gaussians, move_in_g
             # Search from where the PnP pose puts the object.
             center = dT0[:3, :3] @ pts.mean(0) + dT0[:3, 3]
             dT, s, a = pg.best_pose(pts, center, sil, app, up, lib)
-            if params.check_moved_from_masks and a > params.max_appearance_ratio:
+            # A search's pose counts only where its silhouettes fit (see `check_moved`).
+            a_fit = a if s >= params.min_silhouette_iou else np.inf
+            if params.check_moved_from_masks and a_fit > params.max_appearance_ratio:
                 # PnP may have put the object elsewhere: search from the masks' centre too.
                 dT2, s2, a2 = pg.best_pose_restarted(pts, mask_center, other_centers, sil, app, up, lib)
                 ctx.log(f"moved {ids[km]}: search from the masks' centre {a2:.3f} (from the PnP pose {a:.3f})")
-                if s2 >= params.min_silhouette_iou and a2 < a:  # its silhouettes must fit, as a pair's
-                    dT, s, a = dT2, s2, a2
-            better = a <= params.max_appearance_ratio and a < a0 - params.min_improvement
-            checks.append((km, a0, a, s, better, dT))
-            ctx.log(f"moved {ids[km]}: PnP pose appearance ratio {a0:.3f}, search {a:.3f}"
+                if s2 >= params.min_silhouette_iou and a2 < a_fit:
+                    dT, s, a, a_fit = dT2, s2, a2, a2
+            better = a_fit <= params.max_appearance_ratio and a_fit < a0 - params.min_improvement
+            checks.append((km, a0, a, s, better, dT, a_fit, sil(dT0)))
+            ctx.log(f"moved {ids[km]}: PnP pose appearance ratio {a0:.3f}, search {a:.3f} (silhouette IoU {s:.3f})"
                     + (" -> the search's pose" if better else ""))
 
         # Moved objects explained badly at both poses: their groups are offered like inserted ones.
-        bad = [c[0] for c in checks if min(c[1], c[2]) > params.max_appearance_ratio]
+        bad = [c[0] for c in checks if min(c[1], c[6]) > params.max_appearance_ratio]
         unexplained = bad if params.offer_unexplained else []
         targets = inserted + unexplained
-        # A badly explained moved object tries the inserted groups only (its own group is its bad fit).
+        # A badly explained moved object tries the inserted groups (its own group is its bad fit)
+        # and, trading, the other badly explained moved objects' groups.
         takers = bad if params.unexplained_take_inserted else []
-        sources = [(kr, targets) for kr in removed] + [(km, inserted) for km in takers]
-        for kr, tried in ctx.progress(sources if targets else [], total=len(sources) if targets else 0, desc="pair"):
+        sources = [(kr, targets) for kr in removed]
+        sources += [(km, inserted + ([b for b in bad if b != km] if params.unexplained_trade else [])) for km in takers]
+        sources = [(k, tried) for k, tried in sources if tried]
+        for kr, tried in ctx.progress(sources, total=len(sources), desc="pair"):
             for ki in tried:
                 sc = scores(kr, objs[ki].move_in_group)
                 if sc is None:
@@ -249,10 +276,24 @@ def pair(ctx: Ctx, params: PairStageParams, objects, grids, gaussians, move_in_g
             demoted.add(r.inserted)
             ctx.log(f"object {ids[r.removed]} (removed) takes moved {ids[r.inserted]}'s group; "
                     f"{ids[r.inserted]} becomes removed")
-    for km, _, _, _, better, dT in checks:
+    for km, _, _, _, better, dT, _, _ in checks:
         if better and km not in demoted:
             o = objs[km]
             out[km] = ChangedObject("moved", dT, o.inliers, o.views, o.template, o.move_in_group, o.best_view)
+    lost = []  # moved objects whose pose neither cue supports, and that took no other group
+    for km, a0, _, s, _, _, a_fit, s0 in checks:
+        if (params.demote_unsupported and min(a0, a_fit) > params.max_appearance_ratio
+                and max(s0, s) < params.min_silhouette_iou and km not in took and km not in demoted):
+            o = objs[km]
+            out[km] = ChangedObject("removed", np.eye(4), 0, o.views, o.template, -1, -1)
+            demoted.add(km)
+            lost.append(ids[km])
+            ctx.log(f"moved {ids[km]}: neither its PnP pose (appearance {a0:.3f}, silhouette IoU {s0:.3f}) nor a "
+                    f"search (silhouette IoU {s:.3f}) explains its group: removed")
+            if not params.drop_maskless_inserted:  # its group, with no 3D mask, as a given-up one
+                extra.append(ChangedObject("inserted", np.eye(4), 0,
+                                           [int(v) for v in move_in_groups[f"g{o.move_in_group}.views"]], -1,
+                                           o.move_in_group, -1))
     maskless = []
     if params.enabled and params.drop_maskless_inserted:
         has_mask = {i for i, g in gr.items() if g.occupancy.any()}
@@ -284,12 +325,13 @@ def pair(ctx: Ctx, params: PairStageParams, objects, grids, gaussians, move_in_g
         "appearance_pnp": pa.array([c[1] for c in checks], pa.float64()),
         "appearance_search": pa.array([c[2] for c in checks], pa.float64()),
         "silhouette_iou_search": pa.array([c[3] for c in checks], pa.float64()),
+        "silhouette_iou_pnp": pa.array([c[7] for c in checks], pa.float64()),
         "replaced": pa.array([c[4] for c in checks], pa.bool_()),
     })
     return {"objects": table, "pairs": pairs, "pose_checks": pose_checks,
             "stats": {"enabled": params.enabled, "tried": len(results), "accepted": int(sum(r.accepted for r in results)),
                       "poses_replaced": int(sum(c[4] for c in checks)), "demoted": len(demoted),
-                      "groups_given_up": len(extra),
+                      "groups_given_up": len(extra), "unsupported_moved": lost,
                       "inserted_without_mask": maskless}}
 
 

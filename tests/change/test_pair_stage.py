@@ -365,3 +365,85 @@ def test_pair_stage_searches_a_badly_placed_moved_object_from_its_masks(from_mas
         assert e.rotation_deg < 4.0 and e.center_displacement < 0.02, e
     else:
         assert e.center_displacement > 0.1, e
+
+
+def test_pair_stage_lets_two_unexplained_moved_objects_trade_groups():
+    # PnP put box A on B's new place and B on A's (look-alike objects that traded places): each
+    # explains the group it holds badly, and each fits the other's. They trade groups and poses.
+    from stages.pair import PairStageParams, pair
+
+    inputs, dT_a = _inputs(same_object=True)
+    cams = CameraSet.from_table(inputs["post_cameras"])
+    g = Gaussians.from_arrays(inputs["model"])
+    n0 = len(g)
+    floor, a_old = g.subset(np.arange(18 * 18)), g.subset(np.arange(18 * 18, n0))
+    box = _box_surface()
+    off, p2 = np.array([-0.5, 0.4, 0.0]), np.array([0.15, -0.65, 0.0])
+    b_rgb = np.random.default_rng(5).uniform(0.0, 1.0, (len(box), 3))
+    inputs["model"] = _cat(g, _gaussians(box + off, 0.025, b_rgb)).to_arrays()
+    inputs["gaussians"]["o1"] = np.arange(n0, n0 + len(box))
+    blo, bhi = expand_box(LO + off, HI + off, 1.8)
+    nodes = grid_nodes(blo, bhi, 30)
+    inputs["grids"]["o1.grid"] = np.all((nodes >= LO + off) & (nodes <= HI + off), -1).astype(np.uint8)
+    inputs["grids"]["o1.box"] = np.stack([blo, bhi])
+    dT_b = np.eye(4)
+    dT_b[:3, 3] = p2 - off
+    a_new = _gaussians(box @ dT_a[:3, :3].T + dT_a[:3, 3], 0.025, a_old.sh[:, 0].numpy() * 0.2821 + 0.5)
+    b_new = _gaussians(box + p2, 0.025, b_rgb)
+    post_rgb, _ = _render(_cat(_cat(floor, a_new), b_new), cams.w2c, cams.K)
+    _, alpha_a = _render(a_new, cams.w2c[:3], cams.K[:3])
+    _, alpha_b = _render(b_new, cams.w2c[:3], cams.K[:3])
+    seen = [v for v in range(3) if (alpha_b[v] > 0.5).sum() > 20]
+    assert len(seen) >= 2
+    inputs["post_images"] = np.round(post_rgb * 255).astype(np.uint8)
+    inputs["move_in"] = np.concatenate([(alpha_b[seen] > 0.5), (alpha_a > 0.5)]).astype(np.uint8)
+    inputs["masks"] = pa.table({"index": list(range(len(seen) + 3)), "view": seen + [0, 1, 2],
+                                "kind": ["move_in"] * (len(seen) + 3)})
+    inputs["move_in_groups"] = {"g0.views": np.array(seen), "g0.mask_index": np.zeros(len(seen), int),
+                                "g1.views": np.array([0, 1, 2]),
+                                "g1.mask_index": np.array([1 if v in seen else 0 for v in range(3)])}
+    a_on_b = np.eye(4)
+    a_on_b[:3, 3] = p2  # A placed on B's new place, holding its group
+    b_on_a = dT_a.copy()
+    b_on_a[:3, 3] = dT_a[:3, 3] - dT_a[:3, :3] @ off  # B's old box onto A's new place
+    inputs["objects"] = objects_table([ChangedObject("moved", a_on_b, 12, seen, 0, 0, seen[0]),
+                                       ChangedObject("moved", b_on_a, 9, [0, 1, 2], 1, 1, 0)])
+    out = pair(_Ctx(), PairStageParams(), **inputs)
+    checks, pairs = out["pose_checks"].to_pydict(), out["pairs"].to_pydict()
+    assert all(min(a, s) > 0.65 for a, s in zip(checks["appearance_pnp"], checks["appearance_search"]))
+    assert sorted(zip(pairs["removed"], pairs["inserted"])) == [(0, 1), (1, 0)] and all(pairs["accepted"])
+    t = out["objects"].to_pydict()
+    assert t["id"] == [0, 1] and t["class"] == ["moved", "moved"] and t["move_in_group"] == [1, 0]
+    assert out["stats"]["demoted"] == 0 and out["stats"]["groups_given_up"] == 0
+    e = _error(np.asarray(t["dT"][0]).reshape(4, 4), dT_a)
+    assert e.rotation_deg < 4.0 and e.center_displacement < 0.02, e
+    shift = np.eye(4)
+    shift[:3, 3] = -off  # B's errors in its own frame, as the grid test above
+    e = _error(np.asarray(t["dT"][1]).reshape(4, 4) @ np.linalg.inv(shift), dT_b @ np.linalg.inv(shift))
+    assert e.rotation_deg < 4.0 and e.center_displacement < 0.02, e
+    off_out = pair(_Ctx(), PairStageParams(unexplained_trade=False), **inputs)["objects"].to_pydict()
+    assert off_out["class"] == ["moved", "moved"] and off_out["move_in_group"] == [0, 1]
+
+
+@pytest.mark.parametrize("demote", [True, False])
+def test_pair_stage_reports_a_moved_object_no_cue_supports_as_removed(demote):
+    # PnP put the box 30 cm beside its group, whose masks show another box (other colours) and
+    # cover only its middle: no pose of the template explains them, nor do its silhouettes fit.
+    import cv2
+
+    from stages.pair import PairStageParams, pair
+
+    inputs, dT_true = _inputs(same_object=False)
+    inputs["move_in"] = np.stack([cv2.erode(m, np.ones((7, 7), np.uint8)) for m in inputs["move_in"]])
+    off = np.eye(4)
+    off[:3, 3] = [0.3, 0.0, 0.0]
+    inputs["objects"] = objects_table([ChangedObject("moved", off @ dT_true, 6, [0, 1, 2], 0, 0, 1)])
+    out = pair(_Ctx(), PairStageParams(demote_unsupported=demote), **inputs)
+    c = out["pose_checks"].to_pydict()
+    assert min(c["appearance_pnp"][0], c["appearance_search"][0]) > 0.65
+    assert max(c["silhouette_iou_pnp"][0], c["silhouette_iou_search"][0]) < 0.5
+    t = out["objects"].to_pydict()
+    if demote:
+        assert t["class"] == ["removed"] and t["move_in_group"] == [-1] and out["stats"]["unsupported_moved"] == [0]
+    else:
+        assert t["class"] == ["moved"] and t["move_in_group"] == [0] and out["stats"]["unsupported_moved"] == []
