@@ -218,6 +218,18 @@ def test_windowed_appearance_equals_the_whole_image_score():
     assert windowed.renders == 3 and windowed(off) == windowed(off) and windowed.renders == 3  # poses scored once
 
 
+def _add_box_b(inputs, g, off, b_rgb):
+    """Add to the model (Gaussians ``g``) a second box B at ``off`` with colours ``b_rgb``, as
+    object 1: its Gaussians and its solid grid."""
+    box = _box_surface()
+    inputs["model"] = _cat(g, _gaussians(box + off, 0.025, b_rgb)).to_arrays()
+    inputs["gaussians"]["o1"] = np.arange(len(g), len(g) + len(box))
+    blo, bhi = expand_box(LO + off, HI + off, 1.8)
+    nodes = grid_nodes(blo, bhi, 30)
+    inputs["grids"]["o1.grid"] = np.all((nodes >= LO + off) & (nodes <= HI + off), -1).astype(np.uint8)
+    inputs["grids"]["o1.box"] = np.stack([blo, bhi])
+
+
 def test_pair_stage_gives_an_unexplained_moved_objects_group_to_the_removed_object_that_fits():
     # Box A (template 0) was "moved" by a PnP pose onto the new place of box B (template 1,
     # "removed"): the box there has B's colours, so A explains it badly and B takes its group.
@@ -225,19 +237,13 @@ def test_pair_stage_gives_an_unexplained_moved_objects_group_to_the_removed_obje
 
     inputs, dT_true = _inputs(same_object=False)
     g = Gaussians.from_arrays(inputs["model"])
-    n0 = len(g)
     box = _box_surface()
     off = np.array([-0.5, 0.4, 0.0])
     rng = np.random.default_rng(0)  # _inputs' draws, in order: floor, box A, then B's colours
     rng.uniform(0.1, 0.9, (18 * 18, 3))
     rng.uniform(0.0, 1.0, (len(box), 3))
     b_rgb = rng.uniform(0.0, 1.0, (len(box), 3))
-    inputs["model"] = _cat(g, _gaussians(box + off, 0.025, b_rgb)).to_arrays()
-    inputs["gaussians"]["o1"] = np.arange(n0, n0 + len(box))
-    blo, bhi = expand_box(LO + off, HI + off, 1.8)
-    nodes = grid_nodes(blo, bhi, 30)
-    inputs["grids"]["o1.grid"] = np.all((nodes >= LO + off) & (nodes <= HI + off), -1).astype(np.uint8)
-    inputs["grids"]["o1.box"] = np.stack([blo, bhi])
+    _add_box_b(inputs, g, off, b_rgb)
     inputs["objects"] = objects_table([ChangedObject("moved", dT_true, 12, [0, 1, 2], 0, 0, 1),
                                        ChangedObject("removed", np.eye(4), 0, [0, 1, 2], 1, -1, -1)])
     out = pair(_Ctx(), PairStageParams(), **inputs)
@@ -256,6 +262,25 @@ def test_pair_stage_gives_an_unexplained_moved_objects_group_to_the_removed_obje
     assert off_out["class"] == ["moved", "removed"]
 
 
+def _two_groups(inputs, cams, floor, a_new, other):
+    """Post-change captures of the floor with box A at its new place (``a_new``) and another box
+    (``other``); move-in group 0 is the other box's masks in the detection views that see it
+    (returned, at least two), group 1 A's in all three."""
+    post_rgb, _ = _render(_cat(_cat(floor, a_new), other), cams.w2c, cams.K)
+    _, alpha_a = _render(a_new, cams.w2c[:3], cams.K[:3])
+    _, alpha_o = _render(other, cams.w2c[:3], cams.K[:3])
+    seen = [v for v in range(3) if (alpha_o[v] > 0.5).sum() > 20]
+    assert len(seen) >= 2
+    inputs["post_images"] = np.round(post_rgb * 255).astype(np.uint8)
+    inputs["move_in"] = np.concatenate([(alpha_o[seen] > 0.5), (alpha_a > 0.5)]).astype(np.uint8)
+    inputs["masks"] = pa.table({"index": list(range(len(seen) + 3)), "view": seen + [0, 1, 2],
+                                "kind": ["move_in"] * (len(seen) + 3)})
+    inputs["move_in_groups"] = {"g0.views": np.array(seen), "g0.mask_index": np.zeros(len(seen), int),
+                                "g1.views": np.array([0, 1, 2]),
+                                "g1.mask_index": np.array([1 if v in seen else 0 for v in range(3)])}
+    return seen
+
+
 def test_pair_stage_moves_an_unexplained_moved_object_to_the_inserted_group_that_fits():
     # Box A's PnP pose put it on a differently coloured box C (group 0); A's true new place is an
     # inserted object (group 1). A takes group 1 and its pose; group 0 stays an inserted object.
@@ -269,18 +294,7 @@ def test_pair_stage_moves_an_unexplained_moved_object_to_the_inserted_group_that
     a_new = _gaussians(box @ dT_true[:3, :3].T + dT_true[:3, 3], 0.025, g.subset(np.arange(18 * 18, len(g))).sh[:, 0].numpy() * 0.2821 + 0.5)
     p2 = np.array([0.15, -0.65, 0.0])
     c_box = _gaussians(box + p2, 0.025, np.random.default_rng(5).uniform(0.0, 1.0, (len(box), 3)))
-    post_rgb, _ = _render(_cat(_cat(floor, a_new), c_box), cams.w2c, cams.K)
-    _, alpha_a = _render(a_new, cams.w2c[:3], cams.K[:3])
-    _, alpha_c = _render(c_box, cams.w2c[:3], cams.K[:3])
-    seen = [v for v in range(3) if (alpha_c[v] > 0.5).sum() > 20]
-    assert len(seen) >= 2  # C is in view of the detection cameras
-    inputs["post_images"] = np.round(post_rgb * 255).astype(np.uint8)
-    inputs["move_in"] = np.concatenate([(alpha_c[seen] > 0.5), (alpha_a > 0.5)]).astype(np.uint8)
-    inputs["masks"] = pa.table({"index": list(range(len(seen) + 3)), "view": seen + [0, 1, 2],
-                                "kind": ["move_in"] * (len(seen) + 3)})
-    inputs["move_in_groups"] = {"g0.views": np.array(seen), "g0.mask_index": np.zeros(len(seen), int),
-                                "g1.views": np.array([0, 1, 2]),
-                                "g1.mask_index": np.array([1 if v in seen else 0 for v in range(3)])}
+    seen = _two_groups(inputs, cams, floor, a_new, c_box)  # C is in view of >= 2 detection cameras
     wrong = np.eye(4)
     wrong[:3, 3] = p2  # A placed on C
     inputs["objects"] = objects_table([ChangedObject("moved", wrong, 12, seen, 0, 0, seen[0]),
@@ -380,28 +394,12 @@ def test_pair_stage_lets_two_unexplained_moved_objects_trade_groups():
     box = _box_surface()
     off, p2 = np.array([-0.5, 0.4, 0.0]), np.array([0.15, -0.65, 0.0])
     b_rgb = np.random.default_rng(5).uniform(0.0, 1.0, (len(box), 3))
-    inputs["model"] = _cat(g, _gaussians(box + off, 0.025, b_rgb)).to_arrays()
-    inputs["gaussians"]["o1"] = np.arange(n0, n0 + len(box))
-    blo, bhi = expand_box(LO + off, HI + off, 1.8)
-    nodes = grid_nodes(blo, bhi, 30)
-    inputs["grids"]["o1.grid"] = np.all((nodes >= LO + off) & (nodes <= HI + off), -1).astype(np.uint8)
-    inputs["grids"]["o1.box"] = np.stack([blo, bhi])
+    _add_box_b(inputs, g, off, b_rgb)
     dT_b = np.eye(4)
     dT_b[:3, 3] = p2 - off
     a_new = _gaussians(box @ dT_a[:3, :3].T + dT_a[:3, 3], 0.025, a_old.sh[:, 0].numpy() * 0.2821 + 0.5)
     b_new = _gaussians(box + p2, 0.025, b_rgb)
-    post_rgb, _ = _render(_cat(_cat(floor, a_new), b_new), cams.w2c, cams.K)
-    _, alpha_a = _render(a_new, cams.w2c[:3], cams.K[:3])
-    _, alpha_b = _render(b_new, cams.w2c[:3], cams.K[:3])
-    seen = [v for v in range(3) if (alpha_b[v] > 0.5).sum() > 20]
-    assert len(seen) >= 2
-    inputs["post_images"] = np.round(post_rgb * 255).astype(np.uint8)
-    inputs["move_in"] = np.concatenate([(alpha_b[seen] > 0.5), (alpha_a > 0.5)]).astype(np.uint8)
-    inputs["masks"] = pa.table({"index": list(range(len(seen) + 3)), "view": seen + [0, 1, 2],
-                                "kind": ["move_in"] * (len(seen) + 3)})
-    inputs["move_in_groups"] = {"g0.views": np.array(seen), "g0.mask_index": np.zeros(len(seen), int),
-                                "g1.views": np.array([0, 1, 2]),
-                                "g1.mask_index": np.array([1 if v in seen else 0 for v in range(3)])}
+    seen = _two_groups(inputs, cams, floor, a_new, b_new)
     a_on_b = np.eye(4)
     a_on_b[:3, 3] = p2  # A placed on B's new place, holding its group
     b_on_a = dT_a.copy()
