@@ -61,7 +61,7 @@ def color_change(image_a: np.ndarray, image_b: np.ndarray, mask: np.ndarray, val
     return float(np.quantile(d, 1.0 - changed_fraction))
 
 
-def colour_changed(image_a: np.ndarray, image_b: np.ndarray, mask: np.ndarray, valid: np.ndarray, p) -> bool:
+def color_changed(image_a: np.ndarray, image_b: np.ndarray, mask: np.ndarray, valid: np.ndarray, p) -> bool:
     """The colour test of a mask (``p``: `gscd.change.change2d.Change2dParams`): its median
     difference reaches ``p.min_color_change`` and ``p.min_changed_fraction`` of its pixels
     reach the per-pixel threshold (``p.min_pixel_change``, else ``p.min_color_change``)."""
@@ -263,8 +263,8 @@ def prompt_boxes(segmenter, boxes: np.ndarray, seg_r, emb_r, seg_c, emb_c, Hm: n
     mi, si, bi = _confident_parts(m_in, s_in, p.score_threshold, p.min_area_frac, H, W, offset)
     dropped = [0, 0]
     if p.min_color_change is not None:
-        keep_o = np.array([colour_changed(ref.render_b, ref.warped_b, m, ref.valid_r, p) for m in mo], bool)
-        keep_i = np.array([colour_changed(ref.capture_b, ref.render_in_cap_b, m, ref.valid_c, p) for m in mi], bool)
+        keep_o = np.array([color_changed(ref.render_b, ref.warped_b, m, ref.valid_r, p) for m in mo], bool)
+        keep_i = np.array([color_changed(ref.capture_b, ref.render_in_cap_b, m, ref.valid_c, p) for m in mi], bool)
         dropped = [int((~keep_o).sum()), int((~keep_i).sum())]
         if len(mo):
             mo, so, bo = mo[keep_o], so[keep_o], bo[keep_o]
@@ -281,7 +281,7 @@ class PointContext:
 
     ``change_*``: (H, W) bool the change mask grown by the blur kernel, in that image's frame (a
     candidate must lie mostly inside it). ``changed_*``: (H, W) bool pixels whose colour changed
-    by the per-pixel threshold of the colour test (`colour_changed`). ``Hcv``: (3, 3) capture ->
+    by the per-pixel threshold of the colour test (`color_changed`). ``Hcv``: (3, 3) capture ->
     render homography (OpenCV integer-centre convention), to bring capture masks onto the
     render's residual."""
 

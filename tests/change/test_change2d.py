@@ -290,7 +290,7 @@ def test_colour_test_keeps_look_alike_objects_that_traded_places():
     per-pixel threshold 8 the first passes and the second does not; at 12 for both (the rule
     before) the first was dropped too."""
     from gscd.change.change2d import Change2dParams
-    from gscd.change.prompts import colour_changed
+    from gscd.change.prompts import color_changed
 
     H, W = 60, 60
     rng = np.random.default_rng(0)
@@ -303,12 +303,12 @@ def test_colour_test_keeps_look_alike_objects_that_traded_places():
     valid = np.ones((H, W), bool)
     p = Change2dParams()
     assert (p.min_color_change, p.min_pixel_change, p.min_changed_fraction) == (12.0, 8.0, 0.8)
-    assert colour_changed(render, swap, mask, valid, p)
-    assert not colour_changed(render, covered, mask, valid, p)
+    assert color_changed(render, swap, mask, valid, p)
+    assert not color_changed(render, covered, mask, valid, p)
     before = Change2dParams(min_pixel_change=None, min_changed_fraction=0.7)
-    assert not colour_changed(render, swap, mask, valid, before)
+    assert not color_changed(render, swap, mask, valid, before)
     quiet = render + 6.0  # every pixel changed a little: fails the median test
-    assert not colour_changed(render, quiet, mask, valid, p)
+    assert not color_changed(render, quiet, mask, valid, p)
 
 
 def _surround_scene():
