@@ -22,7 +22,8 @@ import torch.nn.functional as F
 
 # The box and mask helpers live in gscd.change.prompts; re-exported here, where callers know them.
 from gscd.change.prompts import (ColorRef, PointContext, box_iou, changed_pixels, color_change, mask_box,  # noqa: F401
-                                 prompt_boxes, prompt_points, residual_changes, split_components, transform_boxes)
+                                 pixel_change_threshold, prompt_boxes, prompt_points, residual_changes, split_components,
+                                 transform_boxes)
 
 # +0.5 convention <-> OpenCV's integer pixel centres.
 _SHIFT = np.array([[1.0, 0, 0.5], [0, 1.0, 0.5], [0, 0, 1.0]])
@@ -350,14 +351,6 @@ def expand_boxes(boxes: np.ndarray, frac: float, H: int, W: int) -> np.ndarray:
     b[:, [0, 2]] = b[:, [0, 2]].clip(0, W)
     b[:, [1, 3]] = b[:, [1, 3]].clip(0, H)
     return b
-
-
-def pixel_change_threshold(p: Change2dParams) -> float:
-    """The difference that counts a pixel as changed: ``p.min_pixel_change``, else
-    ``p.min_color_change``, else 0 (no colour test)."""
-    if p.min_color_change is None:
-        return 0.0
-    return p.min_color_change if p.min_pixel_change is None else p.min_pixel_change
 
 
 def detect_changes(render_rgb: np.ndarray, capture_rgb: np.ndarray, segmenter, matcher,

@@ -61,12 +61,18 @@ def color_change(image_a: np.ndarray, image_b: np.ndarray, mask: np.ndarray, val
     return float(np.quantile(d, 1.0 - changed_fraction))
 
 
+def pixel_change_threshold(p) -> float:
+    """The difference that counts a pixel as changed (``p``: `gscd.change.change2d.Change2dParams`):
+    ``p.min_pixel_change``, else ``p.min_color_change``, else 0 (no colour test)."""
+    if p.min_color_change is None:
+        return 0.0
+    return p.min_color_change if p.min_pixel_change is None else p.min_pixel_change
+
+
 def color_changed(image_a: np.ndarray, image_b: np.ndarray, mask: np.ndarray, valid: np.ndarray, p) -> bool:
     """The colour test of a mask (``p``: `gscd.change.change2d.Change2dParams`): its median
     difference reaches ``p.min_color_change`` and ``p.min_changed_fraction`` of its pixels
-    reach the per-pixel threshold (``p.min_pixel_change``, else ``p.min_color_change``)."""
-    from gscd.change.change2d import pixel_change_threshold
-
+    reach `pixel_change_threshold`."""
     if color_change(image_a, image_b, mask, valid, 0.5) < p.min_color_change:
         return False
     return color_change(image_a, image_b, mask, valid, p.min_changed_fraction) >= pixel_change_threshold(p)
