@@ -29,6 +29,7 @@ row per pair tried), ``pose_checks`` (one row per moved object checked), ``stats
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 
@@ -122,6 +123,22 @@ class PairStageParams:
     """Surface nodes of a grid projected per silhouette."""
     backend: str = "auto"
     """Renderer backend (gscd.splat.render.rasterize)."""
+
+
+class _PoseCheck(NamedTuple):
+    """One moved object's pose check: its row in classify's table, the appearance ratio at the
+    PnP pose and after the search, the search's silhouette IoU, whether the search's pose
+    replaces PnP's (and that pose), the search's ratio where its silhouettes fit (inf where they
+    do not), and the silhouette IoU at the PnP pose."""
+
+    row: int
+    appearance_pnp: float
+    appearance_search: float
+    silhouette_search: float
+    replaced: bool
+    dT: np.ndarray
+    appearance_fit: float
+    silhouette_pnp: float
 
 
 @stage(
@@ -226,12 +243,12 @@ def pair(ctx: Ctx, params: PairStageParams, objects, grids, gaussians, move_in_g
                 if s2 >= params.min_silhouette_iou and a2 < a_fit:
                     dT, s, a, a_fit = dT2, s2, a2, a2
             better = a_fit <= params.max_appearance_ratio and a_fit < a0 - params.min_improvement
-            checks.append((km, a0, a, s, better, dT, a_fit, sil(dT0)))
+            checks.append(_PoseCheck(km, a0, a, s, better, dT, a_fit, sil(dT0)))
             ctx.log(f"moved {ids[km]}: PnP pose appearance ratio {a0:.3f}, search {a:.3f} (silhouette IoU {s:.3f})"
                     + (" -> the search's pose" if better else ""))
 
         # Moved objects explained badly at both poses: their groups are offered like inserted ones.
-        bad = [c[0] for c in checks if min(c[1], c[6]) > params.max_appearance_ratio]
+        bad = [c.row for c in checks if min(c.appearance_pnp, c.appearance_fit) > params.max_appearance_ratio]
         unexplained = bad if params.offer_unexplained else []
         targets = inserted + unexplained
         # A badly explained moved object tries the inserted groups (its own group is its bad fit)
@@ -276,20 +293,23 @@ def pair(ctx: Ctx, params: PairStageParams, objects, grids, gaussians, move_in_g
             demoted.add(r.inserted)
             ctx.log(f"object {ids[r.removed]} (removed) takes moved {ids[r.inserted]}'s group; "
                     f"{ids[r.inserted]} becomes removed")
-    for km, _, _, _, better, dT, _, _ in checks:
-        if better and km not in demoted:
-            o = objs[km]
-            out[km] = ChangedObject("moved", dT, o.inliers, o.views, o.template, o.move_in_group, o.best_view)
+    for c in checks:
+        if c.replaced and c.row not in demoted:
+            o = objs[c.row]
+            out[c.row] = ChangedObject("moved", c.dT, o.inliers, o.views, o.template, o.move_in_group, o.best_view)
     lost = []  # moved objects whose pose neither cue supports, and that took no other group
-    for km, a0, _, s, _, _, a_fit, s0 in checks:
-        if (params.demote_unsupported and min(a0, a_fit) > params.max_appearance_ratio
-                and max(s0, s) < params.min_silhouette_iou and km not in took and km not in demoted):
+    for c in checks:
+        km = c.row
+        if (params.demote_unsupported and min(c.appearance_pnp, c.appearance_fit) > params.max_appearance_ratio
+                and max(c.silhouette_pnp, c.silhouette_search) < params.min_silhouette_iou
+                and km not in took and km not in demoted):
             o = objs[km]
             out[km] = ChangedObject("removed", np.eye(4), 0, o.views, o.template, -1, -1)
             demoted.add(km)
             lost.append(ids[km])
-            ctx.log(f"moved {ids[km]}: neither its PnP pose (appearance {a0:.3f}, silhouette IoU {s0:.3f}) nor a "
-                    f"search (silhouette IoU {s:.3f}) explains its group: removed")
+            ctx.log(f"moved {ids[km]}: neither its PnP pose (appearance {c.appearance_pnp:.3f}, silhouette IoU "
+                    f"{c.silhouette_pnp:.3f}) nor a search (silhouette IoU {c.silhouette_search:.3f}) explains its "
+                    "group: removed")
             if not params.drop_maskless_inserted:  # its group, with no 3D mask, as a given-up one
                 extra.append(ChangedObject("inserted", np.eye(4), 0,
                                            [int(v) for v in move_in_groups[f"g{o.move_in_group}.views"]], -1,
@@ -321,16 +341,16 @@ def pair(ctx: Ctx, params: PairStageParams, objects, grids, gaussians, move_in_g
             pa.array(np.stack([r.dT for r in results]).reshape(-1) if results else np.zeros(0), pa.float64()), 16),
     })
     pose_checks = pa.table({
-        "id": pa.array([ids[c[0]] for c in checks], pa.int64()),
-        "appearance_pnp": pa.array([c[1] for c in checks], pa.float64()),
-        "appearance_search": pa.array([c[2] for c in checks], pa.float64()),
-        "silhouette_iou_search": pa.array([c[3] for c in checks], pa.float64()),
-        "silhouette_iou_pnp": pa.array([c[7] for c in checks], pa.float64()),
-        "replaced": pa.array([c[4] for c in checks], pa.bool_()),
+        "id": pa.array([ids[c.row] for c in checks], pa.int64()),
+        "appearance_pnp": pa.array([c.appearance_pnp for c in checks], pa.float64()),
+        "appearance_search": pa.array([c.appearance_search for c in checks], pa.float64()),
+        "silhouette_iou_search": pa.array([c.silhouette_search for c in checks], pa.float64()),
+        "silhouette_iou_pnp": pa.array([c.silhouette_pnp for c in checks], pa.float64()),
+        "replaced": pa.array([c.replaced for c in checks], pa.bool_()),
     })
     return {"objects": table, "pairs": pairs, "pose_checks": pose_checks,
             "stats": {"enabled": params.enabled, "tried": len(results), "accepted": int(sum(r.accepted for r in results)),
-                      "poses_replaced": int(sum(c[4] for c in checks)), "demoted": len(demoted),
+                      "poses_replaced": int(sum(c.replaced for c in checks)), "demoted": len(demoted),
                       "groups_given_up": len(extra), "unsupported_moved": lost,
                       "inserted_without_mask": maskless}}
 
