@@ -161,6 +161,7 @@ def pair(ctx: Ctx, params: PairStageParams, objects, grids, gaussians, move_in_g
     from gscd.cameras import CameraSet
     from gscd.change import pairing as pg
     from gscd.change.classify import ChangedObject, objects_table, read_objects
+    from gscd.change.pair_scene import PairScene
     from gscd.runtime import configure_threads
     from stages.associate import masks_per_view
     from stages.segment3d import read_grids
@@ -193,7 +194,7 @@ def pair(ctx: Ctx, params: PairStageParams, objects, grids, gaussians, move_in_g
         pre = CameraSet.from_table(pre_cameras)
         xyz = np.stack([points.column(c).to_numpy() for c in "xyz"], 1).astype(np.float64)
         up = pg.support_normal(xyz, pg.up_axis(pre.w2c[pre.has_pose]))
-        scene = _Scene(model, cams, det, post_images, params.backend)
+        scene = PairScene(model, cams, det, post_images, params.backend)
 
         surfaces: dict[int, tuple] = {}
 
@@ -363,85 +364,3 @@ def _one_view_center(points, mask, K, w2c):
     z = float(np.median(points @ w2c[2, :3] + w2c[2, 3]))
     xc = np.linalg.solve(K, [xs.mean() + 0.5, ys.mean() + 0.5, 1.0]) * z
     return w2c[:3, :3].T @ (xc - w2c[:3, 3])
-
-
-class _Scene:
-    """Renders for the appearance test, cached per object: the object's Gaussians alone and the
-    model without them at every detection view (computed once, whichever groups it is tried on)."""
-
-    def __init__(self, model, cams, det, post_images, backend):
-        from gscd.splat.model import Gaussians
-
-        self.g = Gaussians.from_arrays(model)
-        self.cams, self.det, self.backend = cams, det, backend
-        self.images = post_images
-        self.W, self.H = int(cams.width[det[0]]), int(cams.height[det[0]])
-        self._objects: dict[int, tuple] = {}
-
-    def _render(self, g, views, Ks=None, size=None):
-        """(rgb (V, h, w, 3) 0-255 on black, alpha (V, h, w)) of Gaussians ``g`` at detection views
-        ``views``; ``Ks`` (V, 3, 3) and ``size`` (w, h) render a window instead of the whole image."""
-        import torch
-
-        from gscd.splat.model import render
-
-        f = [self.det[v] for v in views]
-        Ks = self.cams.K[f] if Ks is None else Ks
-        W, H = (self.W, self.H) if size is None else size
-        with torch.no_grad():
-            out, alpha, _ = render(g, torch.as_tensor(self.cams.w2c[f], dtype=torch.float32),
-                                   torch.as_tensor(Ks, dtype=torch.float32), W, H,
-                                   backgrounds=torch.zeros(len(f), 3), render_mode="RGB", backend=self.backend)
-        return out[..., :3].clamp(0, 1).numpy() * 255.0, alpha[..., 0].numpy()
-
-    def _object(self, oid: int, idx: np.ndarray):
-        """(object Gaussians, renders of the model without them at every detection view)."""
-        if oid not in self._objects:
-            keep = np.ones(len(self.g), bool)
-            keep[idx] = False
-            base, _ = self._render(self.g.subset(np.flatnonzero(keep)), range(len(self.det)))
-            self._objects[oid] = (self.g.subset(idx), base)
-        return self._objects[oid]
-
-    def appearance(self, oid: int, idx: np.ndarray, views, masks):
-        """`AppearanceScore` of object ``oid`` (Gaussians ``idx``) against ``masks`` at ``views``.
-
-        The score reads only the mask pixels, so every view renders just one window, the size of
-        the largest mask box, placed over its mask (a few times faster than whole images, with
-        the same pixel values: the window's camera is the view's with its principal point moved)."""
-        import torch
-
-        from gscd.change.pairing import AppearanceScore
-        from gscd.change.refine import move_gaussians
-
-        obj, base = self._object(oid, idx)
-        views = [int(v) for v in views]
-        masks = np.asarray(masks, bool)
-        boxes = [_mask_box(m) for m in masks]
-        h = max(b[1] - b[0] for b in boxes)
-        w = max(b[3] - b[2] for b in boxes)
-        corners = [(min(b[0], self.H - h), min(b[2], self.W - w)) for b in boxes]
-        Ks = self.cams.K[[self.det[v] for v in views]].astype(np.float64).copy()
-        for K, (y0, x0) in zip(Ks, corners):
-            K[0, 2] -= x0
-            K[1, 2] -= y0
-
-        def window(a):
-            return np.stack([x[y0:y0 + h, x0:x0 + w] for x, (y0, x0) in zip(a, corners)])
-
-        caps = window([np.asarray(self.images[self.det[v]]) for v in views]).astype(np.float32)
-        everything = [torch.ones(len(obj), dtype=torch.bool)]
-
-        def render_fn(dT):
-            moved = move_gaussians(obj, everything, torch.as_tensor(dT[None], dtype=torch.float32))
-            return self._render(moved, views, Ks, (w, h))
-
-        return AppearanceScore(render_fn, window(base[views]), caps, window(masks))
-
-
-def _mask_box(mask: np.ndarray) -> tuple[int, int, int, int]:
-    """(y0, y1, x0, x1) of a mask's pixels (a 1 x 1 box at the origin when it has none)."""
-    ys, xs = np.nonzero(mask)
-    if not len(xs):
-        return 0, 1, 0, 1
-    return int(ys.min()), int(ys.max()) + 1, int(xs.min()), int(xs.max()) + 1

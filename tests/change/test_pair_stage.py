@@ -196,11 +196,11 @@ def test_windowed_appearance_equals_the_whole_image_score():
     whole images give (`AppearanceScore` on full renders)."""
     from gscd.change.pairing import AppearanceScore
     from gscd.change.refine import move_gaussians
-    from stages.pair import _Scene
+    from gscd.change.pair_scene import PairScene
 
     inp, dT_true = _inputs()
     cams = CameraSet.from_table(inp["post_cameras"])
-    scene = _Scene(inp["model"], cams, [0, 1, 2], inp["post_images"], "torch")
+    scene = PairScene(inp["model"], cams, [0, 1, 2], inp["post_images"], "torch")
     idx = inp["gaussians"]["o0"]
     masks = inp["move_in"][[0, 1, 2]] > 0
     windowed = scene.appearance(0, idx, [0, 1, 2], masks)
