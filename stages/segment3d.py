@@ -5,7 +5,8 @@ box of its projection prompts the segmenter on the cached `embed_pre` embeddings
 vote a voxel grid (gscd.change.segment3d). Inserted objects: their move-in masks vote a grid
 over the scene box in the post-change detection views, cut where it lies behind the scene as
 it is without the moved and removed objects (their Gaussians left out of the depth render),
-and where a detection view's stereo depth of its capture sees through it (gscd.change.stereo).
+where a detection view's stereo depth of its capture sees through it (gscd.change.stereo), and
+to the footprint of its visible surface (gscd.change.footprint; gscd.change.inserted).
 
 Outputs: ``grids`` arrays ``o<id>.grid`` (Nx, Ny, Nz) uint8 occupancy and ``o<id>.box`` (2, 3)
 float64 box corners (node 0 / node N-1; pre-change frame for moved/removed, post-change frame
@@ -87,6 +88,11 @@ class Segment3dStageParams:
     """Inserted objects: drop points behind the pre-change surface seen at the detection views
     (rendered depth) by more than this fraction of its depth; where the object is visible it is in
     front of what was there. None = off (authors)."""
+    inserted_max_hidden: float | None = 0.5
+    """Inserted objects: a detection view does not vote on a point outside the object's mask that
+    lies behind the pre-change surface there by ``inserted_depth_margin`` (an unchanged object in
+    front hides it); a point hidden in more than this fraction of the views framing it is empty.
+    None = every view votes and a point behind that surface in any view goes (authors' vote)."""
     inserted_percentile: float = 80.0
     """Inserted objects: keep the samples within this percentile of distance to their median."""
     inserted_erosion: int = 1
@@ -117,6 +123,19 @@ class Segment3dStageParams:
     """... and at least this fraction of half of them (the median): a phantom where two views'
     cones of one object cross a third view's mask of another covers that mask whole and little
     of the others. None = off (authors)."""
+    inserted_largest_component: bool = True
+    """Inserted objects: keep only the grid's largest connected part (an object is one piece;
+    where views abstain on hidden points, cones can cross in detached blobs). False = all (authors)."""
+    inserted_footprint_margin: float | None = 1.0
+    """Inserted objects: keep only the grid nodes within this many voxel spacings, in plan along
+    the support normal, of the convex hull of the nodes the views see first (a shape prior: the
+    object does not reach beyond its visible surface seen from above; the views' cones leave a
+    wedge behind it that no view sees into; gscd.change.footprint). None = off (authors)."""
+    inserted_footprint_erode_px: int = 1
+    """Footprint prior: silhouette pixels next to the outline whose first node is not visible
+    surface (rays past the object's sides reach into the wedge)."""
+    inserted_footprint_min_elevation: float = 15.0
+    """Footprint prior: only when some view looks down on the object by at least this (degrees)."""
     stereo_planes: int = 64
     """Stereo: depth hypotheses per view over the hull's depth range."""
     stereo_window: int = 7
@@ -185,7 +204,7 @@ def depth_without(model, drop: np.ndarray, cams, backend: str, depth_max_scale: 
 
 @stage(
     name="segment3d",
-    version="10",
+    version="11",
     params=Segment3dStageParams,
     inputs={
         "objects": "classify.objects", "templates": "associate.templates",
@@ -205,7 +224,8 @@ def segment3d(ctx: Ctx, params: Segment3dStageParams, objects, templates, move_i
 
     from gscd.cameras import CameraSet
     from gscd.change.classify import read_objects
-    from gscd.change.segment3d import Segment3DParams, gaussians_inside, segment_inserted, segment_objects
+    from gscd.change.inserted import segment_inserted
+    from gscd.change.segment3d import Segment3DParams, gaussians_inside, segment_objects
     from gscd.splat.ply import write_ply
     from stages.associate import detection_cameras, masks_per_view
     from stages.embed_pre import load_segmenter
@@ -228,6 +248,12 @@ def segment3d(ctx: Ctx, params: Segment3dStageParams, objects, templates, move_i
         value = getattr(params, name)
         if value is not None and not 0 <= value <= 1:
             raise InputError(f"segment3d.{name}: {value}; expected in [0, 1] or None")
+    if params.inserted_max_hidden is not None and not 0 <= params.inserted_max_hidden <= 1:
+        raise InputError(f"segment3d.inserted_max_hidden: {params.inserted_max_hidden}; expected in [0, 1] or None")
+    if params.inserted_footprint_margin is not None and (params.inserted_footprint_margin < 0
+                                                         or params.inserted_footprint_erode_px < 0):
+        raise InputError(f"segment3d.inserted_footprint_margin / inserted_footprint_erode_px: "
+                         f"{params.inserted_footprint_margin} / {params.inserted_footprint_erode_px}; expected >= 0")
     if params.stereo_window < 3 or params.stereo_window % 2 == 0:
         raise InputError(f"segment3d.stereo_window: {params.stereo_window}; expected an odd size >= 3")
     if params.stereo_planes < 2 or params.stereo_top_k < 1:
@@ -299,6 +325,12 @@ def segment3d(ctx: Ctx, params: Segment3dStageParams, objects, templates, move_i
                 surface = depth_without(model, gone, det, params.backend, params.depth_max_scale,
                                         model_scene_scale(pre_cameras))
         lo, hi = scene_box(points, params.scene_box_percentile)
+        up = None
+        if params.inserted_footprint_margin is not None:
+            from gscd.change.pairing import support_normal, up_axis
+
+            xyz = np.stack([points.column(c).to_numpy() for c in "xyz"], 1).astype(np.float64)
+            up = support_normal(xyz, up_axis(pre.w2c[posed]))
         for k in new:
             g = objs[k].move_in_group
             if f"g{g}.views" not in move_in_groups:
@@ -314,7 +346,7 @@ def segment3d(ctx: Ctx, params: Segment3dStageParams, objects, templates, move_i
                     if im.shape[:2] != m.shape or im.ndim != 3:
                         raise InputError(f"ingest.post_images frame {det_rows[v]}: shape {im.shape}, but its move-in "
                                          f"masks are {m.shape}; expected an (H, W, 3) image of the mask's size")
-            results[k] = segment_inserted(ms, det.K[views], det.w2c[views], lo, hi, lib, depths, imgs)
+            results[k] = segment_inserted(ms, det.K[views], det.w2c[views], lo, hi, lib, depths, imgs, up)
 
     grids, gauss, rows = {}, {}, []
     vrows = {k: [] for k in ("object", "view", "name", "in_image", "in_mask", "score", "kept")}

@@ -4,7 +4,7 @@ Moved and removed objects: the object's template cloud (pre-change world frame) 
 into every pre-change view; the box of the projection, grown by 5 %, prompts the segmenter; a
 view's mask is fused only when the segmenter is confident and the object is barely occluded
 there. Inserted objects have no pre-change views: their grid is voted from the post-change
-move-in masks over the scene box.
+move-in masks over the scene box (`gscd.change.inserted`).
 
 The segmenter enters as a callable so this module runs without a model:
 ``segment_fn(view_index, boxes (K, 4) float xyxy) -> (masks (K, H, W) bool, scores (K,))``
@@ -18,8 +18,7 @@ from typing import Callable, Sequence
 
 import numpy as np
 
-from gscd.cameras import camera_center
-from gscd.change.voxels import VoxelGrid, behind_surface, expand_box, mask_votes, pixel_index, vote_grid
+from gscd.change.voxels import VoxelGrid, expand_box, pixel_index, vote_grid
 
 SegmentFn = Callable[[int, np.ndarray], tuple[np.ndarray, np.ndarray]]
 
@@ -98,6 +97,17 @@ class Segment3DParams:
     depth 1.5-5.5 % short; with `render_post.depth_max_scale` the depth is within 0.2 % on
     average and 0.02 keeps the cut where it was (insert_only seed 1 F1 0.884 -> 0.890, seed 2
     0.888 -> 0.902 against 0.05)."""
+    inserted_max_hidden: float | None = None
+    """Inserted objects (with ``depths`` and ``inserted_depth_margin``): a view does not vote on a
+    point outside its mask that lies behind the pre-change surface there by more than
+    ``inserted_depth_margin`` (something that was there before and still is, as an unchanged box
+    in front, hides it); such a point needs ``inserted_min_views`` views that frame it, two that
+    see it, and is empty when hidden in more than this fraction of the views framing it (the
+    table's inside). A point behind that surface inside a mask is still dropped. Why: a visual
+    hull takes the visible part of each mask for the whole object (held-out insert_only seed 6:
+    box_5 is 54 % and 76 % visible in two of its four views, and its grid held 36 % of it).
+    None = every view votes, and a point behind the surface in any view is dropped (the
+    stage's default is 0.5)."""
     inserted_percentile: float = 80.0
     """Inserted objects: keep the samples within this percentile of distance to their median."""
     inserted_erosion: int = 0
@@ -128,6 +138,27 @@ class Segment3DParams:
     while one object's hull covers most of its masks (median 0.95-1.0 over every inserted object
     of seeds 1-4; single masks as low as 0.26 where the object is half hidden). None = off (the
     stage's default is 0.6)."""
+    inserted_largest_component: bool = False
+    """Inserted objects: keep only the largest 26-connected part of the grid (after the carvings
+    and erosion, before the footprint prior). Why: an object is one piece; where cones of its
+    masks cross away from it (through the views that abstain on hidden points, or past a
+    carving), the grid keeps detached blobs that project beside the object in new views.
+    False = every part (authors)."""
+    inserted_footprint_margin: float | None = None
+    """Inserted objects: keep only the grid nodes whose projection along the support normal
+    falls within this many voxel spacings of the plan convex hull of the nodes the views see
+    first (`gscd.change.footprint`; needs ``up``). Why: the views' cones leave a wedge behind
+    the object that no view sees into (held-out insert_only seed 5: a thin box's hull 43 mm
+    behind its 28 mm half-depth). A shape prior: the object does not reach, in plan, beyond its
+    visible surface (views that look down see its top); an object hidden parts of which overhang
+    it, as a handle at its back, loses them. None = off (authors)."""
+    inserted_footprint_erode_px: int = 1
+    """Footprint prior: silhouette pixels next to the outline whose first node is not taken as
+    visible (a mask wider than the object puts rays past its sides into the wedge)."""
+    inserted_footprint_min_elevation: float = 15.0
+    """Footprint prior: applied only when some view looks down on the object's centre by at
+    least this many degrees (from lower views the visible surface is the front alone, and its
+    plan hull is a strip)."""
     stereo_planes: int = 64
     """Stereo: depth hypotheses per view over the hull's depth range (uniform in inverse depth)."""
     stereo_window: int = 7
@@ -299,156 +330,6 @@ def segment_objects(
         )
         results.append(Segment3DResult(grid, views, masks, check, notes[k]))
     return results
-
-
-def segment_inserted(
-    masks: Sequence[np.ndarray],
-    Ks: np.ndarray,
-    w2cs: np.ndarray,
-    scene_min: np.ndarray,
-    scene_max: np.ndarray,
-    params: Segment3DParams = Segment3DParams(),
-    depths: Sequence[np.ndarray] | None = None,
-    images: Sequence[np.ndarray] | None = None,
-) -> Segment3DResult:
-    """3D segmentation of an inserted object from its post-change move-in masks (world frame).
-
-    1. Sample ``inserted_samples`` points (along mask rays or uniformly in the scene box, see
-       ``params.inserted_sampling``); keep those seen by at least
-       ``inserted_min_views`` views and inside the mask in >= ``inserted_vote`` of them.
-    2. Keep the kept points within the ``inserted_percentile`` of distance to their median (drops
-       stray carvings far from the object).
-    3. Vote a grid over their box grown ``bbox_expand`` as for moved objects.
-
-    Args:
-        masks: V (H_v, W_v) bool move-in masks of this object. Ks: (V, 3, 3). w2cs: (V, 4, 4).
-        scene_min, scene_max: (3,) the region the object can be in (e.g. the SfM points' box).
-        depths: optional V (H_v, W_v) z-depth at the same views of what was there before and
-            still is (the pre-change model rendered without the moved and removed objects);
-            with ``params.inserted_depth_margin`` points behind that surface are dropped (steps 1, 3).
-        images: optional V (H_v, W_v, 3) uint8 captures of the same views; with
-            ``params.inserted_stereo_margin`` the grid's nodes that a view sees through (stereo
-            depth of its mask pixels, `gscd.change.stereo`) are carved (step 4).
-    4. Carve (optionally, in this order) the nodes behind the surface of ``depths``, those a
-       capture sees through, and erode.
-    """
-    V = len(masks)
-    if V == 0:
-        return Segment3DResult(None, np.zeros(0, np.int64), [], None, "no move-in masks")
-    lo, hi = np.asarray(scene_min, np.float64), np.asarray(scene_max, np.float64)
-    if not np.all(hi > lo):
-        raise ValueError(f"segment_inserted: scene box max {hi} must exceed min {lo}")
-    masks = [np.asarray(m, bool) for m in masks]
-    rng = np.random.default_rng(params.seed)
-    if params.inserted_sampling == "rays":
-        pts = mask_ray_samples(masks, Ks, w2cs, lo, hi, params.inserted_samples, rng)
-    elif params.inserted_sampling == "uniform":
-        pts = lo + rng.random((params.inserted_samples, 3)) * (hi - lo)
-    else:
-        raise ValueError(f"inserted_sampling: expected 'rays' or 'uniform', got {params.inserted_sampling!r}")
-    seen, inside = mask_votes(pts, masks, Ks, w2cs)
-    need = max(1, min(params.inserted_min_views, V))
-    sel = (seen >= need) & (inside >= params.inserted_vote * seen - 1e-9)
-    carve = depths is not None and params.inserted_depth_margin is not None
-    if carve:
-        if len(depths) != V:
-            raise ValueError(f"segment_inserted: {len(depths)} depth maps for {V} masks")
-        sel[sel] = ~behind_surface(pts[sel], depths, Ks, w2cs, params.inserted_depth_margin)
-    if sel.sum() < 4:
-        return Segment3DResult(None, np.arange(V), masks, None, f"only {int(sel.sum())} sampled points agree with the move-in masks")
-    p = pts[sel]
-    d = np.linalg.norm(p - np.median(p, 0), axis=1)
-    p = p[d <= np.percentile(d, params.inserted_percentile)]
-    blo, bhi = _nondegenerate(*expand_box(p.min(0), p.max(0), params.bbox_expand))
-    min_views = max(params.min_views, need)
-    dil = params.dilation if params.inserted_dilation is None else params.inserted_dilation
-    grid = vote_grid(blo, bhi, params.resolution, masks, Ks, w2cs, params.vote_threshold, min_views, dil)
-    if carve:
-        occ = grid.occupancy.reshape(-1).copy()
-        nodes = grid.node_points().reshape(-1, 3)
-        occ[occ] = ~behind_surface(nodes[occ], depths, Ks, w2cs, params.inserted_depth_margin)
-        grid = VoxelGrid(occ.reshape(grid.resolution), grid.bbox_min, grid.bbox_max)
-    if params.inserted_stereo_margin is not None and images is not None:
-        if len(images) != V:
-            raise ValueError(f"segment_inserted: {len(images)} images for {V} masks")
-        grid = carve_seen_through(grid, images, masks, Ks, w2cs, params.inserted_stereo_margin, params.stereo())
-    if params.inserted_erosion > 0:
-        from scipy.ndimage import binary_erosion
-
-        grid = VoxelGrid(binary_erosion(grid.occupancy, iterations=params.inserted_erosion), grid.bbox_min, grid.bbox_max)
-    if params.inserted_min_coverage is not None or params.inserted_median_coverage is not None:
-        cover = mask_coverage(grid, masks, Ks, w2cs)  # V >= 1 here
-        best, median = float(cover.max()), float(np.median(cover))
-        if params.inserted_min_coverage is not None and best < params.inserted_min_coverage:
-            return Segment3DResult(None, np.arange(V), masks, None,
-                                   f"its masks are not of one object: the grid's silhouette covers at most {best:.2f} of one")
-        if params.inserted_median_coverage is not None and median < params.inserted_median_coverage:
-            return Segment3DResult(None, np.arange(V), masks, None,
-                                   f"its masks are not of one object: the grid's silhouette covers "
-                                   f"{', '.join(f'{c:.2f}' for c in cover)} of them (median {median:.2f})")
-    return Segment3DResult(grid, np.arange(V), masks, None)
-
-
-def mask_coverage(grid: VoxelGrid, masks: Sequence[np.ndarray], Ks: np.ndarray, w2cs: np.ndarray,
-                  max_points: int = 4000) -> np.ndarray:
-    """(V,) fraction of each (H_v, W_v) bool mask's pixels that the grid's silhouette covers
-    (its surface nodes projected, each a square that closes the gaps between them; as
-    `gscd.change.pairing.silhouette`). 0 for an empty grid or mask."""
-    from gscd.change.pairing import footprint_radius, silhouette, surface_points
-
-    pts, n_surface = surface_points(grid.occupancy, grid.bbox_min, grid.spacing, max_points)
-    out = np.zeros(len(masks))
-    for v, m in enumerate(masks):
-        m = np.asarray(m, bool)
-        if len(pts) == 0 or not m.any():
-            continue
-        r = footprint_radius(pts, float(grid.spacing.max()), Ks[v], w2cs[v], len(pts), n_surface)
-        sil = silhouette(pts, Ks[v], w2cs[v], m.shape[0], m.shape[1], r)
-        out[v] = (sil & m).sum() / m.sum()
-    return out
-
-
-def carve_seen_through(grid: VoxelGrid, images: Sequence[np.ndarray], masks: Sequence[np.ndarray], Ks: np.ndarray,
-                       w2cs: np.ndarray, rel_margin: float, stereo) -> VoxelGrid:
-    """The grid without the occupied nodes some view sees through: per view, the stereo depth of
-    its mask pixels against the other views (searched over the occupied nodes' depth range),
-    and a node in front of it by more than ``rel_margin`` of that depth is empty space."""
-    from gscd.change.stereo import hull_depth_maps, in_front_of_depth
-
-    occ = grid.occupancy.reshape(-1).copy()
-    if not occ.any():
-        return grid
-    nodes = grid.node_points().reshape(-1, 3)[occ]
-    depth = hull_depth_maps(nodes, images, masks, Ks, w2cs, stereo)
-    occ[occ] = ~in_front_of_depth(nodes, depth, Ks, w2cs, rel_margin)
-    return VoxelGrid(occ.reshape(grid.resolution), grid.bbox_min, grid.bbox_max)
-
-
-def mask_ray_samples(masks: Sequence[np.ndarray], Ks: np.ndarray, w2cs: np.ndarray, lo: np.ndarray, hi: np.ndarray,
-                     n: int, rng: np.random.Generator) -> np.ndarray:
-    """About ``n`` (M, 3) points on the rays of random mask pixels (random sub-pixel position),
-    uniform in depth over each ray's segment inside the box [lo, hi]; split evenly over the views.
-
-    Args: masks V (H, W) bool; Ks (V, 3, 3); w2cs (V, 4, 4) (`gscd.cameras` conventions).
-    """
-    out = []
-    per_view = max(1, n // max(len(masks), 1))
-    for m, K, w2c in zip(masks, Ks, w2cs):
-        rows, cols = np.nonzero(m)
-        if not len(rows):
-            continue
-        k = rng.integers(0, len(rows), per_view)
-        uv1 = np.stack([cols[k] + rng.random(per_view), rows[k] + rng.random(per_view), np.ones(per_view)], 1)
-        d = np.linalg.solve(K, uv1.T).T @ w2c[:3, :3]  # world directions (R^T d_cam), unnormalised
-        o = camera_center(w2c)
-        with np.errstate(divide="ignore", invalid="ignore"):
-            t0, t1 = (lo - o) / d, (hi - o) / d
-        near = np.nanmax(np.minimum(t0, t1), 1).clip(min=0)
-        far = np.nanmin(np.maximum(t0, t1), 1)
-        ok = far > near
-        s = near[ok] + rng.random(int(ok.sum())) * (far[ok] - near[ok])
-        out.append(o + d[ok] * s[:, None])
-    return np.concatenate(out) if out else np.zeros((0, 3))
 
 
 def gaussians_inside(grid: VoxelGrid, means: np.ndarray) -> np.ndarray:

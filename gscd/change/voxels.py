@@ -130,6 +130,45 @@ def mask_votes(
     return seen, inside
 
 
+def occluded_mask_votes(points: np.ndarray, masks, depths, Ks: np.ndarray, w2cs: np.ndarray,
+                        rel_margin: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """`mask_votes` where a view does not vote on a point it cannot see.
+
+    In view v a point outside the mask that lies behind the surface of ``depths[v]`` by more
+    than ``rel_margin`` of its depth is hidden (what stands there hides it, so the mask says
+    nothing about it); a point inside the mask that lies behind that surface is vetoed (the
+    pixel shows something in front of what was there; the point is behind even that).
+
+    Args: points (M, 3); masks V (H_v, W_v) bool; depths V (H_v, W_v) z-depth (<= 0: unknown);
+        Ks (V, 3, 3); w2cs (V, 4, 4).
+    Returns: seen (M,) int32 views that see the point (in the image and not hidden), inside (M,)
+        int32 of those whose mask holds it, hidden (M,) int32, vetoed (M,) bool.
+    """
+    P = np.asarray(points, np.float64)
+    assert P.ndim == 2 and P.shape[1] == 3, P.shape
+    V = len(masks)
+    assert len(depths) == V and np.shape(Ks) == (V, 3, 3) and np.shape(w2cs) == (V, 4, 4), (V, len(depths))
+    seen = np.zeros(len(P), np.int32)
+    inside = np.zeros(len(P), np.int32)
+    hidden = np.zeros(len(P), np.int32)
+    vetoed = np.zeros(len(P), bool)
+    for v in range(V):
+        m = np.asarray(masks[v])
+        d = np.asarray(depths[v], np.float64)
+        assert m.dtype == bool and d.shape == m.shape, (v, m.dtype, d.shape, m.shape)
+        rows, cols, ok = pixel_index(P, Ks[v], w2cs[v], m.shape[1], m.shape[0])
+        z = P @ w2cs[v][2, :3] + w2cs[v][2, 3]
+        dv = d[rows, cols]
+        behind = ok & (dv > 0) & (z > (1.0 + rel_margin) * dv)
+        in_mask = ok & m[rows, cols]
+        vetoed |= behind & in_mask
+        hid = behind & ~in_mask
+        hidden += hid
+        seen += ok & ~hid
+        inside += in_mask
+    return seen, inside, hidden, vetoed
+
+
 def behind_surface(points: np.ndarray, depths, Ks: np.ndarray, w2cs: np.ndarray, rel_margin: float) -> np.ndarray:
     """(M,) bool: the point lies behind a known surface in some view.
 
@@ -192,6 +231,7 @@ def vote_grid(
     hidden_margin: float = 0.02,
     max_hidden: float = 0.5,
     near=None,
+    min_seen: int | None = None,
 ) -> VoxelGrid:
     """Multi-view mask fusion (paper eq. 6) on a grid over a box, then ``dilation`` passes.
 
@@ -206,7 +246,9 @@ def vote_grid(
     is not kept on the word of the few views whose mask covers it). With ``near`` ((V,) depths of
     the object's nearest surface per view) only a surface nearer than that by ``hidden_margin``
     of it hides: a neighbour standing behind the object, or the table just in front of its foot,
-    is not an occluder and its view still carves.
+    is not an occluder and its view still carves. With ``min_seen`` (and ``depths``) the
+    ``min_views`` count includes the views where the node is hidden, and ``min_seen`` views must
+    see it (a part of an object hidden in one view of a few is still held by the rest).
 
     Args:
         bbox_min, bbox_max: (3,) box corners. resolution: nodes per axis, int or (3,).
@@ -257,7 +299,11 @@ def vote_grid(
         if len(active) == 0:
             break
     occ = np.zeros(len(nodes), bool)
-    occ[active] = (seen[active] >= max(min_views, 1)) & (inside[active] >= vote_threshold * seen[active] - 1e-9)
+    if min_seen is not None and depths is not None:
+        enough = (seen[active] + hidden[active] >= max(min_views, 1)) & (seen[active] >= max(min_seen, 1))
+    else:
+        enough = seen[active] >= max(min_views, 1)
+    occ[active] = enough & (inside[active] >= vote_threshold * seen[active] - 1e-9)
     if depths is not None:
         framed = seen[active] + hidden[active]
         occ[active] &= hidden[active] <= max_hidden * framed + 1e-9

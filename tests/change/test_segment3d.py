@@ -5,14 +5,8 @@ import pytest
 import torch
 
 from cd2_geometry import box_mask, look_at_w2c, orbit_cameras
-from gscd.change.segment3d import (
-    Segment3DParams,
-    gaussians_inside,
-    grow_box,
-    mask_coverage,
-    segment_inserted,
-    segment_objects,
-)
+from gscd.change.inserted import mask_coverage, segment_inserted
+from gscd.change.segment3d import Segment3DParams, gaussians_inside, grow_box, segment_objects
 
 torch.set_num_threads(1)
 W, H = 96, 72
@@ -242,7 +236,7 @@ def test_inserted_masks_of_no_one_object_give_no_grid():
 
 
 def test_mask_ray_samples_lie_on_mask_rays_inside_the_box():
-    from gscd.change.segment3d import mask_ray_samples
+    from gscd.change.inserted import mask_ray_samples
     from gscd.change.voxels import mask_votes
 
     Ks, w2cs = _views()
@@ -337,3 +331,49 @@ def test_segment3d_stage_names_a_bad_vote_param(bad, match):
              "model", "move_in", "masks", "post_cameras", "render_depth", "post_images")
     with pytest.raises(InputError, match=match):
         segment3d(None, Segment3dStageParams(**bad), **{n: None for n in names})
+
+
+def test_an_inserted_object_partly_hidden_by_an_unchanged_one_keeps_its_hidden_part():
+    """An unchanged box in front hides the lower half of a new box in one view of four; that
+    view's mask is the visible half. Plain, its cone cuts the hidden half away; with
+    ``inserted_max_hidden`` the view abstains where the pre-change surface is in front of the
+    point, and the other views hold it. The floor still ends the cones."""
+    from cd2_geometry import raycast_boxes_depth
+
+    new = (np.array([-0.15, -0.15, 0.0]), np.array([0.15, 0.15, 0.3]))
+    occluder = (np.array([-0.35, -0.95, 0.0]), np.array([0.35, -0.75, 0.3]))
+    floor = (np.array([-3.0, -3.0, -0.2]), np.array([3.0, 3.0, 0.0]))
+    K = orbit_cameras(1, 3.0, heights=(0.0,), W=W, H=H, f=160.0)[0][0]
+    eyes = [(0.0, -2.6, 0.6), (2.6, 0.0, 1.5), (0.0, 2.6, 1.5), (-2.6, 0.3, 1.5)]
+    w2cs = np.stack([look_at_w2c(e, (0.0, 0.0, 0.15)) for e in eyes])
+    Ks = np.repeat(K[None], len(w2cs), 0)
+    before = [raycast_boxes_depth([floor, occluder], K, T, W, H) for T in w2cs]
+    masks = [box_mask(*new, K, T, W, H) & (raycast_boxes_depth([new], K, T, W, H) < d) for T, d in zip(w2cs, before)]
+    visible0 = masks[0].sum() / box_mask(*new, K, w2cs[0], W, H).sum()
+    assert 0.3 < visible0 < 0.8  # view 0 sees only the new box's top part
+    params = Segment3DParams(resolution=48, dilation=0, inserted_samples=100_000, seed=1, inserted_min_views=3,
+                             inserted_depth_margin=0.01)
+    scene = (np.array([-1.5, -1.5, -0.5]), np.array([1.5, 1.5, 1.5]))
+    rng = np.random.default_rng(0)
+    samples = new[0] + rng.random((4000, 3)) * (new[1] - new[0])
+
+    plain = segment_inserted(masks, Ks, w2cs, *scene, params, depths=before).grid
+    kept = segment_inserted(masks, Ks, w2cs, *scene, replace(params, inserted_max_hidden=0.5), depths=before).grid
+    low = samples[:, 2] < 0.1
+    assert plain.query(samples[low]).mean() < 0.5  # the hidden bottom goes
+    assert kept.query(samples).mean() > 0.9 and kept.query(samples[low]).mean() > 0.85
+    p = kept.occupied_points()
+    assert (p[:, 2] < -0.03).sum() == 0  # nothing under the floor
+    assert np.all((p >= occluder[0]) & (p <= occluder[1]), 1).sum() == 0  # nor inside the unchanged box
+
+
+def test_largest_component_keeps_the_biggest_piece():
+    from gscd.change.inserted import largest_component
+
+    occ = np.zeros((10, 10, 10), bool)
+    occ[1:5, 1:5, 1:5] = True  # 64 nodes
+    occ[7:9, 7:9, 7:9] = True  # 8 nodes, apart
+    occ[5, 5, 5] = True  # touches the big piece at a corner (26-connected)
+    out = largest_component(occ)
+    assert out.sum() == 65 and out[5, 5, 5] and not out[7:9, 7:9, 7:9].any()
+    assert (largest_component(np.zeros((3, 3, 3), bool)) == 0).all()

@@ -5,7 +5,8 @@ import pytest
 from scipy.ndimage import map_coordinates
 
 from gscd.cameras import look_at_w2c, make_K
-from gscd.change.segment3d import Segment3DParams, carve_seen_through, segment_inserted
+from gscd.change.inserted import carve_seen_through, segment_inserted
+from gscd.change.segment3d import Segment3DParams
 from gscd.change.stereo import (
     StereoParams,
     consistent_depths,

@@ -1,0 +1,207 @@
+"""3D segmentation of an inserted object from its post-change move-in masks (method step 7).
+
+An inserted object has no pre-change views: its grid is voted over the detection views' move-in
+masks (the authors sample points in the scene box and keep those inside every mask), then cut
+where the pre-change surface is in front, carved where stereo sees through it
+(`gscd.change.stereo`), eroded, kept to its largest piece, cut to the footprint of its visible
+surface (`gscd.change.footprint`), and dropped when its silhouettes do not cover its masks.
+Parameters are `gscd.change.segment3d.Segment3DParams`'s ``inserted_*`` and ``stereo_*``.
+"""
+
+from __future__ import annotations
+
+from typing import Sequence
+
+import numpy as np
+
+from gscd.cameras import camera_center
+from gscd.change.segment3d import Segment3DParams, Segment3DResult, _nondegenerate
+from gscd.change.voxels import VoxelGrid, behind_surface, expand_box, mask_votes, occluded_mask_votes, vote_grid
+
+
+def segment_inserted(
+    masks: Sequence[np.ndarray],
+    Ks: np.ndarray,
+    w2cs: np.ndarray,
+    scene_min: np.ndarray,
+    scene_max: np.ndarray,
+    params: Segment3DParams = Segment3DParams(),
+    depths: Sequence[np.ndarray] | None = None,
+    images: Sequence[np.ndarray] | None = None,
+    up: np.ndarray | None = None,
+) -> Segment3DResult:
+    """3D segmentation of an inserted object from its post-change move-in masks (world frame).
+
+    1. Sample ``inserted_samples`` points (along mask rays or uniformly in the scene box, see
+       ``params.inserted_sampling``); keep those seen by at least
+       ``inserted_min_views`` views and inside the mask in >= ``inserted_vote`` of them.
+    2. Keep the kept points within the ``inserted_percentile`` of distance to their median (drops
+       stray carvings far from the object).
+    3. Vote a grid over their box grown ``bbox_expand`` as for moved objects.
+
+    Args:
+        masks: V (H_v, W_v) bool move-in masks of this object. Ks: (V, 3, 3). w2cs: (V, 4, 4).
+        scene_min, scene_max: (3,) the region the object can be in (e.g. the SfM points' box).
+        depths: optional V (H_v, W_v) z-depth at the same views of what was there before and
+            still is (the pre-change model rendered without the moved and removed objects);
+            with ``params.inserted_depth_margin`` points behind that surface are dropped (steps 1, 3).
+        images: optional V (H_v, W_v, 3) uint8 captures of the same views; with
+            ``params.inserted_stereo_margin`` the grid's nodes that a view sees through (stereo
+            depth of its mask pixels, `gscd.change.stereo`) are carved (step 4).
+        up: optional (3,) support-surface normal; with ``params.inserted_footprint_margin`` the
+            grid is cut to the prism over its visible surface's plan (`gscd.change.footprint`).
+    4. Carve (optionally, in this order) the nodes behind the surface of ``depths``, those a
+       capture sees through, erode, and cut to the footprint.
+    """
+    V = len(masks)
+    if V == 0:
+        return Segment3DResult(None, np.zeros(0, np.int64), [], None, "no move-in masks")
+    lo, hi = np.asarray(scene_min, np.float64), np.asarray(scene_max, np.float64)
+    if not np.all(hi > lo):
+        raise ValueError(f"segment_inserted: scene box max {hi} must exceed min {lo}")
+    masks = [np.asarray(m, bool) for m in masks]
+    rng = np.random.default_rng(params.seed)
+    if params.inserted_sampling == "rays":
+        pts = mask_ray_samples(masks, Ks, w2cs, lo, hi, params.inserted_samples, rng)
+    elif params.inserted_sampling == "uniform":
+        pts = lo + rng.random((params.inserted_samples, 3)) * (hi - lo)
+    else:
+        raise ValueError(f"inserted_sampling: expected 'rays' or 'uniform', got {params.inserted_sampling!r}")
+    need = max(1, min(params.inserted_min_views, V))
+    carve = depths is not None and params.inserted_depth_margin is not None
+    if carve and len(depths) != V:
+        raise ValueError(f"segment_inserted: {len(depths)} depth maps for {V} masks")
+    occluded = carve and params.inserted_max_hidden is not None
+    if occluded:
+        seen, inside, hidden, vetoed = occluded_mask_votes(pts, masks, depths, Ks, w2cs, params.inserted_depth_margin)
+        framed = seen + hidden
+        sel = ((framed >= need) & (seen >= min(2, need)) & (inside >= params.inserted_vote * seen - 1e-9)
+               & (hidden <= params.inserted_max_hidden * framed + 1e-9) & ~vetoed)
+    else:
+        seen, inside = mask_votes(pts, masks, Ks, w2cs)
+        sel = (seen >= need) & (inside >= params.inserted_vote * seen - 1e-9)
+        if carve:
+            sel[sel] = ~behind_surface(pts[sel], depths, Ks, w2cs, params.inserted_depth_margin)
+    if sel.sum() < 4:
+        return Segment3DResult(None, np.arange(V), masks, None, f"only {int(sel.sum())} sampled points agree with the move-in masks")
+    p = pts[sel]
+    d = np.linalg.norm(p - np.median(p, 0), axis=1)
+    p = p[d <= np.percentile(d, params.inserted_percentile)]
+    blo, bhi = _nondegenerate(*expand_box(p.min(0), p.max(0), params.bbox_expand))
+    min_views = max(params.min_views, need)
+    dil = params.dilation if params.inserted_dilation is None else params.inserted_dilation
+    if occluded:
+        grid = vote_grid(blo, bhi, params.resolution, masks, Ks, w2cs, params.vote_threshold, min_views, dil,
+                         depths=depths, hidden_margin=params.inserted_depth_margin,
+                         max_hidden=params.inserted_max_hidden, min_seen=min(2, need))
+    else:
+        grid = vote_grid(blo, bhi, params.resolution, masks, Ks, w2cs, params.vote_threshold, min_views, dil)
+    if carve:
+        occ = grid.occupancy.reshape(-1).copy()
+        nodes = grid.node_points().reshape(-1, 3)
+        if occluded:
+            occ[occ] = ~occluded_mask_votes(nodes[occ], masks, depths, Ks, w2cs, params.inserted_depth_margin)[3]
+        else:
+            occ[occ] = ~behind_surface(nodes[occ], depths, Ks, w2cs, params.inserted_depth_margin)
+        grid = VoxelGrid(occ.reshape(grid.resolution), grid.bbox_min, grid.bbox_max)
+    if params.inserted_stereo_margin is not None and images is not None:
+        if len(images) != V:
+            raise ValueError(f"segment_inserted: {len(images)} images for {V} masks")
+        grid = carve_seen_through(grid, images, masks, Ks, w2cs, params.inserted_stereo_margin, params.stereo())
+    if params.inserted_erosion > 0:
+        from scipy.ndimage import binary_erosion
+
+        grid = VoxelGrid(binary_erosion(grid.occupancy, iterations=params.inserted_erosion), grid.bbox_min, grid.bbox_max)
+    if params.inserted_largest_component and grid.occupancy.any():
+        grid = VoxelGrid(largest_component(grid.occupancy), grid.bbox_min, grid.bbox_max)
+    if params.inserted_footprint_margin is not None and up is not None and grid.occupancy.any():
+        from gscd.change.footprint import cut_to_footprint, max_elevation_deg
+
+        centre = np.median(grid.occupied_points(), 0)
+        if max_elevation_deg(centre, w2cs, up) >= params.inserted_footprint_min_elevation:
+            grid, _ = cut_to_footprint(grid, Ks, w2cs, masks, up, params.inserted_footprint_margin,
+                                       params.inserted_footprint_erode_px)
+    if params.inserted_min_coverage is not None or params.inserted_median_coverage is not None:
+        cover = mask_coverage(grid, masks, Ks, w2cs)  # V >= 1 here
+        best, median = float(cover.max()), float(np.median(cover))
+        if params.inserted_min_coverage is not None and best < params.inserted_min_coverage:
+            return Segment3DResult(None, np.arange(V), masks, None,
+                                   f"its masks are not of one object: the grid's silhouette covers at most {best:.2f} of one")
+        if params.inserted_median_coverage is not None and median < params.inserted_median_coverage:
+            return Segment3DResult(None, np.arange(V), masks, None,
+                                   f"its masks are not of one object: the grid's silhouette covers "
+                                   f"{', '.join(f'{c:.2f}' for c in cover)} of them (median {median:.2f})")
+    return Segment3DResult(grid, np.arange(V), masks, None)
+
+
+def largest_component(occupancy: np.ndarray) -> np.ndarray:
+    """(X, Y, Z) bool -> the same with only its largest 26-connected component."""
+    from scipy.ndimage import label
+
+    lab, n = label(occupancy, structure=np.ones((3, 3, 3), bool))
+    if n <= 1:
+        return occupancy.copy()
+    sizes = np.bincount(lab.ravel())[1:]
+    return lab == (1 + int(np.argmax(sizes)))
+
+
+def mask_coverage(grid: VoxelGrid, masks: Sequence[np.ndarray], Ks: np.ndarray, w2cs: np.ndarray,
+                  max_points: int = 4000) -> np.ndarray:
+    """(V,) fraction of each (H_v, W_v) bool mask's pixels that the grid's silhouette covers
+    (its surface nodes projected, each a square that closes the gaps between them; as
+    `gscd.change.pairing.silhouette`). 0 for an empty grid or mask."""
+    from gscd.change.pairing import footprint_radius, silhouette, surface_points
+
+    pts, n_surface = surface_points(grid.occupancy, grid.bbox_min, grid.spacing, max_points)
+    out = np.zeros(len(masks))
+    for v, m in enumerate(masks):
+        m = np.asarray(m, bool)
+        if len(pts) == 0 or not m.any():
+            continue
+        r = footprint_radius(pts, float(grid.spacing.max()), Ks[v], w2cs[v], len(pts), n_surface)
+        sil = silhouette(pts, Ks[v], w2cs[v], m.shape[0], m.shape[1], r)
+        out[v] = (sil & m).sum() / m.sum()
+    return out
+
+
+def carve_seen_through(grid: VoxelGrid, images: Sequence[np.ndarray], masks: Sequence[np.ndarray], Ks: np.ndarray,
+                       w2cs: np.ndarray, rel_margin: float, stereo) -> VoxelGrid:
+    """The grid without the occupied nodes some view sees through: per view, the stereo depth of
+    its mask pixels against the other views (searched over the occupied nodes' depth range),
+    and a node in front of it by more than ``rel_margin`` of that depth is empty space."""
+    from gscd.change.stereo import hull_depth_maps, in_front_of_depth
+
+    occ = grid.occupancy.reshape(-1).copy()
+    if not occ.any():
+        return grid
+    nodes = grid.node_points().reshape(-1, 3)[occ]
+    depth = hull_depth_maps(nodes, images, masks, Ks, w2cs, stereo)
+    occ[occ] = ~in_front_of_depth(nodes, depth, Ks, w2cs, rel_margin)
+    return VoxelGrid(occ.reshape(grid.resolution), grid.bbox_min, grid.bbox_max)
+
+
+def mask_ray_samples(masks: Sequence[np.ndarray], Ks: np.ndarray, w2cs: np.ndarray, lo: np.ndarray, hi: np.ndarray,
+                     n: int, rng: np.random.Generator) -> np.ndarray:
+    """About ``n`` (M, 3) points on the rays of random mask pixels (random sub-pixel position),
+    uniform in depth over each ray's segment inside the box [lo, hi]; split evenly over the views.
+
+    Args: masks V (H, W) bool; Ks (V, 3, 3); w2cs (V, 4, 4) (`gscd.cameras` conventions).
+    """
+    out = []
+    per_view = max(1, n // max(len(masks), 1))
+    for m, K, w2c in zip(masks, Ks, w2cs):
+        rows, cols = np.nonzero(m)
+        if not len(rows):
+            continue
+        k = rng.integers(0, len(rows), per_view)
+        uv1 = np.stack([cols[k] + rng.random(per_view), rows[k] + rng.random(per_view), np.ones(per_view)], 1)
+        d = np.linalg.solve(K, uv1.T).T @ w2c[:3, :3]  # world directions (R^T d_cam), unnormalised
+        o = camera_center(w2c)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            t0, t1 = (lo - o) / d, (hi - o) / d
+        near = np.nanmax(np.minimum(t0, t1), 1).clip(min=0)
+        far = np.nanmin(np.maximum(t0, t1), 1)
+        ok = far > near
+        s = near[ok] + rng.random(int(ok.sum())) * (far[ok] - near[ok])
+        out.append(o + d[ok] * s[:, None])
+    return np.concatenate(out) if out else np.zeros((0, 3))

@@ -1,0 +1,102 @@
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from cd2_geometry import box_mask, look_at_w2c, orbit_cameras
+from gscd.change.footprint import cut_to_footprint, max_elevation_deg, plan_basis, visible_nodes
+from gscd.change.inserted import segment_inserted
+from gscd.change.segment3d import Segment3DParams
+from gscd.change.voxels import VoxelGrid
+
+W, H = 160, 120
+# A thin box standing on the floor z = 0, seen by four views from its front (-y) side only.
+BOX = (np.array([-0.3, -0.08, 0.0]), np.array([0.3, 0.08, 0.4]))
+UP = np.array([0.0, 0.0, 1.0])
+
+
+def _front_views(elevation_deg=35.0, n=4, spread_deg=50.0, dist=3.0):
+    K = orbit_cameras(1, 3.0, heights=(0.0,), W=W, H=H, f=220.0)[0][0]
+    e = np.radians(elevation_deg)
+    w2cs = []
+    for a in np.radians(np.linspace(-spread_deg / 2, spread_deg / 2, n)) - np.pi / 2:
+        eye = np.array([dist * np.cos(e) * np.cos(a), dist * np.cos(e) * np.sin(a), 0.2 + dist * np.sin(e)])
+        w2cs.append(look_at_w2c(eye, (0.0, 0.0, 0.2)))
+    return np.repeat(K[None], n, 0), np.stack(w2cs)
+
+
+def _floor_depth(K, w2c):
+    R, t = w2c[:3, :3], w2c[:3, 3]
+    u, v = np.meshgrid(np.arange(W) + 0.5, np.arange(H) + 0.5)
+    d = np.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], np.ones_like(u)], -1) @ R
+    s = -(-R.T @ t)[2] / d[..., 2]
+    return np.where(s > 0, s, 1e3)
+
+
+def _inside_box(p, grow=0.0):
+    return np.all((p >= BOX[0] - grow) & (p <= BOX[1] + grow), 1)
+
+
+def test_plan_basis_is_orthonormal_and_perpendicular_to_up():
+    for up in (UP, np.array([0.3, -0.2, 0.9]), np.array([1.0, 0, 0])):
+        B = plan_basis(up)
+        np.testing.assert_allclose(B @ B.T, np.eye(2), atol=1e-12)
+        np.testing.assert_allclose(B @ (up / np.linalg.norm(up)), 0, atol=1e-12)
+
+
+def test_visible_nodes_are_the_first_along_the_rays():
+    """Two nodes on one camera ray: only the nearer is visible; a node alone in its pixel is."""
+    K = orbit_cameras(1, 3.0, heights=(0.0,), W=W, H=H, f=220.0)[0][0]
+    w2c = look_at_w2c((0.0, -3.0, 0.0), (0.0, 0.0, 0.0))
+    # A 9 x 9 patch of nodes at y = 0, and nine nodes 0.2 further back on the rays of its first nine.
+    xs = np.linspace(-0.1, 0.1, 9)
+    front = np.array([[x, 0.0, z] for x in xs for z in xs])
+    back = front[:9] * [3.2 / 3.0, 0, 3.2 / 3.0] + [0, 0.2, 0]  # on the rays of nine front nodes
+    pts = np.concatenate([front, back])
+    vis = visible_nodes(pts, K[None], w2c[None], [np.ones((H, W), bool)], depth_tolerance=0.01, erode_px=0)
+    assert vis[: len(front)].all() and not vis[len(front):].any()
+
+
+def test_a_hull_wedge_no_view_sees_into_is_cut_and_the_box_kept():
+    """Four front views looking down at 35 deg: the visual hull runs on behind the box along the
+    floor (where no view sees); the footprint of its visible surface (front and top) cuts that."""
+    Ks, w2cs = _front_views()
+    masks = [box_mask(*BOX, K, T, W, H) for K, T in zip(Ks, w2cs)]
+    depths = [_floor_depth(K, T) for K, T in zip(Ks, w2cs)]
+    params = Segment3DParams(resolution=64, dilation=0, inserted_samples=150_000, seed=1, inserted_min_views=3,
+                             inserted_depth_margin=0.01)
+    scene = (np.array([-1.5, -1.5, -0.5]), np.array([1.5, 1.5, 1.5]))
+    hull = segment_inserted(masks, Ks, w2cs, *scene, params, depths=depths).grid
+    cut = segment_inserted(masks, Ks, w2cs, *scene, replace(params, inserted_footprint_margin=1.0),
+                           depths=depths, up=UP).grid
+    p0, p1 = hull.occupied_points(), cut.occupied_points()
+    spacing = float(hull.spacing.max())
+    behind = lambda p: (p[:, 1] > BOX[1][1] + 3 * spacing).sum()
+    assert behind(p0) > 0.3 * _inside_box(p0).sum()  # the wedge: a third of the box's volume again
+    assert behind(p1) < 0.1 * behind(p0)
+    assert _inside_box(p1).sum() >= 0.97 * _inside_box(p0).sum()  # the box itself stays
+    # Off (the authors' hull) without ``up`` or the param.
+    same = segment_inserted(masks, Ks, w2cs, *scene, replace(params, inserted_footprint_margin=1.0), depths=depths)
+    assert (same.grid.occupancy == hull.occupancy).all()
+
+
+def test_the_footprint_prior_waits_for_a_view_from_above():
+    """From views at 5 deg the visible surface is the front face: its plan is a strip, and the
+    prior would cut the box to it; below ``inserted_footprint_min_elevation`` it is not applied."""
+    Ks, w2cs = _front_views(elevation_deg=5.0)
+    assert max_elevation_deg((BOX[0] + BOX[1]) / 2, w2cs, UP) < 15
+    masks = [box_mask(*BOX, K, T, W, H) for K, T in zip(Ks, w2cs)]
+    params = Segment3DParams(resolution=48, dilation=0, inserted_samples=100_000, seed=1, inserted_min_views=3)
+    scene = (np.array([-1.5, -1.5, -0.5]), np.array([1.5, 1.5, 1.5]))
+    hull = segment_inserted(masks, Ks, w2cs, *scene, params).grid
+    on = replace(params, inserted_footprint_margin=1.0)
+    assert (segment_inserted(masks, Ks, w2cs, *scene, on, up=UP).grid.occupancy == hull.occupancy).all()
+    forced = segment_inserted(masks, Ks, w2cs, *scene, replace(on, inserted_footprint_min_elevation=0.0), up=UP).grid
+    assert forced.occupancy.sum() < hull.occupancy.sum()
+
+
+def test_cut_to_footprint_keeps_a_grid_with_no_plan_extent():
+    g = VoxelGrid(np.zeros((8, 8, 8), bool), np.zeros(3), np.ones(3))
+    assert cut_to_footprint(g, np.eye(3)[None], np.eye(4)[None], [np.ones((H, W), bool)], UP, 1.0)[1] == 1.0
+    with pytest.raises(AssertionError):
+        cut_to_footprint(g, np.eye(3)[None], np.eye(4)[None], [np.ones((H, W), bool)], UP, -1.0)
