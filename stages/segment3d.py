@@ -88,11 +88,15 @@ class Segment3dStageParams:
     """Inserted objects: drop points behind the pre-change surface seen at the detection views
     (rendered depth) by more than this fraction of its depth; where the object is visible it is in
     front of what was there. None = off (authors)."""
-    inserted_max_hidden: float | None = 0.5
+    inserted_max_hidden: float | None = None
     """Inserted objects: a detection view does not vote on a point outside the object's mask that
     lies behind the pre-change surface there by ``inserted_depth_margin`` (an unchanged object in
     front hides it); a point hidden in more than this fraction of the views framing it is empty.
-    None = every view votes and a point behind that surface in any view goes (authors' vote)."""
+    None = every view votes and a point behind that surface in any view goes (authors' vote).
+    0.5 keeps the hidden parts of a new object behind an unchanged one (held-out insert_only
+    seed 6 0.846 -> 0.914, the demo 0.956 -> 0.961) but lets more hull through elsewhere (nine
+    of fifteen scenes 0.001-0.008 lower) and has not been run on the swap and multi_move scenes,
+    whose phantom groups it may let pass; off until it is."""
     inserted_percentile: float = 80.0
     """Inserted objects: keep the samples within this percentile of distance to their median."""
     inserted_erosion: int = 1
@@ -125,7 +129,8 @@ class Segment3dStageParams:
     of the others. None = off (authors)."""
     inserted_largest_component: bool = True
     """Inserted objects: keep only the grid's largest connected part (an object is one piece;
-    where views abstain on hidden points, cones can cross in detached blobs). False = all (authors)."""
+    where views abstain on hidden points, cones can cross in detached blobs: with
+    ``inserted_max_hidden`` 0.5 and without this the demo fell to 0.929). False = all (authors)."""
     inserted_footprint_margin: float | None = 1.0
     """Inserted objects: keep only the grid nodes within this many voxel spacings, in plan along
     the support normal, of the convex hull of the nodes the views see first (a shape prior: the
@@ -254,6 +259,9 @@ def segment3d(ctx: Ctx, params: Segment3dStageParams, objects, templates, move_i
                                                          or params.inserted_footprint_erode_px < 0):
         raise InputError(f"segment3d.inserted_footprint_margin / inserted_footprint_erode_px: "
                          f"{params.inserted_footprint_margin} / {params.inserted_footprint_erode_px}; expected >= 0")
+    if not -90 <= params.inserted_footprint_min_elevation <= 90:
+        raise InputError(f"segment3d.inserted_footprint_min_elevation: {params.inserted_footprint_min_elevation}; "
+                         "expected degrees in [-90, 90]")
     if params.stereo_window < 3 or params.stereo_window % 2 == 0:
         raise InputError(f"segment3d.stereo_window: {params.stereo_window}; expected an odd size >= 3")
     if params.stereo_planes < 2 or params.stereo_top_k < 1:
