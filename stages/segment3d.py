@@ -94,9 +94,9 @@ class Segment3dStageParams:
     front hides it); a point hidden in more than this fraction of the views framing it is empty.
     None = every view votes and a point behind that surface in any view goes (authors' vote).
     0.5 keeps the hidden parts of a new object behind an unchanged one (held-out insert_only
-    seed 6 0.846 -> 0.914, the demo 0.956 -> 0.961) but lets more hull through elsewhere (nine
-    of fifteen scenes 0.001-0.008 lower) and has not been run on the swap and multi_move scenes,
-    whose phantom groups it may let pass; off until it is."""
+    seed 6 0.846 -> 0.914, the demo 0.956 -> 0.961) but lets more hull through elsewhere (six
+    of the sixteen scenes run 0.001-0.008 lower) and has not been run on most swap and
+    multi_move scenes, whose phantom groups it may let pass; off until it is."""
     inserted_percentile: float = 80.0
     """Inserted objects: keep the samples within this percentile of distance to their median."""
     inserted_erosion: int = 1
