@@ -34,7 +34,9 @@ def segment_inserted(
 
     1. Sample ``inserted_samples`` points (along mask rays or uniformly in the scene box, see
        ``params.inserted_sampling``); keep those seen by at least
-       ``inserted_min_views`` views and inside the mask in >= ``inserted_vote`` of them.
+       ``inserted_min_views`` views and inside the mask in >= ``inserted_vote`` of them (with
+       ``depths`` and ``inserted_max_hidden``, a view where the point is hidden behind the
+       pre-change surface outside its mask does not vote).
     2. Keep the kept points within the ``inserted_percentile`` of distance to their median (drops
        stray carvings far from the object).
     3. Vote a grid over their box grown ``bbox_expand`` as for moved objects.
@@ -51,7 +53,8 @@ def segment_inserted(
         up: optional (3,) support-surface normal; with ``params.inserted_footprint_margin`` the
             grid is cut to the prism over its visible surface's plan (`gscd.change.footprint`).
     4. Carve (optionally, in this order) the nodes behind the surface of ``depths``, those a
-       capture sees through, erode, and cut to the footprint.
+       capture sees through, erode, keep the largest piece, and cut to the footprint; a grid
+       whose silhouettes do not cover its masks is dropped.
     """
     V = len(masks)
     if V == 0:
