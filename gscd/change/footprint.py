@@ -26,6 +26,7 @@ from typing import Sequence
 import numpy as np
 from scipy.ndimage import binary_erosion
 
+from gscd.cameras import camera_center
 from gscd.change.voxels import VoxelGrid, pixel_index
 
 
@@ -110,9 +111,6 @@ def max_elevation_deg(center: np.ndarray, w2cs: np.ndarray, up: np.ndarray) -> f
     """Largest angle (degrees) over the views between the support plane and the ray from the
     camera centre down to ``center`` (3,): how far some view looks down on the object."""
     u = np.asarray(up, np.float64) / np.linalg.norm(up)
-    best = -90.0
-    for w2c in np.asarray(w2cs, np.float64).reshape(-1, 4, 4):
-        eye = -w2c[:3, :3].T @ w2c[:3, 3]
-        d = eye - np.asarray(center, np.float64)
-        best = max(best, float(np.degrees(np.arcsin(np.clip(d @ u / max(np.linalg.norm(d), 1e-12), -1, 1)))))
-    return best
+    d = camera_center(np.asarray(w2cs, np.float64).reshape(-1, 4, 4)) - np.asarray(center, np.float64)
+    sin = d @ u / np.maximum(np.linalg.norm(d, axis=1), 1e-12)
+    return float(np.degrees(np.arcsin(np.clip(sin, -1, 1))).max(initial=-90.0))
