@@ -1,7 +1,14 @@
 """Time of the change-detection stages (`render_post` through `evaluate`) with the pre-change
 stages (synth, ingest, sfm, train, embed_pre) cached.
 
-Usage: python benchmarks/detect.py [--scene demo] [--cache DIR] [--repeat 1] [--set STAGE.PARAM=VALUE ...]
+The 2-core machines are shared hosts whose speed varies from day to day (session 16's code gave
+58.7 s on one day and 75-81 s on another, run alternately with the newer code): the script
+first times a fixed reference workload (one MobileSAM embedding of a fixed 320x240 image,
+median of 3; the change2d stage makes 16 of them), so figures from different days can be set
+side by side. Compare codes only by runs made alternately on one machine.
+
+Usage: python benchmarks/detect.py [--scene demo] [--cache DIR] [--repeat 1] [--no-reference]
+       [--set STAGE.PARAM=VALUE ...]
 The first run builds whatever is missing; each timed run then forces every change-detection
 stage to rebuild and reports per-stage and total wall seconds (goal on the 2-core machine:
 <= 60 s for 4 + 4 post views at 320x240).
@@ -16,6 +23,23 @@ DETECT = ("localize", "render_post", "change2d", "associate", "classify", "segme
           "evaluate")
 
 
+def reference_seconds(repeats: int = 3) -> float:
+    """Median wall seconds of one MobileSAM embedding of a fixed 320x240 image."""
+    import numpy as np
+
+    from gscd.models.segmenter import get_segmenter
+
+    seg = get_segmenter("mobilesam")
+    img = (np.random.default_rng(0).random((240, 320, 3)) * 255).astype(np.uint8)
+    seg.embed(img)  # the first call pays for allocations
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        seg.embed(img)
+        times.append(time.perf_counter() - t0)
+    return float(np.median(times))
+
+
 def main() -> None:
     from gscd.engine import run_dag
     from gscd.engine.store import default_cache_url
@@ -28,8 +52,11 @@ def main() -> None:
     ap.add_argument("--with-localize", action="store_true",
                     help="also time localize (known-pose scenes only normalise their poses there)")
     ap.add_argument("--set", dest="sets", action="append", default=[])
+    ap.add_argument("--no-reference", action="store_true", help="skip the reference workload")
     a = ap.parse_args()
-    configure_threads(import_torch=True)
+    threads = configure_threads(import_torch=True)
+    if not a.no_reference:
+        print(f"reference: one MobileSAM embedding {reference_seconds():.2f} s ({threads} torch threads)")
     cache = a.cache or default_cache_url()
     t0 = time.perf_counter()
     warm = run_dag(a.scene, cache=cache, sets=a.sets)
