@@ -57,6 +57,15 @@ class RefineStageParams:
     """Renderer backend (gscd.splat.render.rasterize)."""
     seed: int = 0
     """Seed of the per-epoch view order."""
+    turn_scan_deg: float = 2.0
+    """After the joint descent, try turns of each moved object about the support's normal (the
+    dominant plane of the SfM points, as in `pair`) within +- this many degrees, cameras fixed,
+    and keep the lowest loss (0: off). Why: a can turned about its own axis is fixed only by
+    its texture; the loss is flat there to 1e-4 over a degree and the descent's decaying steps
+    move it ~0.2 deg in all (mix seed 7's can: the loss is lowest 0.5-1 deg from where the
+    descent leaves it, the truth 1.4 deg)."""
+    turn_scan_step_deg: float = 0.25
+    """Step of that scan (a parabola through the best step and its neighbours refines it)."""
 
 
 def moved_model(model, objects_cls: dict, dTs: dict, gaussians):
@@ -112,16 +121,18 @@ def ignore_masks(grids: dict, objects_cls: dict, cams, dilation_px: int) -> np.n
 
 @stage(
     name="refine",
-    version="3",
+    version="4",
     params=RefineStageParams,
     inputs={
         "model": "train.model", "grids": "segment3d.grids", "gaussians": "segment3d.gaussians",
         "objects": "pair.objects", "post_cameras": "localize.cameras", "post_images": "ingest.post_images",
+        "pre_cameras": "sfm.cameras", "points": "sfm.points",
     },
     outputs={"objects": "table", "cameras": "table", "loss": "table", "stats": "json"},
     env=("torch_threads", "renderer"),
 )
-def refine(ctx: Ctx, params: RefineStageParams, model, grids, gaussians, objects, post_cameras, post_images) -> dict:
+def refine(ctx: Ctx, params: RefineStageParams, model, grids, gaussians, objects, post_cameras, post_images,
+           pre_cameras, points) -> dict:
     import pyarrow as pa
 
     from gscd.cameras import CameraSet
@@ -136,6 +147,9 @@ def refine(ctx: Ctx, params: RefineStageParams, model, grids, gaussians, objects
                          f"patience {params.patience} >= 1")
     if not params.object_lr_scale > 0:
         raise InputError(f"refine.object_lr_scale: expected > 0, got {params.object_lr_scale}")
+    if params.turn_scan_deg < 0 or not params.turn_scan_step_deg > 0:
+        raise InputError(f"refine: turn_scan_deg {params.turn_scan_deg} must be >= 0 and turn_scan_step_deg "
+                         f"{params.turn_scan_step_deg} > 0")
     if params.lr_final is not None and not params.lr_final > 0:
         raise InputError(f"refine.lr_final: expected > 0 or None, got {params.lr_final}")
     try:
@@ -170,8 +184,17 @@ def refine(ctx: Ctx, params: RefineStageParams, model, grids, gaussians, objects
         # An oversized 3D mask (e.g. a template cloud with background points) hides the whole
         # view: the loss has no gradient there and the poses stay where they started.
         ctx.log(f"warning: detection views {np.flatnonzero(used < 0.05).tolist()} have < 5 % of pixels in the loss")
+    up = None
+    if moved and params.turn_scan_deg > 0:
+        from gscd.change.pairing import support_normal, up_axis
+
+        pre = CameraSet.from_table(pre_cameras)
+        xyz = np.stack([points.column(c).to_numpy() for c in "xyz"], 1).astype(np.float64)
+        up = support_normal(xyz, up_axis(pre.w2c[pre.has_pose]))
     res = refine_poses(g, [masks[i] for i in moved], np.stack([dT0[i] for i in moved]) if moved else np.zeros((0, 4, 4)),
-                       dcams.w2c, dcams.K, images, keep_px, lib, progress=ctx.progress)
+                       dcams.w2c, dcams.K, images, keep_px, lib, progress=ctx.progress, up=up)
+    if res.turns_deg is not None:
+        ctx.log(f"turn scan about the support normal: {dict(zip(moved, np.round(res.turns_deg, 3).tolist()))} deg")
     dT = dict(dT0)
     dT.update({i: res.dTs[j] for j, i in enumerate(moved)})
     w2c = cams.w2c.copy()
@@ -205,6 +228,7 @@ def refine(ctx: Ctx, params: RefineStageParams, model, grids, gaussians, objects
     loss = pa.table({"phase": [c[0] for c in curve], "epoch": pa.array([c[1] for c in curve], pa.int64()),
                      "loss": pa.array([c[2] for c in curve], pa.float64())})
     stats = {"joint_epochs": len(res.loss_curve), "joint_best_epoch": res.best_epoch, "joint_final_loss": res.final_loss,
-             "eval_final_loss": ev_final, "n_gaussians": int(keep.sum()), "refined_objects": moved}
+             "eval_final_loss": ev_final, "n_gaussians": int(keep.sum()), "refined_objects": moved,
+             "turn_scan_deg": None if res.turns_deg is None else dict(zip(map(str, moved), res.turns_deg.tolist()))}
     return {"objects": table, "cameras": out_cams.to_table(), "loss": loss, "stats": stats}
 

@@ -61,6 +61,11 @@ class RefineParams:
     """SH bands to render with (None: all the model holds)."""
     seed: int = 0
     """Seed of the per-epoch view order."""
+    turn_scan_deg: float = 0.0
+    """After the descent, try turns of each moved object about ``up`` through its centre within
+    +- this many degrees (0: off), cameras fixed, and keep the lowest loss (`turn_scan`)."""
+    turn_scan_step_deg: float = 0.25
+    """Step of that scan; a parabola through the best step and its neighbours refines it."""
 
 
 @dataclass
@@ -75,6 +80,49 @@ class RefineResult:
     """Index into ``loss_curve`` of the epoch whose parameters are returned."""
     final_loss: float
     """Loss of the returned parameters, evaluated after optimisation."""
+    turns_deg: np.ndarray | None = None
+    """(K,) turn about ``up`` each object's scan added (None: no scan ran)."""
+
+
+def turn_about(dT: np.ndarray, axis: np.ndarray, pivot: np.ndarray, deg: float) -> np.ndarray:
+    """(4, 4) ``dT`` followed by a turn of ``deg`` degrees about the unit ``axis`` (3,) through
+    ``pivot`` (3,), the moved object's centre."""
+    a = np.asarray(axis, np.float64) / np.linalg.norm(axis)
+    th = np.radians(deg)
+    Kx = np.array([[0, -a[2], a[1]], [a[2], 0, -a[0]], [-a[1], a[0], 0]])
+    R = np.eye(3) + np.sin(th) * Kx + (1 - np.cos(th)) * Kx @ Kx
+    T = np.eye(4)
+    T[:3, :3] = R
+    T[:3, 3] = pivot - R @ pivot
+    return T @ dT
+
+
+def turn_scan(loss_fn, span_deg: float, step_deg: float) -> tuple[float, float]:
+    """Minimise ``loss_fn(deg) -> float`` over turns in [-span, span] at ``step_deg``, then at the
+    vertex of the parabola through the best step and its two neighbours (when they bracket a
+    minimum). Returns (best turn in degrees, its loss); turn 0 wins ties, so a flat or rising
+    landscape leaves the pose as it was.
+
+    Why a scan: an object standing on a support turns about its normal where only its texture
+    fixes the pose (a can about its axis); the photometric loss there is flat to 1e-4 over a
+    degree, and Adam's steps of ~lr per epoch move it ~0.2 deg in the whole descent."""
+    assert span_deg > 0 and step_deg > 0
+    n = int(np.floor(span_deg / step_deg + 1e-9))
+    offs = step_deg * np.arange(-n, n + 1)
+    vals = np.array([loss_fn(float(o)) for o in offs])
+    i = int(np.argmin(vals))
+    best = (float(offs[i]), float(vals[i]))
+    if vals[n] <= best[1]:
+        best = (0.0, float(vals[n]))
+    if 0 < i < len(offs) - 1:
+        y0, y1, y2 = vals[i - 1], vals[i], vals[i + 1]
+        curv = y0 - 2 * y1 + y2
+        if curv > 0:
+            x = float(offs[i] + 0.5 * step_deg * (y0 - y2) / curv)
+            v = loss_fn(x)
+            if v < best[1]:
+                best = (x, float(v))
+    return best
 
 
 class Adam:
@@ -140,6 +188,7 @@ def refine_poses(
     loss_masks: np.ndarray | None = None,
     params: RefineParams = RefineParams(),
     progress=None,
+    up: np.ndarray | None = None,
 ) -> RefineResult:
     """Jointly refine K object pose changes and C camera poses against C post-change images.
 
@@ -151,6 +200,7 @@ def refine_poses(
         loss_masks: (C, H, W) bool, True where a pixel counts (outside the old-location masks);
             None = every pixel.
         progress: optional wrapper ``progress(iterable, total=..., desc=...)`` (e.g. ``ctx.progress``).
+        up: (3,) the support's normal, the axis of `RefineParams.turn_scan_deg` (None: no scan).
     """
     N = len(g)
     K_obj = len(object_masks)
@@ -248,7 +298,34 @@ def refine_poses(
         # A batch epoch's loss is the loss of the parameters it started from, on every view: the
         # render would give best[0] again. Per-view epochs mix parameter states, so they render.
         final = best[0] if train and params.batch else float(view_loss(dT, w2c, list(range(C))))
-    return RefineResult(dT.numpy().copy(), w2c.numpy().copy(), np.asarray(curve), int(best[1]), final)
+        turns = None
+        if params.turn_scan_deg > 0 and up is not None and K_obj and params.refine_objects:
+            dT, final, turns = _scan_turns(g, masks_t, dT, w2c, view_loss, C, up, params, final)
+    return RefineResult(dT.numpy().copy(), w2c.numpy().copy(), np.asarray(curve), int(best[1]), final, turns)
+
+
+def _scan_turns(g, masks_t, dT, w2c, view_loss, C, up, params, final):
+    """`turn_scan` of each moved object in turn (the others at their current pose)."""
+    dT = dT.clone()
+    turns = np.zeros(len(masks_t))
+    views = list(range(C))
+    for k, m in enumerate(masks_t):
+        if not m.any():
+            continue
+        c = g.means[m].double().mean(0)
+        pivot = (dT[k, :3, :3] @ c + dT[k, :3, 3]).numpy()
+        base = dT[k].numpy().copy()
+
+        def loss_of(deg, k=k, base=base, pivot=pivot):
+            trial = dT.clone()
+            trial[k] = torch.from_numpy(turn_about(base, up, pivot, deg))
+            return float(view_loss(trial, w2c, views))
+
+        deg, val = turn_scan(loss_of, params.turn_scan_deg, params.turn_scan_step_deg)
+        if deg != 0.0 and val < final:
+            dT[k] = torch.from_numpy(turn_about(base, up, pivot, deg))
+            turns[k], final = deg, val
+    return dT, final, turns
 
 
 def refine_cameras(
@@ -259,6 +336,7 @@ def refine_cameras(
     loss_masks: np.ndarray | None = None,
     params: RefineParams = RefineParams(),
     progress=None,
+    up: np.ndarray | None = None,
 ) -> RefineResult:
     """Camera-only refinement (e.g. the evaluation views against the moved model ``g``).
 

@@ -5,7 +5,7 @@ import torch
 from cd2_geometry import look_at_w2c
 from gscd.cameras import make_K
 from gscd.change.metrics import pose_error
-from gscd.change.refine import Adam, RefineParams, move_gaussians, refine_cameras, refine_poses
+from gscd.change.refine import Adam, RefineParams, move_gaussians, refine_cameras, refine_poses, turn_about, turn_scan
 from gscd.splat.model import Gaussians, render, rgb_to_sh_dc
 from gscd.splat.transforms import se3_exp
 
@@ -142,3 +142,45 @@ def test_refine_checks_inputs():
         refine_poses(g, [mask], np.eye(4)[None], w2cs, Ks, images, np.ones((4, 3, 3), bool))
     with pytest.raises(ValueError, match="images"):
         refine_poses(g, [mask], np.eye(4)[None], w2cs, Ks, images[:2])
+
+
+def test_turn_about_fixes_the_pivot_and_turns_by_the_angle():
+    axis, pivot = np.array([0.0, 0.0, 2.0]), np.array([0.3, -0.1, 0.8])
+    T = turn_about(np.eye(4), axis, pivot, 90.0)
+    np.testing.assert_allclose(T[:3, :3] @ pivot + T[:3, 3], pivot, atol=1e-12)
+    np.testing.assert_allclose(T[:3, :3] @ [1.0, 0, 0], [0, 1.0, 0], atol=1e-12)  # right-handed about +z
+    dT = se3_exp(torch.tensor([0.1, 0.0, 0.0, 0.0, 0.2, 0.0], dtype=torch.float64)).numpy()
+    np.testing.assert_allclose(turn_about(dT, axis, pivot, 30.0), turn_about(np.eye(4), axis, pivot, 30.0) @ dT)
+
+
+def test_turn_scan_finds_the_vertex_and_keeps_zero_on_flat_losses():
+    calls = []
+
+    def parabola(d):
+        calls.append(d)
+        return (d - 0.8) ** 2 + 1.0
+
+    deg, val = turn_scan(parabola, 2.0, 0.25)
+    assert abs(deg - 0.8) < 1e-9 and abs(val - 1.0) < 1e-12  # the vertex of a parabola is exact
+    assert len(calls) == 17 + 1
+    assert turn_scan(lambda d: 1.0, 2.0, 0.25) == (0.0, 1.0)
+    assert turn_scan(lambda d: -d, 2.0, 0.5)[0] == 2.0  # a minimum past the span stops at its edge
+
+
+def test_refine_turn_scan_recovers_a_turn_about_up():
+    g, mask, w2cs, Ks = _scene()
+    up = np.array([0.0, -1.0, 0.0])
+    centre = g.means[mask].double().mean(0).numpy()
+    dT = turn_about(np.eye(4), up, centre, 1.5)
+    truth = move_gaussians(g, [torch.from_numpy(mask)], torch.tensor(dT)[None])
+    images = _render(truth, w2cs, Ks)
+    # A descent too short to move the object, as on flat losses: the scan alone must find the turn.
+    params = RefineParams(lr=1e-6, lr_final=None, epochs=1, refine_cameras=False, backend=BACKEND,
+                          turn_scan_deg=2.0, turn_scan_step_deg=0.5)
+    res = refine_poses(g, [mask], np.eye(4)[None], w2cs, Ks, images, None, params, up=up)
+    assert pose_error(np.eye(4), dT, centre).rotation_deg > 1.4
+    assert pose_error(res.dTs[0], dT, centre).rotation_deg < 0.2, res.turns_deg
+    assert abs(res.turns_deg[0] - 1.5) < 0.2
+    off = refine_poses(g, [mask], np.eye(4)[None], w2cs, Ks, images, None,
+                       RefineParams(**{**params.__dict__, "turn_scan_deg": 0.0}), up=up)
+    assert off.turns_deg is None and pose_error(off.dTs[0], dT, centre).rotation_deg > 1.4
