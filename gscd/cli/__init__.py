@@ -339,7 +339,7 @@ def cache_gc(keep_last: int = typer.Option(1, help="Entries kept per (scene, sta
 # ------------------------------------------------------------------------------------- artifact
 @artifact_app.command("export")
 @_guard
-def artifact_export(target: str = typer.Argument(..., help="SCENE:STAGE[/OUTPUT] (OUTPUT optional if the stage has one)."),
+def artifact_export(target: str = typer.Argument(..., help="SCENE:STAGE/OUTPUT, or SCENE:STAGE when the stage has one output."),
                     out: Path = typer.Argument(..., help="Output file or folder (format from the suffix)."),
                     cache: Optional[str] = CacheOpt):
     """PNG per frame for image/mask stacks, Parquet/CSV/PLY for tables, copies for dirs and JSON."""

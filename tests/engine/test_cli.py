@@ -201,3 +201,24 @@ def test_help_does_not_import_heavy_modules():
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=subprocess_env(), timeout=60)
     assert "HEAVY []" in out.stdout, out.stdout + out.stderr
     assert "dag" in out.stdout and "cache" in out.stdout and "artifact" in out.stdout
+
+
+def _command_paths(group, prefix=()):
+    for name, cmd in group.commands.items():
+        yield (*prefix, name)
+        if hasattr(cmd, "commands"):  # a group (typer ships its own click)
+            yield from _command_paths(cmd, (*prefix, name))
+
+
+def test_every_command_prints_its_help():
+    # Help texts go through rich markup: a "[/...]" in one (as "SCENE:STAGE[/OUTPUT]" was)
+    # raised MarkupError instead of printing the help.
+    import typer
+
+    root = typer.main.get_command(app)
+    paths = list(_command_paths(root))
+    assert ("artifact", "export") in paths and ("dag", "run") in paths
+    for path in paths:
+        res = runner.invoke(app, [*path, "--help"])
+        assert res.exit_code == 0, (path, res.output, res.exception)
+        assert "Usage" in res.output, path
