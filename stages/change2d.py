@@ -95,6 +95,19 @@ class Change2dStageParams:
     """Point prompts: smallest kept mask, as a fraction of H W."""
     point_refinements: int = 2
     """Point prompts: background points added where a candidate merged unchanged pixels."""
+    min_pre_seen: float | None = 0.9
+    """Drop a mask unless at least this fraction of its pixels, placed on the pre-change model's
+    surface (rendered depth), lies in the view of some pre-change capture: a place the pre-change
+    session never looked at shows no change one can tell, only the model's extrapolation
+    (`gscd.change.seen_before`; false masks on walls out of the pre views: 0.27-0.81, every
+    true mask of five scenes 1.0). None = keep all (authors)."""
+    max_pre_agreement: float | None = 0.5
+    """Drop a mask whose capture colours agree with the nearest pre-change captures (at the
+    rendered surface) better than this fraction of how they agree with the render: the content
+    was there before and only the model renders it wrong (a floor stripe: 0.17; true masks of five
+    scenes 0.84-1.12). None = keep all (authors)."""
+    pre_views: int = 3
+    """Pre-change captures compared per mask: the nearest by camera centre that see 90 % of it."""
 
 
 def _check(p: Change2dStageParams) -> None:
@@ -134,19 +147,26 @@ def _check(p: Change2dStageParams) -> None:
         raise InputError(f"change2d.point_inside_change: expected in (0, 1], got {p.point_inside_change}")
     if p.box_expand < 0:
         raise InputError(f"change2d.box_expand: expected >= 0, got {p.box_expand}")
+    if p.min_pre_seen is not None and not 0 < p.min_pre_seen <= 1:
+        raise InputError(f"change2d.min_pre_seen: expected in (0, 1] or None, got {p.min_pre_seen}")
+    if p.max_pre_agreement is not None and not p.max_pre_agreement > 0:
+        raise InputError(f"change2d.max_pre_agreement: expected > 0 or None, got {p.max_pre_agreement}")
+    if p.pre_views < 1:
+        raise InputError(f"change2d.pre_views: expected >= 1, got {p.pre_views}")
 
 
 @stage(
     name="change2d",
-    version="12",
+    version="13",
     params=Change2dStageParams,
-    inputs={"rgb": "render_post.rgb", "post_images": "ingest.post_images", "cameras": "localize.cameras"},
+    inputs={"rgb": "render_post.rgb", "depth": "render_post.depth", "post_images": "ingest.post_images",
+            "cameras": "localize.cameras", "pre_images": "ingest.pre_images", "pre_cameras": "sfm.cameras"},
     outputs={"similarity": "array", "valid": "array", "change_mask": "array", "move_out": "array",
              "move_in": "array", "masks": "table", "boxes": "table", "stats": "json",
              "render_embeddings": "array", "capture_embeddings": "array"},
     env=("torch_threads",),
 )
-def change2d(ctx: Ctx, params: Change2dStageParams, rgb, post_images, cameras) -> dict:
+def change2d(ctx: Ctx, params: Change2dStageParams, rgb, depth, post_images, cameras, pre_images, pre_cameras) -> dict:
     import pyarrow as pa
 
     from gscd.cameras import CameraSet
@@ -168,6 +188,8 @@ def change2d(ctx: Ctx, params: Change2dStageParams, rgb, post_images, cameras) -
     except (ValueError, FileNotFoundError) as e:
         raise InputError(f"change2d.matcher: {e}") from None
     lp = library_params(params, Change2dParams)
+    pre_check = PreCaptureCheck(params, pre_images, pre_cameras) if (
+        params.min_pre_seen is not None or params.max_pre_agreement is not None) else None
 
     sims, valids, changes, outs, ins, emb_r, emb_c = [], [], [], [], [], [], []
     mrows = {k: [] for k in ("index", "view", "frame", "name", "kind", "score", "box_index", "x1", "y1", "x2", "y2", "area")}
@@ -180,6 +202,8 @@ def change2d(ctx: Ctx, params: Change2dStageParams, rgb, post_images, cameras) -
         if render.shape != capture.shape:
             raise InputError(f"view {cams.names[f]}: render {render.shape} and capture {capture.shape} differ in size")
         r = detect_changes(render, capture, seg, matcher, lp)
+        if pre_check is not None:
+            r = pre_check.filter(r, render, capture, np.asarray(depth[v]), cams.K[f], cams.w2c[f])
         sims.append(r.similarity)
         emb_r.append(r.render_embedding.astype(np.float16))
         emb_c.append(r.capture_embedding.astype(np.float16))
@@ -207,11 +231,15 @@ def change2d(ctx: Ctx, params: Change2dStageParams, rgb, post_images, cameras) -
         stats.append({"view": v, "frame": f, "name": cams.names[f], "homography": r.homography.tolist(),
                       **{k: r.stats[k] for k in ("homography_inliers", "otsu_threshold", "n_boxes", "n_move_out", "n_move_in",
                                              "dropped_color_out", "dropped_color_in", "dropped_surround_out",
-                                             "dropped_surround_in")}})
+                                             "dropped_surround_in")},
+                      **{k: r.stats.get(k, 0) for k in ("dropped_unseen_out", "dropped_unseen_in",
+                                                        "dropped_seen_before_out", "dropped_seen_before_in")}})
         ctx.log(f"{cams.names[f]}: {len(r.boxes)} boxes, {len(r.points)} points, {len(r.move_out_masks)} move-out, "
                 f"{len(r.move_in_masks)} move-in ({r.stats['dropped_color_out']} + {r.stats['dropped_color_in']} "
                 f"dropped as colour-unchanged, {r.stats['dropped_surround_out']} + {r.stats['dropped_surround_in']} "
-                "for changed surroundings)")
+                f"for changed surroundings, {r.stats.get('dropped_unseen_out', 0)} + {r.stats.get('dropped_unseen_in', 0)} "
+                f"unseen by the pre-change captures, {r.stats.get('dropped_seen_before_out', 0)} + "
+                f"{r.stats.get('dropped_seen_before_in', 0)} as they show it)")
     H, W = rgb.shape[1:3]
     empty = np.zeros((0, H, W), np.uint8)
     meta = {"gscd.schema": "gscd.change2d_masks", "gscd.schema_version": "1"}
@@ -228,6 +256,59 @@ def change2d(ctx: Ctx, params: Change2dStageParams, rgb, post_images, cameras) -
                           metadata={"gscd.schema": "gscd.change2d_boxes", "gscd.schema_version": "1"}),
         "stats": {"views": stats},
     }
+
+
+class PreCaptureCheck:
+    """`change2d.min_pre_seen` / `max_pre_agreement`: drop masks whose content the pre-change
+    captures show unchanged, or never saw (`gscd.change.seen_before`)."""
+
+    def __init__(self, params: Change2dStageParams, pre_images, pre_cameras) -> None:
+        from gscd.cameras import CameraSet
+
+        cams = CameraSet.from_table(pre_cameras)
+        self.posed = np.flatnonzero(cams.has_pose)
+        if not len(self.posed):
+            raise InputError("sfm.cameras: no posed pre-change camera (change2d.min_pre_seen / max_pre_agreement need them)")
+        if pre_images.shape[0] != len(cams):
+            raise InputError(f"ingest.pre_images has {pre_images.shape[0]} frames, sfm.cameras {len(cams)} rows")
+        self.Ks, self.w2cs = cams.K[self.posed], cams.w2c[self.posed]
+        self.size = (int(pre_images.shape[2]), int(pre_images.shape[1]))
+        self.images, self.params, self._blurred = pre_images, params, {}
+
+    def _pre_blurred(self, j: int) -> np.ndarray:
+        from gscd.change.change2d import blur
+
+        if j not in self._blurred:
+            self._blurred[j] = blur(np.asarray(self.images[self.posed[j]]), self.params.blur_frac).astype(np.float32)
+        return self._blurred[j]
+
+    def filter(self, r, render, capture, depth, K, w2c):
+        """``r`` (a `ChangeResult`) without the masks that fail the tests; counts in ``r.stats``."""
+        import dataclasses
+
+        from gscd.change.change2d import blur, match_exposure
+        from gscd.change.seen_before import seen_before
+
+        p = self.params
+        render_b = blur(render, p.blur_frac)
+        capture_b = match_exposure(blur(capture, p.blur_frac), render_b, np.ones(render.shape[:2], bool))
+        out, stats = {}, dict(r.stats)
+        for kind in ("move_out", "move_in"):
+            masks = getattr(r, f"{kind}_masks")
+            keep = np.ones(len(masks), bool)
+            for i, m in enumerate(masks):
+                sb = seen_before(m, capture_b, render_b, depth, K, w2c, self.Ks, self.w2cs, self.size,
+                                 self._pre_blurred, n_views=p.pre_views)
+                if p.min_pre_seen is not None and sb.seen_fraction < p.min_pre_seen:
+                    keep[i] = False
+                    stats[f"dropped_unseen_{kind[5:]}"] = stats.get(f"dropped_unseen_{kind[5:]}", 0) + 1
+                elif p.max_pre_agreement is not None and sb.agreement_ratio < p.max_pre_agreement:
+                    keep[i] = False
+                    stats[f"dropped_seen_before_{kind[5:]}"] = stats.get(f"dropped_seen_before_{kind[5:]}", 0) + 1
+            for f in ("masks", "scores", "box"):
+                out[f"{kind}_{f}"] = getattr(r, f"{kind}_{f}")[keep]
+        stats["n_move_out"], stats["n_move_in"] = len(out["move_out_masks"]), len(out["move_in_masks"])
+        return dataclasses.replace(r, **out, stats=stats)
 
 
 def _type(col: str):
