@@ -61,8 +61,8 @@ class RefineStageParams:
     """After the joint descent, try turns of each moved object about the support's normal (the
     dominant plane of the SfM points, as in `pair`) within +- this many degrees, cameras fixed,
     and keep the lowest loss (0: off). Why: a can turned about its own axis is fixed only by
-    its texture; the loss is flat there to 1e-4 over a degree and the descent's decaying steps
-    move it ~0.2 deg in all (mix seed 7's can: the loss is lowest 0.5-1 deg from where the
+    its texture; the loss changes there by under 0.1 % over a degree and the descent's decaying
+    steps move it ~0.2 deg in all (mix seed 7's can: the loss is lowest 0.5-1 deg from where the
     descent leaves it, the truth 1.4 deg)."""
     turn_scan_step_deg: float = 0.25
     """Step of that scan (a parabola through the best step and its neighbours refines it)."""

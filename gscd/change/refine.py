@@ -104,8 +104,8 @@ def turn_scan(loss_fn, span_deg: float, step_deg: float) -> tuple[float, float]:
     landscape leaves the pose as it was.
 
     Why a scan: an object standing on a support turns about its normal where only its texture
-    fixes the pose (a can about its axis); the photometric loss there is flat to 1e-4 over a
-    degree, and Adam's steps of ~lr per epoch move it ~0.2 deg in the whole descent."""
+    fixes the pose (a can about its axis); the photometric loss there changes by under 0.1 % over
+    a degree, and Adam's steps of ~lr per epoch move it ~0.2 deg in the whole descent."""
     assert span_deg > 0 and step_deg > 0
     n = int(np.floor(span_deg / step_deg + 1e-9))
     offs = step_deg * np.arange(-n, n + 1)
@@ -336,7 +336,6 @@ def refine_cameras(
     loss_masks: np.ndarray | None = None,
     params: RefineParams = RefineParams(),
     progress=None,
-    up: np.ndarray | None = None,
 ) -> RefineResult:
     """Camera-only refinement (e.g. the evaluation views against the moved model ``g``).
 
