@@ -57,13 +57,15 @@ class RefineStageParams:
     """Renderer backend (gscd.splat.render.rasterize)."""
     seed: int = 0
     """Seed of the per-epoch view order."""
-    turn_scan_deg: float = 2.0
+    turn_scan_deg: float = 0.0
     """After the joint descent, try turns of each moved object about the support's normal (the
     dominant plane of the SfM points, as in `pair`) within +- this many degrees, cameras fixed,
-    and keep the lowest loss (0: off). Why: a can turned about its own axis is fixed only by
-    its texture; the loss changes there by under 0.1 % over a degree and the descent's decaying
-    steps move it ~0.2 deg in all (mix seed 7's can: the loss is lowest 0.5-1 deg from where the
-    descent leaves it, the truth 1.4 deg)."""
+    and keep the lowest loss (0: off). Why one might: a can turned about its own axis is fixed
+    only by its texture; the loss changes there by under 0.1 % over a degree and the descent's
+    decaying steps move it ~0.2 deg in all. Measured at 2 (session 18) and left off: the loss's
+    lowest turn is not the true one at 320x240. Of thirteen scenes' worst moved objects, four got
+    closer (held-out mix seed 7 1.41 -> 0.92 deg, mix seed 4 0.61 -> 0.10) and nine farther
+    (swap seed 4 0.58 -> 1.55, swap seed 3 0.36 -> 0.74; summed 6.17 -> 6.99 deg)."""
     turn_scan_step_deg: float = 0.25
     """Step of that scan (a parabola through the best step and its neighbours refines it)."""
 
