@@ -65,3 +65,34 @@ def test_a_place_no_pre_change_capture_saw_is_unseen():
     assert sb.seen_fraction == 0.0 and np.isnan(sb.agreement_ratio) and sb.views == []
     half = _check(MASK, capture, render, [(4 / 3, 0.0)])  # it sees x >= 0, the mask x in +-0.32
     assert 0.3 < half.seen_fraction < 0.7 and np.isnan(half.agreement_ratio)
+
+
+def test_the_stage_check_drops_the_mask_the_old_photos_show_and_names_bad_inputs():
+    import pytest
+
+    from gscd.cameras import CameraSet
+    from gscd.change.change2d import ChangeResult
+    from gscd.engine import InputError
+    from stages.change2d import Change2dStageParams, PreCaptureCheck
+
+    n = len(PRE)
+    cams = CameraSet([f"p{i}.png" for i in range(n)], [W] * n, [H] * n, np.repeat(K[None], n, 0),
+                     np.stack([_w2c(*c) for c in PRE]), [True] * n)
+    pre_images = np.stack([_image(*c).astype(np.uint8) for c in PRE])
+    check = PreCaptureCheck(Change2dStageParams(), pre_images, cams.to_table())
+    capture = _image(0.0).astype(np.uint8)
+    render = capture.copy()
+    render[MASK] = 90  # the model smears the texture there: not a change
+    new = np.zeros((H, W), bool)
+    new[5:15, 5:20] = True
+    capture[new] = (200, 30, 30)  # and something new stands here
+    r = ChangeResult(np.ones((H, W), np.float32), np.ones((H, W), bool), MASK | new, np.eye(3), np.zeros((0, 4)),
+                     np.zeros((0, H, W), bool), np.zeros(0, np.float32), np.zeros(0, np.int64),
+                     np.stack([MASK, new]), np.array([0.99, 0.98], np.float32), np.array([0, 1]),
+                     stats={"n_move_out": 0, "n_move_in": 2})
+    out = check.filter(r, render, capture, np.full((H, W), Z), K, _w2c(0.0))
+    assert len(out.move_in_masks) == 1 and np.array_equal(out.move_in_masks[0], new)
+    assert out.move_in_box.tolist() == [1] and out.stats["dropped_seen_before_in"] == 1
+    assert out.stats["n_move_in"] == 1
+    with pytest.raises(InputError, match="ingest.pre_images has 3 frames, sfm.cameras 4 rows"):
+        PreCaptureCheck(Change2dStageParams(), pre_images[:3], cams.to_table())
