@@ -150,10 +150,14 @@ def read_output(store, key: str, name: str, kind: str) -> Any:
         g = zarr.open_group(zs, mode="r")
         return {k: ArrayView(g[k]) for k in sorted(g.array_keys())}
     if kind == "table":
+        import pyarrow as pa
         import pyarrow.parquet as pq
 
+        # Read the bytes first: pyarrow's reader threads on a Python (fsspec) file object left the
+        # process aborting at exit now and then ("terminate called without an active exception",
+        # rc 134, after `.to_pylist()`); from an in-memory buffer it does not (0 of 20 runs).
         with store.fs.open(rel, "rb") as f:
-            return pq.read_table(f)
+            return pq.read_table(pa.BufferReader(f.read()))
     if kind == "json":
         with store.fs.open(rel, "r") as f:
             return json.load(f)
