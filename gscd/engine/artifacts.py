@@ -153,9 +153,11 @@ def read_output(store, key: str, name: str, kind: str) -> Any:
         import pyarrow as pa
         import pyarrow.parquet as pq
 
-        # Read the bytes first: pyarrow's reader threads on a Python (fsspec) file object left the
+        # A local store reads by path: pyarrow reading through an fsspec file object left the
         # process aborting at exit now and then ("terminate called without an active exception",
-        # rc 134, after `.to_pylist()`); from an in-memory buffer it does not (0 of 20 runs).
+        # rc 134, after `.to_pylist()`), its bytes copied into a buffer too.
+        if store.local:
+            return pq.read_table(rel)
         with store.fs.open(rel, "rb") as f:
             return pq.read_table(pa.BufferReader(f.read()))
     if kind == "json":

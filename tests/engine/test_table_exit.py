@@ -19,7 +19,7 @@ assert len(rows) == 3, rows
 
 
 def test_reading_a_table_then_exiting_returns_zero(tmp_path):
-    # pyarrow reading a Python (fsspec) file object aborted at exit in about one run of four
+    # pyarrow reading through an fsspec file object aborted at exit in about one run of four
     # ("terminate called without an active exception", rc 134) after `.to_pylist()`.
     store = Store(str(tmp_path / "cache"))
     entry = tmp_path / "cache" / store.entry_path("k" * 32)
