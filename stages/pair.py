@@ -34,6 +34,7 @@ from typing import NamedTuple
 import numpy as np
 
 from gscd.engine import Ctx, InputError, stage
+from stages import support_up
 
 
 @dataclass
@@ -191,9 +192,7 @@ def pair(ctx: Ctx, params: PairStageParams, objects, grids, gaussians, move_in_g
         if len(post_images) != len(cams):
             raise InputError(f"ingest.post_images has {len(post_images)} frames, localize.cameras {len(cams)} rows")
         per_view = masks_per_view(move_in, masks, "move_in", len(det))
-        pre = CameraSet.from_table(pre_cameras)
-        xyz = np.stack([points.column(c).to_numpy() for c in "xyz"], 1).astype(np.float64)
-        up = pg.support_normal(xyz, pg.up_axis(pre.w2c[pre.has_pose]))
+        up = support_up(pre_cameras, points)
         scene = PairScene(model, cams, det, post_images, params.backend)
 
         surfaces: dict[int, tuple] = {}

@@ -16,7 +16,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from gscd.engine import Ctx, InputError, stage
-from stages import library_params
+from stages import library_params, support_up
 
 
 @dataclass
@@ -188,11 +188,7 @@ def refine(ctx: Ctx, params: RefineStageParams, model, grids, gaussians, objects
         ctx.log(f"warning: detection views {np.flatnonzero(used < 0.05).tolist()} have < 5 % of pixels in the loss")
     up = None
     if moved and params.turn_scan_deg > 0:
-        from gscd.change.pairing import support_normal, up_axis
-
-        pre = CameraSet.from_table(pre_cameras)
-        xyz = np.stack([points.column(c).to_numpy() for c in "xyz"], 1).astype(np.float64)
-        up = support_normal(xyz, up_axis(pre.w2c[pre.has_pose]))
+        up = support_up(pre_cameras, points)
     res = refine_poses(g, [masks[i] for i in moved], np.stack([dT0[i] for i in moved]) if moved else np.zeros((0, 4, 4)),
                        dcams.w2c, dcams.K, images, keep_px, lib, progress=ctx.progress, up=up)
     if res.turns_deg is not None:

@@ -22,7 +22,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from gscd.engine import Ctx, InputError, stage
-from stages import library_params
+from stages import library_params, support_up
 
 
 @dataclass
@@ -335,10 +335,7 @@ def segment3d(ctx: Ctx, params: Segment3dStageParams, objects, templates, move_i
         lo, hi = scene_box(points, params.scene_box_percentile)
         up = None
         if params.inserted_footprint_margin is not None:
-            from gscd.change.pairing import support_normal, up_axis
-
-            xyz = np.stack([points.column(c).to_numpy() for c in "xyz"], 1).astype(np.float64)
-            up = support_normal(xyz, up_axis(pre.w2c[posed]))
+            up = support_up(pre_cameras, points)
         for k in new:
             g = objs[k].move_in_group
             if f"g{g}.views" not in move_in_groups:
