@@ -286,18 +286,20 @@ class PreCaptureCheck:
         """``r`` (a `ChangeResult`) without the masks that fail the tests; counts in ``r.stats``."""
         import dataclasses
 
+        from gscd.cameras import backproject_depth
         from gscd.change.change2d import blur, match_exposure
         from gscd.change.seen_before import seen_before
 
         p = self.params
         render_b = blur(render, p.blur_frac)
         capture_b = match_exposure(blur(capture, p.blur_frac), render_b, np.ones(render.shape[:2], bool))
+        surface = backproject_depth(np.asarray(depth, np.float64), K, w2c)
         out, stats = {}, dict(r.stats)
         for kind in ("move_out", "move_in"):
             masks = getattr(r, f"{kind}_masks")
             keep = np.ones(len(masks), bool)
             for i, m in enumerate(masks):
-                sb = seen_before(m, capture_b, render_b, depth, K, w2c, self.Ks, self.w2cs, self.size,
+                sb = seen_before(m, capture_b, render_b, surface, w2c, self.Ks, self.w2cs, self.size,
                                  self._pre_blurred, n_views=p.pre_views)
                 if p.min_pre_seen is not None and sb.seen_fraction < p.min_pre_seen:
                     keep[i] = False

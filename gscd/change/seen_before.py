@@ -22,7 +22,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from gscd.cameras import backproject_depth, camera_center, project
+from gscd.cameras import camera_center, project
 
 
 @dataclass
@@ -58,8 +58,7 @@ def seen_before(
     mask: np.ndarray,
     capture_b: np.ndarray,
     render_b: np.ndarray,
-    depth: np.ndarray,
-    K: np.ndarray,
+    surface: np.ndarray,
     w2c: np.ndarray,
     pre_Ks: np.ndarray,
     pre_w2cs: np.ndarray,
@@ -74,8 +73,9 @@ def seen_before(
         mask: (H, W) bool, in the post view's pixel frame.
         capture_b, render_b: (H, W, 3) blurred capture (exposure-matched to the render) and
             blurred render of that view, any real dtype.
-        depth: (H, W) the pre-change model's rendered z-depth at that view.
-        K, w2c: (3, 3), (4, 4) that view's camera.
+        surface: (H, W, 3) world points of the pre-change model's rendered depth at that view
+            (`gscd.cameras.backproject_depth`; computed once per view, shared by its masks).
+        w2c: (4, 4) that view's camera.
         pre_Ks, pre_w2cs: (N, 3, 3), (N, 4, 4) the posed pre-change cameras.
         pre_size: (W, H) of the pre-change captures.
         pre_image_b: callable ``j -> (H_j, W_j, 3) float32`` blurred pre-change capture j (called
@@ -83,12 +83,12 @@ def seen_before(
         n_views: compare with this many captures, the nearest by camera centre among those that
             see at least ``min_view_fraction`` of the mask's points.
     """
-    assert mask.ndim == 2 and mask.shape == depth.shape == capture_b.shape[:2] == render_b.shape[:2]
+    assert mask.ndim == 2 and mask.shape == surface.shape[:2] == capture_b.shape[:2] == render_b.shape[:2]
     assert n_views >= 1 and 0 < min_view_fraction <= 1
     ys, xs = np.nonzero(mask)
     if not len(xs):
         return SeenBefore(0.0, float("nan"), [])
-    X = backproject_depth(np.asarray(depth, np.float64), K, w2c)[ys, xs]
+    X = np.asarray(surface, np.float64)[ys, xs]
     C = np.asarray(capture_b, np.float32)[ys, xs]
     e_render = float(np.abs(C - np.asarray(render_b, np.float32)[ys, xs]).mean())
     dist = np.linalg.norm(camera_center(pre_w2cs) - camera_center(w2c), axis=1)

@@ -2,7 +2,7 @@
 
 import numpy as np
 
-from gscd.cameras import make_K
+from gscd.cameras import backproject_depth, make_K
 from gscd.change.change2d import blur
 from gscd.change.seen_before import seen_before
 
@@ -29,7 +29,8 @@ def _image(cx: float, cy: float = 0.0) -> np.ndarray:
 def _check(mask, capture, render, pre_centres, **kw):
     pre_w2cs = np.stack([_w2c(*c) for c in pre_centres])
     pre = [blur(_image(*c).astype(np.uint8)).astype(np.float32) for c in pre_centres]
-    return seen_before(mask, blur(capture.astype(np.uint8)), blur(render.astype(np.uint8)), np.full((H, W), Z), K,
+    surface = backproject_depth(np.full((H, W), Z), K, _w2c(0.0))
+    return seen_before(mask, blur(capture.astype(np.uint8)), blur(render.astype(np.uint8)), surface,
                        _w2c(0.0), np.repeat(K[None], len(pre), 0), pre_w2cs, (W, H), lambda j: pre[j], **kw)
 
 
