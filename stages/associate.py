@@ -1,4 +1,10 @@
-"""Stage `associate`: object templates from move-out masks, move-in groups (method step 5)."""
+"""Stage `associate`: object templates from move-out masks, move-in groups (method step 5).
+
+Outputs: ``templates`` (`gscd.change.associate.templates_to_arrays`, keys ``t<k>.*``: the kept
+templates, then the candidates the view rule dropped, each flagged by a ``t<k>.candidate``
+key), ``move_in_groups`` (keys ``g<k>.*``), ``observations`` (one row per mask of each template,
+candidate and group), ``stats``.
+"""
 
 from __future__ import annotations
 
@@ -23,6 +29,13 @@ class AssociateParams:
     """Embedding cosine similarity a geometric match must exceed (also groups move-in masks)."""
     min_view_fraction: float = 0.25
     """Templates seen in this fraction of detection views or fewer are dropped."""
+    candidates: bool = True
+    """Templates the view rule (``min_view_fraction``) drops are passed on as candidates:
+    segment3d gives them a grid and `pair` keeps one only where it explains an inserted object's
+    move-in group (silhouettes and appearance, as a removed object's); the others are left out.
+    Why: where two objects traded places, one's old place is now covered by the other, and its
+    move-out shows in one view of four (held-out swap seed 6's small box: dropped, and its new
+    place was reported inserted). False: dropped templates go (authors)."""
     hidden_fraction: float | None = 0.8
     """A view where this fraction of a template's cloud falls inside its move-in masks does not
     count in that fraction's views: a new object hides whether the old one left (mix seed 2: a
@@ -155,7 +168,7 @@ def geometric_groups(obs_in, ins, render_depth, render_alpha, cams, params: Asso
 
 @stage(
     name="associate",
-    version="9",
+    version="10",
     params=AssociateParams,
     inputs={
         "move_out": "change2d.move_out",
@@ -240,21 +253,25 @@ def associate(ctx: Ctx, params: AssociateParams, move_out, move_in, masks, rende
         obs_in.append(row)
 
     kept, every = associate_move_out(obs_out, lib, [(ins[v], cams.K[v], cams.w2c[v]) for v in range(n)])
-    dropped_views = [t.views for t in every if not any(t is k for k in kept)]
+    dropped = [t for t in every if not any(t is k for k in kept)]
+    dropped_views = [t.views for t in dropped]
+    candidates = dropped if params.candidates else []
     n_foreign = 0
     if params.foreign_depth_tolerance is not None:
         from gscd.change.foreign_points import drop_foreign_points
 
         depths = [covered_depth(render_depth[v], render_alpha[v], params.min_alpha) for v in range(n)]
         carved = []
-        for t in kept:
+        for t in kept + candidates:
             t2, k = drop_foreign_points(t, obs_out, depths, params.foreign_depth_tolerance)
             if k:
                 ctx.log(f"template seen in views {t.views}: {k} cloud points another of its views shows in a "
                         f"different move-out mask dropped")
             n_foreign += k
             carved.append(t2)
-        kept = carved
+        kept, candidates = carved[:len(kept)], carved[len(kept):]
+    for t in candidates:
+        ctx.log(f"template seen in views {t.views} only: a candidate (pair keeps it if it explains a move-in group)")
     for t in kept:
         if len(t.views) <= params.min_view_fraction * n:
             ctx.log(f"template seen in views {t.views} only kept: move-in masks cover its place in the others")
@@ -267,22 +284,25 @@ def associate(ctx: Ctx, params: AssociateParams, move_out, move_in, masks, rende
     else:
         groups = associate_move_in(obs_in, lib)
     rows = {"kind": [], "index": [], "view": [], "mask_index": [], "n_points": [], "n_features": []}
-    for kind, ts in (("template", kept), ("move_in", groups)):
+    for kind, ts, first in (("template", kept, 0), ("candidate", candidates, len(kept)), ("move_in", groups, 0)):
         for k, t in enumerate(ts):
             for o in t.observations:
                 rows["kind"].append(kind)
-                rows["index"].append(k)
+                rows["index"].append(first + k)
                 rows["view"].append(o.view)
                 rows["mask_index"].append(o.mask_index)
                 rows["n_points"].append(0 if o.cloud is None else len(o.cloud))
                 rows["n_features"].append(len(o.keypoints))
-    ctx.log(f"{len(kept)} templates kept of {len(every)}, {len(groups)} move-in groups "
-            f"({n_geometric} by geometry) over {n} views")
+    ctx.log(f"{len(kept)} templates kept of {len(every)} ({len(candidates)} candidates), {len(groups)} move-in "
+            f"groups ({n_geometric} by geometry) over {n} views")
     stats = {"n_views": n, "templates_before_filter": len(every), "templates": len(kept),
-             "dropped_views": dropped_views, "foreign_points_dropped": n_foreign, "move_in_groups": len(groups),
-             "geometric_groups": n_geometric}
+             "candidates": len(candidates), "dropped_views": dropped_views, "foreign_points_dropped": n_foreign,
+             "move_in_groups": len(groups), "geometric_groups": n_geometric}
+    arrays = templates_to_arrays(kept + candidates, "t")
+    for k in range(len(kept), len(kept) + len(candidates)):
+        arrays[f"t{k}.candidate"] = np.ones(1, np.uint8)
     return {
-        "templates": templates_to_arrays(kept, "t"),
+        "templates": arrays,
         "move_in_groups": templates_to_arrays(groups, "g"),
         "observations": pa.table(rows, metadata={"gscd.schema": "gscd.observations"}),
         "stats": stats,

@@ -1,4 +1,9 @@
-"""Stage `classify`: moved / removed / inserted objects and initial pose changes (steps 6, 8)."""
+"""Stage `classify`: moved / removed / inserted objects and initial pose changes (steps 6, 8).
+
+The candidate templates of `associate` (flagged ``t<k>.candidate``) are not classified: each
+becomes a ``candidate`` row after the others, which segment3d segments as a removed object's
+and `pair` keeps only where it explains an inserted object's group.
+"""
 
 from __future__ import annotations
 
@@ -53,7 +58,7 @@ def learned_matcher(name: str):
 
 @stage(
     name="classify",
-    version="4",
+    version="5",
     params=ClassifyStageParams,
     inputs={"templates": "associate.templates", "move_in_groups": "associate.move_in_groups",
             "post_cameras": "localize.cameras", "move_in": "change2d.move_in", "masks": "change2d.masks"},
@@ -64,7 +69,7 @@ def classify(ctx: Ctx, params: ClassifyStageParams, templates, move_in_groups, p
     import pyarrow as pa
 
     from gscd.change.associate import templates_from_arrays
-    from gscd.change.classify import ClassifyParams, classify_changes, objects_table
+    from gscd.change.classify import ChangedObject, ClassifyParams, classify_changes, objects_table
     from stages.associate import detection_cameras, masks_per_view
 
     if params.min_inliers < 4:
@@ -83,6 +88,11 @@ def classify(ctx: Ctx, params: ClassifyStageParams, templates, move_in_groups, p
         gs = templates_from_arrays(move_in_groups, "g")
     except ValueError as e:
         raise InputError(str(e)) from None
+    keys = set(templates.keys())
+    is_candidate = [f"t{k}.candidate" in keys for k in range(len(ts))]
+    n_kept = is_candidate.index(True) if any(is_candidate) else len(ts)
+    if any(is_candidate[n_kept:]) and not all(is_candidate[n_kept:]):
+        raise InputError("associate.templates: candidate templates (t<k>.candidate) must follow the kept ones")
     if params.max_false_alarms is not None and params.max_false_alarms <= 0:
         raise InputError(f"classify.max_false_alarms: {params.max_false_alarms} must be > 0 or None")
     if params.min_silhouette_iou is not None and not 0 <= params.min_silhouette_iou <= 1:
@@ -90,8 +100,9 @@ def classify(ctx: Ctx, params: ClassifyStageParams, templates, move_in_groups, p
     lib = library_params(params, ClassifyParams)
     per_view = masks_per_view(move_in, masks, "move_in", n)
     in_masks = {(v, j): m for v, stack in enumerate(per_view) for j, m in enumerate(stack)}
-    objects, pairs = classify_changes(ts, gs, cams.K, cams.w2c, size, lib, learned_matcher(params.matcher), n,
-                                      in_masks)
+    objects, pairs = classify_changes(ts[:n_kept], gs, cams.K, cams.w2c, size, lib, learned_matcher(params.matcher),
+                                      n, in_masks)
+    objects += [ChangedObject("candidate", np.eye(4), 0, ts[k].views, k, -1, -1) for k in range(n_kept, len(ts))]
     for o in objects:
         ctx.log(f"{o.cls}: template {o.template}, move-in group {o.move_in_group}, {o.inliers} inliers, views {o.views}")
     pnp = pa.table({
@@ -100,5 +111,5 @@ def classify(ctx: Ctx, params: ClassifyStageParams, templates, move_in_groups, p
         "inliers": [p.num_inliers for p in pairs], "success": [p.cam_from_old is not None for p in pairs],
         "silhouette_iou": pa.array([p.silhouette_iou for p in pairs], pa.float64()),
     })
-    counts = {c: sum(o.cls == c for o in objects) for c in ("moved", "removed", "inserted")}
+    counts = {c: sum(o.cls == c for o in objects) for c in ("moved", "removed", "inserted", "candidate")}
     return {"objects": objects_table(objects), "pnp": pnp, "stats": {"n_views": n, **counts}}

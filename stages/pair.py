@@ -20,6 +20,9 @@ objects (``unexplained_trade``): one that fits takes that group and pose.
 A moved object that neither cue supports at any pose and that took no other group is reported
 removed (``demote_unsupported``). Inserted objects segment3d gave no 3D mask that pair with
 nothing leave the table (``drop_maskless_inserted``).
+Classify's candidate rows (templates seen in too few views, `associate.candidates`) are tried on
+the inserted objects' groups as removed objects are; one that pairs becomes a moved object, the
+others leave the table (they are not objects, and with ``enabled = false`` none is kept).
 
 Outputs: ``objects`` (the `gscd.objects` schema of `classify.objects`, ids kept; a group a
 moved object gave up is a new inserted row, with the next free id), ``pairs`` (one
@@ -144,7 +147,7 @@ class _PoseCheck(NamedTuple):
 
 @stage(
     name="pair",
-    version="20",
+    version="21",
     params=PairStageParams,
     inputs={
         "objects": "classify.objects", "grids": "segment3d.grids", "gaussians": "segment3d.gaussians",
@@ -179,6 +182,7 @@ def pair(ctx: Ctx, params: PairStageParams, objects, grids, gaussians, move_in_g
         raise InputError(f"classify.objects: {e}") from None
     ids = [int(i) for i in objects.column("id").to_pylist()]
     removed = [k for k, o in enumerate(objs) if o.cls == "removed" and f"o{ids[k]}" in gaussians]
+    candidates = [k for k, o in enumerate(objs) if o.cls == "candidate" and f"o{ids[k]}" in gaussians]
     inserted = [k for k, o in enumerate(objs) if o.cls == "inserted"]
     moved = [k for k, o in enumerate(objs) if o.cls == "moved" and f"o{ids[k]}" in gaussians and o.move_in_group >= 0]
     results, checks = [], []
@@ -186,7 +190,7 @@ def pair(ctx: Ctx, params: PairStageParams, objects, grids, gaussians, move_in_g
     lib = pg.PairParams(params.min_silhouette_iou, params.max_appearance_ratio,
                         final_polish_below=params.final_polish_below,
                         align=pg.AlignParams(yaw_steps=params.yaw_steps))
-    if params.enabled and ((removed and inserted) or (params.check_moved and moved)):
+    if params.enabled and (((removed or candidates) and inserted) or (params.check_moved and moved)):
         cams = CameraSet.from_table(post_cameras)
         det = [k for k, s in enumerate(cams.split) if s == "det"]
         if len(post_images) != len(cams):
@@ -254,7 +258,7 @@ def pair(ctx: Ctx, params: PairStageParams, objects, grids, gaussians, move_in_g
         # A badly explained moved object tries the inserted groups (its own group is its bad fit)
         # and, trading, the other badly explained moved objects' groups.
         takers = bad if params.unexplained_take_inserted else []
-        sources = [(kr, targets) for kr in removed]
+        sources = [(kr, targets) for kr in removed + candidates]
         sources += [(km, inserted + ([b for b in bad if b != km] if params.unexplained_trade else [])) for km in takers]
         sources = [(k, tried) for k, tried in sources if tried]
         for kr, tried in ctx.progress(sources, total=len(sources), desc="pair"):
@@ -314,6 +318,12 @@ def pair(ctx: Ctx, params: PairStageParams, objects, grids, gaussians, move_in_g
                 extra.append(ChangedObject("inserted", np.eye(4), 0,
                                            [int(v) for v in move_in_groups[f"g{o.move_in_group}.views"]], -1,
                                            o.move_in_group, -1))
+    unpaired = [ids[k] for k, o in enumerate(objs) if o.cls == "candidate" and k not in took]
+    for k, o in enumerate(objs):
+        if o.cls == "candidate" and k not in took:
+            drop.add(k)
+    if unpaired:
+        ctx.log(f"candidate templates {unpaired} explain no move-in group: left out")
     maskless = []
     if params.enabled and params.drop_maskless_inserted:
         has_mask = {i for i, g in gr.items() if g.occupancy.any()}
@@ -352,7 +362,7 @@ def pair(ctx: Ctx, params: PairStageParams, objects, grids, gaussians, move_in_g
             "stats": {"enabled": params.enabled, "tried": len(results), "accepted": int(sum(r.accepted for r in results)),
                       "poses_replaced": int(sum(c.replaced for c in checks)), "demoted": len(demoted),
                       "groups_given_up": len(extra), "unsupported_moved": lost,
-                      "inserted_without_mask": maskless}}
+                      "inserted_without_mask": maskless, "candidates_left_out": unpaired}}
 
 
 def _one_view_center(points, mask, K, w2c):

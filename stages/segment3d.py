@@ -2,7 +2,8 @@
 
 Moved and removed objects: the template cloud is projected into every pre-change view and the
 box of its projection prompts the segmenter on the cached `embed_pre` embeddings; fused views
-vote a voxel grid (gscd.change.segment3d). Inserted objects: their move-in masks vote a grid
+vote a voxel grid (gscd.change.segment3d); classify's candidate rows (templates the view rule
+dropped) too, for `pair` to keep or leave out. Inserted objects: their move-in masks vote a grid
 over the scene box in the post-change detection views, cut where it lies behind the scene as
 it is without the moved and removed objects (their Gaussians left out of the depth render),
 where a detection view's stereo depth of its capture sees through it (gscd.change.stereo), and
@@ -12,7 +13,8 @@ Outputs: ``grids`` arrays ``o<id>.grid`` (Nx, Ny, Nz) uint8 occupancy and ``o<id
 float64 box corners (node 0 / node N-1; pre-change frame for moved/removed, post-change frame
 for inserted); ``gaussians`` arrays ``o<id>`` (G,) int64 indices into `train.model` of the
 Gaussians inside the object's mask (moved / removed only); ``object_table``; ``views`` (per
-object and pre view, the check figures); ``objects`` dir with ``object_<id>_<class>.ply``.
+object and pre view, the check figures); ``objects`` dir with ``object_<id>_<class>.ply``
+(``object_<id>_candidate.ply`` for a candidate: an object only where pair keeps it).
 """
 
 from __future__ import annotations
@@ -209,7 +211,7 @@ def depth_without(model, drop: np.ndarray, cams, backend: str, depth_max_scale: 
 
 @stage(
     name="segment3d",
-    version="11",
+    version="12",
     params=Segment3dStageParams,
     inputs={
         "objects": "classify.objects", "templates": "associate.templates",
@@ -291,16 +293,23 @@ def segment3d(ctx: Ctx, params: Segment3dStageParams, objects, templates, move_i
     means = np.asarray(model["means"], np.float64)
     lib = library_params(params, Segment3DParams)
 
-    # Moved and removed objects: one segmenter call per pre view with all objects' boxes.
+    # Moved and removed objects: one segmenter call per pre view with all objects' boxes. Candidate
+    # templates (classify's 'candidate' rows) likewise, for pair to keep or leave out.
     old = [k for k, o in enumerate(objs) if o.cls in ("moved", "removed")]
-    clouds = []
-    for k in old:
-        key = f"t{objs[k].template}.cloud"
-        if key not in templates:
-            raise InputError(f"associate.templates: no {key} for {objs[k].cls} object {ids[k]}")
-        clouds.append(np.asarray(templates[key], np.float64))
+    candidates = [k for k, o in enumerate(objs) if o.cls == "candidate"]
+
+    def clouds_of(rows):
+        out = []
+        for k in rows:
+            key = f"t{objs[k].template}.cloud"
+            if key not in templates:
+                raise InputError(f"associate.templates: no {key} for {objs[k].cls} object {ids[k]}")
+            out.append(np.asarray(templates[key], np.float64))
+        return out
+
+    clouds = clouds_of(old)
     results: dict[int, object] = {}
-    if old:
+    if old or candidates:
         seg = load_segmenter(params)
 
         def segment_fn(v, boxes):
@@ -312,11 +321,15 @@ def segment3d(ctx: Ctx, params: Segment3dStageParams, objects, templates, move_i
         if params.vote_hidden_margin is not None:  # what hides an object in each pre view
             depths = depth_without(model, np.zeros(0, np.int64), pre.subset(posed), params.backend,
                                    params.depth_max_scale, model_scene_scale(pre_cameras))
-        res = segment_objects(clouds, pre.K[posed], pre.w2c[posed], sizes, segment_fn, lib, depths)
-        results.update(zip(old, res))
-    # The Gaussians inside each moved / removed object's grid (an inserted object's grid is in
-    # the post-change frame, where the model has no Gaussians of it).
-    inside = {k: gaussians_inside(results[k].grid, means) for k in old if results[k].grid is not None}
+        if old:
+            res = segment_objects(clouds, pre.K[posed], pre.w2c[posed], sizes, segment_fn, lib, depths)
+            results.update(zip(old, res))
+        if candidates:  # their own calls: the other objects' masks do not depend on them
+            res = segment_objects(clouds_of(candidates), pre.K[posed], pre.w2c[posed], sizes, segment_fn, lib, depths)
+            results.update(zip(candidates, res))
+    # The Gaussians inside each moved / removed / candidate object's grid (an inserted object's
+    # grid is in the post-change frame, where the model has no Gaussians of it).
+    inside = {k: gaussians_inside(results[k].grid, means) for k in old + candidates if results[k].grid is not None}
 
     # Inserted objects: vote over their move-in masks in the detection views.
     new = [k for k, o in enumerate(objs) if o.cls == "inserted"]
@@ -329,7 +342,8 @@ def segment3d(ctx: Ctx, params: Segment3dStageParams, objects, templates, move_i
         if params.inserted_depth_margin is not None:
             surface = render_depth
             if params.inserted_depth_without_old:
-                gone = np.concatenate(list(inside.values())) if inside else np.zeros(0, np.int64)
+                gone = [inside[k] for k in old if k in inside]  # candidates may be unchanged
+                gone = np.concatenate(gone) if gone else np.zeros(0, np.int64)
                 surface = depth_without(model, gone, det, params.backend, params.depth_max_scale,
                                         model_scene_scale(pre_cameras))
         lo, hi = scene_box(points, params.scene_box_percentile)

@@ -111,7 +111,8 @@ class ChangedObject:
     """One row of the object table."""
 
     cls: str
-    """'moved', 'removed' or 'inserted'."""
+    """'moved', 'removed' or 'inserted'; in classify's table also 'candidate' (a template the view
+    rule dropped, kept by `pair` only where it explains an inserted object's group)."""
     dT: np.ndarray
     """(4, 4) initial pose change, X_new = dT @ X_old (identity for removed / inserted)."""
     inliers: int

@@ -270,3 +270,50 @@ def test_few_inliers_in_a_small_mask_are_rejected_as_chance(n_keep):
     off = classify_changes(templates, groups, np.stack([K1] * 4), w2c, (H, W),
                            ClassifyParams(min_silhouette_iou=None, max_false_alarms=None), move_in_masks=masks)[0]
     assert off[0].cls == "moved"  # the authors' rule: 4 inliers suffice
+
+
+def _stage_inputs(flags):
+    """classify stage inputs for `scene()` with a third template (a copy of the removed one at
+    another place) flagged candidate as ``flags`` says (one bool per template)."""
+    import pyarrow as pa
+
+    from gscd.cameras import CameraSet
+
+    w2c, templates, groups, _ = scene()
+    rng = np.random.default_rng(3)
+    X = rng.uniform(-0.06, 0.06, (80, 3)) + [0.0, 0.3, 0.1]
+    templates = templates + [Template([features_obs(1, X, unit(rng, 80), w2c[1], rng)])]
+    arrays = templates_to_arrays(templates, "t")
+    for k, flag in enumerate(flags):
+        if flag:
+            arrays[f"t{k}.candidate"] = np.ones(1, np.uint8)
+    cams = CameraSet([f"rgb_new/frame_{i:05d}.png" for i in range(4)], [W] * 4, [H] * 4, [K1] * 4, list(w2c),
+                     [True] * 4, split=["det"] * 4)
+    masks = pa.table({"index": pa.array([], pa.int64()), "view": pa.array([], pa.int64()),
+                      "kind": pa.array([], pa.string())})
+    return dict(templates=arrays, move_in_groups=templates_to_arrays(groups, "g"), post_cameras=cams.to_table(),
+                move_in=np.zeros((0, H, W), np.uint8), masks=masks)
+
+
+class _Ctx:
+    def log(self, msg):
+        pass
+
+
+def test_classify_stage_passes_candidate_templates_on_unclassified(monkeypatch):
+    """A template associate flagged candidate (seen in too few views) gets no PnP: it becomes a
+    'candidate' row after the classified objects, for segment3d and pair."""
+    import stages.classify as sc
+    from gscd.change.classify import descriptor_matcher
+    from gscd.engine import InputError
+
+    monkeypatch.setattr(sc, "learned_matcher", lambda name: descriptor_matcher())
+    out = sc.classify(_Ctx(), sc.ClassifyStageParams(), **_stage_inputs([False, False, True]))
+    t = out["objects"].to_pydict()
+    assert t["class"] == ["moved", "removed", "inserted", "candidate"] and t["id"] == [0, 1, 2, 3]
+    assert t["template"][3] == 2 and t["views"][3] == [1] and t["move_in_group"][3] == -1
+    assert 2 not in out["pnp"].column("template").to_pylist() and out["stats"]["candidate"] == 1
+    plain = sc.classify(_Ctx(), sc.ClassifyStageParams(), **_stage_inputs([False, False, False]))
+    assert plain["objects"].column("class").to_pylist() == ["moved", "removed", "removed", "inserted"]
+    with pytest.raises(InputError, match="candidate"):
+        sc.classify(_Ctx(), sc.ClassifyStageParams(), **_stage_inputs([False, True, False]))

@@ -445,3 +445,26 @@ def test_pair_stage_reports_a_moved_object_no_cue_supports_as_removed(demote):
         assert t["class"] == ["removed"] and t["move_in_group"] == [-1] and out["stats"]["unsupported_moved"] == [0]
     else:
         assert t["class"] == ["moved"] and t["move_in_group"] == [0] and out["stats"]["unsupported_moved"] == []
+
+
+@pytest.mark.parametrize("same_object", [True, False])
+def test_pair_stage_keeps_a_candidate_template_only_where_it_explains_a_group(same_object):
+    # A candidate (a template seen in too few views) is tried as a removed object is: the box
+    # that moved becomes a moved object; another-coloured one is left out, and the inserted
+    # object stays. With pairing off no candidate is kept.
+    from stages.pair import PairStageParams, pair
+
+    inputs, dT_true = _inputs(same_object)
+    inputs["objects"] = objects_table([ChangedObject("candidate", np.eye(4), 0, [1], 0, -1, -1),
+                                       ChangedObject("inserted", np.eye(4), 0, [0, 1, 2], -1, 0, -1)])
+    out = pair(_Ctx(), PairStageParams(), **inputs)
+    t = out["objects"].to_pydict()
+    if same_object:
+        assert t["id"] == [0] and t["class"] == ["moved"] and t["move_in_group"] == [0]
+        e = _error(t["dT"][0], dT_true)
+        assert e.rotation_deg < 4.0 and e.center_displacement < 0.02, e
+        assert out["stats"]["candidates_left_out"] == []
+    else:
+        assert t["id"] == [1] and t["class"] == ["inserted"] and out["stats"]["candidates_left_out"] == [0]
+    off = pair(_Ctx(), PairStageParams(enabled=False), **inputs)["objects"].to_pydict()
+    assert off["class"] == ["inserted"] and off["id"] == [1]
