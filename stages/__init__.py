@@ -19,11 +19,11 @@ def library_params(stage_params, lib_cls):
 def support_up(pre_cameras, points):
     """(3,) the support surface's normal from `sfm.cameras` and `sfm.points` tables: the
     dominant plane of the points near the pre-change cameras' mean up direction
-    (`gscd.change.pairing.support_normal`)."""
+    (`gscd.change.support.support_normal`)."""
     import numpy as np
 
     from gscd.cameras import CameraSet
-    from gscd.change.pairing import support_normal, up_axis
+    from gscd.change.support import support_normal, up_axis
 
     pre = CameraSet.from_table(pre_cameras)
     xyz = np.stack([points.column(c).to_numpy() for c in "xyz"], 1).astype(np.float64)

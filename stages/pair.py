@@ -18,7 +18,8 @@ moved object explained badly at both poses offers its move-in group to the remov
 objects' groups (``unexplained_take_inserted``) and those of the other badly explained moved
 objects (``unexplained_trade``): one that fits takes that group and pose.
 A moved object that neither cue supports at any pose and that took no other group is reported
-removed (``demote_unsupported``). Inserted objects segment3d gave no 3D mask that pair with
+removed (``demote_unsupported``), unless its group with one view left out fits it
+(``leave_one_view_out``). Inserted objects segment3d gave no 3D mask that pair with
 nothing leave the table (``drop_maskless_inserted``).
 Classify's candidate rows (templates seen in too few views, `associate.candidates`) are tried on
 the inserted objects' groups as removed objects are; one that pairs becomes a moved object, the
@@ -100,6 +101,14 @@ class PairStageParams:
     6 inliers, on a group whose view-0 mask is the other box: F1 0.920, 0.975 with it). Both cues are
     asked so that a right pose under changed lighting (a poor appearance ratio, fitting
     silhouettes) stays. False: such an object stays moved at its PnP pose."""
+    leave_one_view_out: bool = True
+    """Before `demote_unsupported` reports a moved object removed, search its group again with each
+    view left out of the silhouettes and the start (`gscd.change.pairing.best_pose_leaving_views_out`,
+    groups of three or more views); a pose whose kept views' silhouettes fit and that explains the
+    captures (ratio <= `max_appearance_ratio`) keeps it moved there. Why: one view's mask in its
+    group can be another object in front of it (swap seed 2: box_1's group shares two views' masks
+    with box_2, one of them box_2 alone; with that view left out the search lands 0.13 deg /
+    0.8 mm from the truth at ratio 0.34). False: such objects are demoted."""
     restart_fitting_silhouettes: bool = True
     """When a pair's silhouettes fit (median IoU >= `min_silhouette_iou`) but its appearance does
     not, search again from the masks' centre with each view left out in turn (groups of three
@@ -147,7 +156,7 @@ class _PoseCheck(NamedTuple):
 
 @stage(
     name="pair",
-    version="21",
+    version="22",
     params=PairStageParams,
     inputs={
         "objects": "classify.objects", "grids": "segment3d.grids", "gaussians": "segment3d.gaussians",
@@ -301,13 +310,22 @@ def pair(ctx: Ctx, params: PairStageParams, objects, grids, gaussians, move_in_g
         if c.replaced and c.row not in demoted:
             o = objs[c.row]
             out[c.row] = ChangedObject("moved", c.dT, o.inliers, o.views, o.template, o.move_in_group, o.best_view)
-    lost = []  # moved objects whose pose neither cue supports, and that took no other group
+    lost, kept_by_views = [], []  # moved objects whose pose neither cue supports / that a subset of views does
     for c in checks:
         km = c.row
         if (params.demote_unsupported and min(c.appearance_pnp, c.appearance_fit) > params.max_appearance_ratio
                 and max(c.silhouette_pnp, c.silhouette_search) < params.min_silhouette_iou
                 and km not in took and km not in demoted):
             o = objs[km]
+            sc = scores(km, o.move_in_group) if params.leave_one_view_out else None
+            found = pg.best_pose_leaving_views_out(sc[0], sc[1], sc[2], up, lib) if sc is not None else None
+            if found is not None and found[2] <= params.max_appearance_ratio:
+                out[km] = ChangedObject("moved", found[0], o.inliers, o.views, o.template, o.move_in_group, o.best_view)
+                kept_by_views.append(ids[km])
+                left = int(np.asarray(move_in_groups[f"g{o.move_in_group}.views"])[found[3]])
+                ctx.log(f"moved {ids[km]}: with view {left} of its group left out, silhouette IoU {found[1]:.3f} "
+                        f"and appearance ratio {found[2]:.3f}: stays moved there")
+                continue
             out[km] = ChangedObject("removed", np.eye(4), 0, o.views, o.template, -1, -1)
             demoted.add(km)
             lost.append(ids[km])
@@ -361,7 +379,7 @@ def pair(ctx: Ctx, params: PairStageParams, objects, grids, gaussians, move_in_g
     return {"objects": table, "pairs": pairs, "pose_checks": pose_checks,
             "stats": {"enabled": params.enabled, "tried": len(results), "accepted": int(sum(r.accepted for r in results)),
                       "poses_replaced": int(sum(c.replaced for c in checks)), "demoted": len(demoted),
-                      "groups_given_up": len(extra), "unsupported_moved": lost,
+                      "groups_given_up": len(extra), "unsupported_moved": lost, "kept_by_views_left_out": kept_by_views,
                       "inserted_without_mask": maskless, "candidates_left_out": unpaired}}
 
 

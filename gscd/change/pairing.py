@@ -50,16 +50,6 @@ def rotation(axis: np.ndarray, angle: float) -> np.ndarray:
     return np.eye(3) + np.sin(angle) * Kx + (1 - np.cos(angle)) * Kx @ Kx
 
 
-def up_axis(w2c: np.ndarray) -> np.ndarray:
-    """(C, 4, 4) world-to-camera -> (3,) unit world "up": the mean of the cameras' -y axes."""
-    w2c = np.asarray(w2c, np.float64).reshape(-1, 4, 4)
-    up = -w2c[:, 1, :3].sum(0)  # row 1 of R is the camera y axis in world coordinates
-    n = np.linalg.norm(up)
-    if n < 1e-9:
-        raise ValueError("up_axis: the cameras' up directions cancel out")
-    return up / n
-
-
 def surface_points(occupancy: np.ndarray, bbox_min: np.ndarray, spacing: np.ndarray, max_points: int,
                    seed: int = 0) -> tuple[np.ndarray, int]:
     """(M, 3) world coordinates of occupied nodes with an empty 6-neighbour (the silhouette of a
@@ -352,6 +342,32 @@ def best_pose_restarted(points, target_center, other_centers, silhouette_score: 
     return dT, s, a
 
 
+def best_pose_leaving_views_out(points, silhouette_score: SilhouetteScore, appearance_score, up,
+                                params: PairParams):
+    """`best_pose` with each view left out in turn, of the silhouette score and of the start (the
+    other masks' ray centre; groups of three or more views). Returns (dT, silhouette IoU of the
+    views kept, appearance ratio, view index left out) of the lowest ratio among the searches
+    whose kept views' silhouettes fit (>= ``min_silhouette_iou``), or None.
+    Why: a group can hold, in one view, the mask of another object in front of this one (look-alike
+    objects that traded places); that view holds the median IoU under the threshold at the true
+    pose, and pulls the search towards the other object (swap seed 2's box_1: per-view IoU 0.00 /
+    0.40 / 0.85 at its true pose, ratio 0.34)."""
+    sc = silhouette_score
+    V = len(sc.masks)
+    best = None
+    for leave in range(V if V >= 3 else 0):
+        keep = [j for j in range(V) if j != leave]
+        try:
+            start = ray_center(sc.masks[keep], sc.Ks[keep], sc.w2cs[keep])
+        except ValueError:
+            continue
+        sub = SilhouetteScore(sc.points, sc.Ks[keep], sc.w2cs[keep], sc.masks[keep], [sc.radii[j] for j in keep])
+        dT, s, a = best_pose(points, start, sub, appearance_score, up, params)
+        if s >= params.min_silhouette_iou and (best is None or a < best[2]):
+            best = (dT, s, a, leave)
+    return best
+
+
 # Unit directions that are sums of two or three signed axes (12 + 8).
 _DIAGONALS = [np.array(v, np.float64) / np.linalg.norm(v) for v in itertools.product((-1, 0, 1), repeat=3)
               if sum(map(abs, v)) > 1]
@@ -394,34 +410,3 @@ def greedy_pairs(results: list[PairResult], params: PairParams) -> list[PairResu
             used_r.add(r.removed)
             used_i.add(r.inserted)
     return results
-
-
-def support_normal(points: np.ndarray, up_hint: np.ndarray, max_angle_deg: float = 30.0, iterations: int = 500,
-                   rel_tolerance: float = 0.01, seed: int = 0) -> np.ndarray:
-    """(3,) unit normal of the dominant plane of (N, 3) scene points among planes within
-    ``max_angle_deg`` of ``up_hint``, oriented along it: the surface objects are moved on.
-    RANSAC on 3-point samples; inlier distance ``rel_tolerance`` times the points' spread.
-    Falls back to ``up_hint`` (normalised) when fewer than 3 points or no plane qualifies."""
-    hint = np.asarray(up_hint, np.float64) / np.linalg.norm(up_hint)
-    X = np.asarray(points, np.float64).reshape(-1, 3)
-    if len(X) < 3:
-        return hint
-    tol = rel_tolerance * float(np.linalg.norm(X.std(0)))
-    cos_max = np.cos(np.radians(max_angle_deg))
-    rng = np.random.default_rng(seed)
-    best_n, best_count = None, 0
-    for _ in range(iterations):
-        s = X[rng.choice(len(X), 3, replace=False)]
-        n = np.cross(s[1] - s[0], s[2] - s[0])
-        norm = np.linalg.norm(n)
-        if norm < 1e-12:
-            continue
-        n /= norm
-        if n @ hint < 0:
-            n = -n
-        if n @ hint < cos_max:
-            continue
-        count = int((np.abs((X - s[0]) @ n) < tol).sum())
-        if count > best_count:
-            best_n, best_count = n, count
-    return hint if best_n is None else best_n

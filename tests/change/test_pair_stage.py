@@ -371,7 +371,8 @@ def test_pair_stage_searches_a_badly_placed_moved_object_from_its_masks(from_mas
     off[:3, :3] = rotation([0, 0, 1], np.radians(70.0))
     off[:3, 3] = [0.3, 0.0, 0.0]
     inputs["objects"] = objects_table([ChangedObject("moved", off @ dT_true, 12, [0, 1, 2], 0, 0, 1)])
-    out = pair(_Ctx(), PairStageParams(check_moved_from_masks=from_masks), **inputs)
+    # (leave_one_view_out, the last resort before demoting, would search from the masks too)
+    out = pair(_Ctx(), PairStageParams(check_moved_from_masks=from_masks, leave_one_view_out=False), **inputs)
     checks = out["pose_checks"].to_pydict()
     assert checks["replaced"] == [from_masks]
     e = _error(np.asarray(out["objects"].to_pydict()["dT"][0]).reshape(4, 4), dT_true)
@@ -468,3 +469,28 @@ def test_pair_stage_keeps_a_candidate_template_only_where_it_explains_a_group(sa
         assert t["id"] == [1] and t["class"] == ["inserted"] and out["stats"]["candidates_left_out"] == [0]
     off = pair(_Ctx(), PairStageParams(enabled=False), **inputs)["objects"].to_pydict()
     assert off["class"] == ["inserted"] and off["id"] == [1]
+
+
+@pytest.mark.parametrize("leave_out", [True, False])
+def test_pair_stage_keeps_a_moved_object_whose_group_fits_with_a_view_left_out(leave_out):
+    # PnP put the box 30 cm beside its group. View 0's mask there is another object's (elsewhere
+    # in the image) and view 1's merges the box with it: no pose fits the median, so the object
+    # would be demoted; with view 0 left out the search finds the box's pose.
+    from stages.pair import PairStageParams, pair
+
+    inputs, dT_true = _inputs()
+    m = inputs["move_in"].astype(bool)
+    inputs["move_in"] = np.stack([np.roll(m[0], 24, axis=1),
+                                  m[1] | np.roll(np.roll(m[1], -20, axis=0), -30, axis=1), m[2]]).astype(np.uint8)
+    off = np.eye(4)
+    off[:3, 3] = [0.3, 0.0, 0.0]
+    inputs["objects"] = objects_table([ChangedObject("moved", off @ dT_true, 6, [0, 1, 2], 0, 0, 1)])
+    out = pair(_Ctx(), PairStageParams(leave_one_view_out=leave_out), **inputs)
+    c, t = out["pose_checks"].to_pydict(), out["objects"].to_pydict()
+    assert max(c["silhouette_iou_pnp"][0], c["silhouette_iou_search"][0]) < 0.5
+    if leave_out:
+        assert t["class"] == ["moved"] and out["stats"]["kept_by_views_left_out"] == [0]
+        e = _error(t["dT"][0], dT_true)
+        assert e.rotation_deg < 4.0 and e.center_displacement < 0.02, e
+    else:
+        assert t["class"] == ["removed"] and out["stats"]["unsupported_moved"] == [0]

@@ -5,6 +5,7 @@ from scipy.spatial import ConvexHull
 from cd2_geometry import box_corners, orbit_cameras
 from gscd.change import pairing as pg
 from gscd.change.voxels import expand_box, grid_nodes
+from gscd.change.support import support_normal, up_axis
 
 W, H = 96, 72
 LO, HI = np.array([-0.2, -0.1, 0.0]), np.array([0.2, 0.1, 0.1])  # a 0.4 x 0.2 x 0.1 box on z = 0
@@ -45,7 +46,7 @@ def _setup(dT_true, target_lo=LO, target_hi=HI):
 
 def test_up_axis_of_upright_cameras_is_world_z():
     _, w2cs = orbit_cameras(6, 2.0, [0.5, 1.5])
-    np.testing.assert_allclose(pg.up_axis(w2cs), [0, 0, 1], atol=1e-9)
+    np.testing.assert_allclose(up_axis(w2cs), [0, 0, 1], atol=1e-9)
 
 
 def test_ray_center_finds_the_object_from_its_masks():
@@ -62,7 +63,7 @@ def test_silhouette_alignment_recovers_a_moved_box():
     dT = _dT(50.0, [0.35, -0.25, 0.0])
     Ks, w2cs, masks, pts, score = _setup(dT)
     c = pg.ray_center(masks, Ks, w2cs) + [0.04, -0.03, 0.02]  # a rough guess of the new centre
-    cands = pg.yaw_candidates(pts, c, score, pg.up_axis(w2cs))
+    cands = pg.yaw_candidates(pts, c, score, up_axis(w2cs))
     assert len(cands) == pg.AlignParams().yaw_steps
     est, val = max(cands, key=lambda c: c[1])
     assert val > 0.8
@@ -79,7 +80,7 @@ def test_silhouette_alignment_of_a_different_shape_scores_low():
     # The masks show a 0.2 x 0.2 x 0.3 tower, the grid is the flat box: no pose explains them.
     dT = _dT(0.0, [0.3, -0.2, 0.0])
     Ks, w2cs, masks, pts, score = _setup(dT, np.array([-0.1, -0.1, 0.0]), np.array([0.1, 0.1, 0.3]))
-    cands = pg.yaw_candidates(pts, pg.ray_center(masks, Ks, w2cs), score, pg.up_axis(w2cs))
+    cands = pg.yaw_candidates(pts, pg.ray_center(masks, Ks, w2cs), score, up_axis(w2cs))
     assert max(v for _, v in cands) < 0.6
 
 
@@ -87,10 +88,10 @@ def test_support_normal_finds_the_table_not_a_wall():
     rng = np.random.default_rng(0)
     table = np.c_[rng.uniform(-1, 1, (400, 2)), np.zeros(400)]           # z = 0 plane
     wall = np.c_[rng.uniform(-1, 1, 600), np.full(600, 1.5), rng.uniform(0, 2, 600)]  # bigger, vertical
-    n = pg.support_normal(np.r_[table, wall], up_hint=[0.2, 0.0, 1.0])
+    n = support_normal(np.r_[table, wall], up_hint=[0.2, 0.0, 1.0])
     np.testing.assert_allclose(n, [0, 0, 1], atol=1e-6)
     # No plane near the hint: the hint itself.
-    np.testing.assert_allclose(pg.support_normal(wall, [0, 0, 2.0]), [0, 0, 1])
+    np.testing.assert_allclose(support_normal(wall, [0, 0, 2.0]), [0, 0, 1])
 
 
 def _toy_appearance(true_dT, colour=200.0, base_colour=40.0):
@@ -170,3 +171,31 @@ def test_diagonal_polish_descends_a_valley_across_the_axes():
     assert np.linalg.norm(dT_ax[:3, 3] - start[:3, 3]) < 1e-12  # stalled where it started
     assert r_dg < r_ax - 0.02
     assert np.linalg.norm(dT_dg[:3, 3]) < 0.02   # within a step of the valley's floor at 0
+
+
+def test_leaving_a_view_out_fits_a_group_whose_masks_hold_another_object():
+    """Three views of a moved box; view 0's mask is another box in front of it (elsewhere on the
+    image), view 1's merges it with that box. At the true pose the median IoU is under 0.5, so the
+    plain search cannot accept it; with view 0 left out the search fits the truth."""
+    dT = _dT(30.0, [0.35, -0.25, 0.0])
+    Ks, w2cs = orbit_cameras(3, 1.6, [1.0], target=dT[:3, 3], W=W, H=H, f=70.0)
+    true_c = box_corners(LO, HI) @ dT[:3, :3].T + dT[:3, 3]
+    other = _dT(0.0, [0.35, 0.25, 0.0])  # a taller box beside it
+    other_c = box_corners(LO, np.array([0.2, 0.1, 0.3])) @ other[:3, :3].T + other[:3, 3]
+    own = [_hull_mask(true_c, K, w) for K, w in zip(Ks, w2cs)]
+    masks = np.stack([_hull_mask(other_c, Ks[0], w2cs[0]), own[1] | _hull_mask(other_c, Ks[1], w2cs[1]), own[2]])
+    pts, spacing, _ = _box_points()
+    radii = [pg.footprint_radius(pts, spacing, K, w, len(pts), len(pts)) for K, w in zip(Ks, w2cs)]
+    score = pg.SilhouetteScore(pts, Ks, w2cs, masks, radii)
+    assert score(dT) < 0.5 and score.per_view(dT)[2] > 0.8
+
+    def corner_error(T):
+        est = box_corners(LO, HI) @ T[:3, :3].T + T[:3, 3]
+        return np.linalg.norm(true_c[:, None] - est[None], axis=-1).min(1).mean()
+
+    app = lambda T: 0.3 + 2.0 * corner_error(T)  # noqa: E731 (lowest at the truth, as a render's error)
+    params = pg.PairParams(polish_steps=((0.04, 4.0),), final_polish_below=0.0)
+    dT_loo, s, a, left = pg.best_pose_leaving_views_out(pts, score, app, up_axis(w2cs), params)
+    assert left == 0 and s >= 0.5 and corner_error(dT_loo) < 0.03, (left, s, corner_error(dT_loo))
+    assert pg.best_pose_leaving_views_out(pts, pg.SilhouetteScore(pts, Ks[:2], w2cs[:2], masks[:2], radii[:2]),
+                                          app, up_axis(w2cs), params) is None  # two views: nothing to leave out
