@@ -5,7 +5,7 @@ objects' Gaussians are dropped, every Gaussian parameter is frozen, and a 6-DoF 
 object and per detection camera is optimised through the renderer (gscd.change.refine). The
 loss ignores the objects' old-location regions (the pre-change model never saw what they hid)
 and inserted objects (the model does not hold them): both are the voxel grids projected into
-each view. Then the evaluation cameras alone are refined against the moved model, as the
+each view; old-location pixels a moved object now covers stay in it (``keep_moved_footprints``). Then the evaluation cameras alone are refined against the moved model, as the
 authors' protocol does.
 """
 
@@ -53,6 +53,13 @@ class RefineStageParams:
     """Optimise the detection cameras jointly with the objects."""
     ignore_dilation_px: int = 2
     """Grow the ignored (old-location / inserted) image regions by this many pixels."""
+    keep_moved_footprints: bool = True
+    """Keep in the loss the old-location pixels a moved object covers at its new pose (its own
+    Gaussians' alpha > 0.5 there, eroded by ``ignore_dilation_px``). Why: where objects trade
+    places each one's new place is the other's old one, and the loss ignored every pixel of it
+    (swap seed 2's box_1: 0 of its 5,212 footprint pixels in the loss); Adam's normalised steps
+    then moved it on noise, 0.8 -> 6.0 mm. False: the whole old-location regions are ignored
+    (authors)."""
     backend: str = "auto"
     """Renderer backend (gscd.splat.render.rasterize)."""
     seed: int = 0
@@ -103,9 +110,12 @@ def moved_model(model, objects_cls: dict, dTs: dict, gaussians):
     return g, keep, masks
 
 
-def ignore_masks(grids: dict, objects_cls: dict, cams, dilation_px: int) -> np.ndarray:
+def ignore_masks(grids: dict, objects_cls: dict, cams, dilation_px: int, shown: np.ndarray | None = None) -> np.ndarray:
     """(C, H, W) bool: the old-location regions of moved/removed objects and the regions of
-    inserted objects, projected from their voxel grids (no occlusion check), at cameras ``cams``."""
+    inserted objects, projected from their voxel grids (no occlusion check), at cameras ``cams``,
+    grown by ``dilation_px``. ``shown``: optional (C, H, W) bool pixels a moved object covers at
+    its new pose (`moved_footprints`); old-location pixels under them stay in the loss (that
+    object, not the unknown background, is what the capture shows there)."""
     from scipy.ndimage import binary_dilation
 
     from gscd.change.project import initial_mask
@@ -113,17 +123,51 @@ def ignore_masks(grids: dict, objects_cls: dict, cams, dilation_px: int) -> np.n
     H, W = int(cams.height[0]), int(cams.width[0])
     out = np.zeros((len(cams), H, W), bool)
     for c in range(len(cams)):
+        old, new = np.zeros((H, W), bool), np.zeros((H, W), bool)
         for i, grid in grids.items():
-            if objects_cls.get(i) in ("moved", "removed", "inserted"):
-                out[c] |= initial_mask(grid, None, cams.K[c], cams.w2c[c], W, H)
-        if dilation_px > 0 and out[c].any():
-            out[c] = binary_dilation(out[c], iterations=dilation_px)
+            if objects_cls.get(i) in ("moved", "removed"):
+                old |= initial_mask(grid, None, cams.K[c], cams.w2c[c], W, H)
+            elif objects_cls.get(i) == "inserted":
+                new |= initial_mask(grid, None, cams.K[c], cams.w2c[c], W, H)
+        if dilation_px > 0:
+            old = binary_dilation(old, iterations=dilation_px) if old.any() else old
+            new = binary_dilation(new, iterations=dilation_px) if new.any() else new
+        if shown is not None:
+            old &= ~shown[c]
+        out[c] = old | new
+    return out
+
+
+def moved_footprints(g, masks: list, dTs: np.ndarray, cams, erosion_px: int, backend: str = "auto") -> np.ndarray:
+    """(C, H, W) bool pixels where the moved objects' own Gaussians (``masks``: per object an (N,)
+    bool selection of ``g``), moved by ``dTs`` (K, 4, 4), render with alpha > 0.5 at ``cams``,
+    eroded by ``erosion_px`` (their outline shows what is behind them)."""
+    import torch
+    from scipy.ndimage import binary_erosion
+
+    from gscd.change.refine import move_gaussians
+    from gscd.splat.model import render
+
+    H, W = int(cams.height[0]), int(cams.width[0])
+    out = np.zeros((len(cams), H, W), bool)
+    if not len(masks):
+        return out
+    sel = np.flatnonzero(np.any(np.stack(masks), 0))
+    sub = g.subset(sel)
+    moved = move_gaussians(sub, [torch.from_numpy(np.asarray(m)[sel]) for m in masks],
+                           torch.as_tensor(np.asarray(dTs), dtype=torch.float32))
+    with torch.no_grad():
+        _, alpha, _ = render(moved, torch.as_tensor(cams.w2c, dtype=torch.float32), torch.as_tensor(cams.K, dtype=torch.float32),
+                             W, H, backgrounds=torch.zeros(len(cams), 3), backend=backend)
+    out = alpha[..., 0].numpy() > 0.5
+    if erosion_px > 0:
+        out = np.stack([binary_erosion(o, iterations=erosion_px) for o in out])
     return out
 
 
 @stage(
     name="refine",
-    version="4",
+    version="5",
     params=RefineStageParams,
     inputs={
         "model": "train.model", "grids": "segment3d.grids", "gaussians": "segment3d.gaussians",
@@ -179,7 +223,11 @@ def refine(ctx: Ctx, params: RefineStageParams, model, grids, gaussians, objects
     moved = [i for i in ids if cls[i] == "moved" and i in masks and masks[i].any()]
     dcams = cams.subset(det)
     images = np.stack([np.asarray(post_images[k]) for k in det])
-    keep_px = ~ignore_masks(gr, cls, dcams, params.ignore_dilation_px)
+    shown = None
+    if params.keep_moved_footprints and moved:
+        shown = moved_footprints(g, [masks[i] for i in moved], np.stack([dT0[i] for i in moved]), dcams,
+                                 params.ignore_dilation_px, params.backend)
+    keep_px = ~ignore_masks(gr, cls, dcams, params.ignore_dilation_px, shown)
     used = keep_px.reshape(len(det), -1).mean(1)
     ctx.log(f"detection views: fraction of pixels in the loss {np.round(used, 3).tolist()}")
     if (used < 0.05).any():
@@ -208,7 +256,11 @@ def refine(ctx: Ctx, params: RefineStageParams, model, grids, gaussians, objects
         images = np.stack([np.asarray(post_images[k]) for k in ev])
         pe = RefineParams(**{**lib.__dict__, "epochs": params.eval_epochs})
         # Old locations (revealed background) and inserted objects are unknown to the moved model.
-        ign = ignore_masks(gr, cls, ecams, params.ignore_dilation_px)
+        shown = None
+        if params.keep_moved_footprints and moved:
+            shown = moved_footprints(g, [masks[i] for i in moved], np.stack([dT[i] for i in moved]), ecams,
+                                     params.ignore_dilation_px, params.backend)
+        ign = ignore_masks(gr, cls, ecams, params.ignore_dilation_px, shown)
         er = refine_cameras(gm, ecams.w2c, ecams.K, images, ~ign, pe, progress=ctx.progress)
         w2c[ev] = er.w2cs
         ev_final = er.final_loss

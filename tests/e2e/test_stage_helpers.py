@@ -57,6 +57,38 @@ def test_ignore_masks_cover_old_location():
     assert m[0, 32, 32] and m[0, 28:37, 28:37].all() and not m[0, :20].any()
 
 
+def test_ignore_masks_keep_the_pixels_a_moved_object_now_covers():
+    """Object 0 moved onto the place of object 1 (removed): its footprint there, rendered from
+    its Gaussians at the new pose and eroded, stays in the loss; the rest of the old places and
+    an inserted object's region stay ignored."""
+    import torch
+
+    from gscd.splat.model import Gaussians, rgb_to_sh_dc
+    from stages.refine import ignore_masks, moved_footprints
+
+    K = make_K(100.0, 100.0, 32.0, 32.0)
+    cams = CameraSet(["a.png"], [64], [64], K[None], np.eye(4)[None], [True], ["det"])
+    grids = {0: cube_grid([-0.5, 0, 2.0]), 1: cube_grid([0.3, 0, 2.0], half=0.2), 2: cube_grid([0, 0.6, 2.0])}
+    cls = {0: "moved", 1: "removed", 2: "inserted"}
+    u = np.linspace(-0.08, 0.08, 9)
+    pts = np.stack(np.meshgrid(u, u, [0.0], indexing="ij"), -1).reshape(-1, 3) + [-0.5, 0, 1.9]  # object 0's front face
+    n = len(pts)
+    g = Gaussians(torch.tensor(pts, dtype=torch.float32), torch.tensor(np.tile([1.0, 0, 0, 0], (n, 1)), dtype=torch.float32),
+                  torch.full((n, 3), float(np.log(0.02))), torch.full((n,), 6.0),
+                  rgb_to_sh_dc(torch.full((n, 3), 0.5))[:, None, :])
+    dT = np.eye(4)
+    dT[0, 3] = 0.8  # onto object 1's old place
+    shown = moved_footprints(g, [np.ones(n, bool)], dT[None], cams, 1, backend="torch")
+    assert shown[0, 32, 47] and not shown[0, 32, 5:20].any()  # the face now at x = 0.3: column 47.8
+    plain = ignore_masks(grids, cls, cams, 1)
+    kept = ignore_masks(grids, cls, cams, 1, shown)
+    assert (kept <= plain).all() and not (kept & shown).any()
+    assert (plain & ~kept).sum() == (plain & shown).sum() > 30
+    inserted = ignore_masks({2: grids[2]}, cls, cams, 1)
+    assert (kept >= inserted).all()  # the inserted region stays ignored
+    assert kept[0, 32, 7]  # object 0's own old place (nothing moved there)
+
+
 def test_associate_gt_by_overlap(tmp_path):
     from stages.evaluate import associate_gt
 
