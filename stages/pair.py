@@ -336,10 +336,9 @@ def pair(ctx: Ctx, params: PairStageParams, objects, grids, gaussians, move_in_g
                 extra.append(ChangedObject("inserted", np.eye(4), 0,
                                            [int(v) for v in move_in_groups[f"g{o.move_in_group}.views"]], -1,
                                            o.move_in_group, -1))
-    unpaired = [ids[k] for k, o in enumerate(objs) if o.cls == "candidate" and k not in took]
-    for k, o in enumerate(objs):
-        if o.cls == "candidate" and k not in took:
-            drop.add(k)
+    unpaired = [k for k, o in enumerate(objs) if o.cls == "candidate" and k not in took]
+    drop.update(unpaired)
+    unpaired = [ids[k] for k in unpaired]
     if unpaired:
         ctx.log(f"candidate templates {unpaired} explain no move-in group: left out")
     maskless = []
