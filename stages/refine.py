@@ -5,8 +5,9 @@ objects' Gaussians are dropped, every Gaussian parameter is frozen, and a 6-DoF 
 object and per detection camera is optimised through the renderer (gscd.change.refine). The
 loss ignores the objects' old-location regions (the pre-change model never saw what they hid)
 and inserted objects (the model does not hold them): both are the voxel grids projected into
-each view; old-location pixels a moved object now covers stay in it (``keep_moved_footprints``). Then the evaluation cameras alone are refined against the moved model, as the
-authors' protocol does.
+each view; the old-location pixels a moved object now covers stay in it
+(``keep_moved_footprints``). Then the evaluation cameras alone are refined against the moved
+model, as the authors' protocol does.
 """
 
 from __future__ import annotations
@@ -110,7 +111,8 @@ def moved_model(model, objects_cls: dict, dTs: dict, gaussians):
     return g, keep, masks
 
 
-def ignore_masks(grids: dict, objects_cls: dict, cams, dilation_px: int, shown: np.ndarray | None = None) -> np.ndarray:
+def ignore_masks(grids: dict, objects_cls: dict, cams, dilation_px: int,
+                 shown: np.ndarray | None = None) -> np.ndarray:
     """(C, H, W) bool: the old-location regions of moved/removed objects and the regions of
     inserted objects, projected from their voxel grids (no occlusion check), at cameras ``cams``,
     grown by ``dilation_px``. ``shown``: optional (C, H, W) bool pixels a moved object covers at
@@ -138,7 +140,8 @@ def ignore_masks(grids: dict, objects_cls: dict, cams, dilation_px: int, shown: 
     return out
 
 
-def moved_footprints(g, masks: list, dTs: np.ndarray, cams, erosion_px: int, backend: str = "auto") -> np.ndarray:
+def moved_footprints(g, masks: list, dTs: np.ndarray, cams, erosion_px: int,
+                     backend: str = "auto") -> np.ndarray:
     """(C, H, W) bool pixels where the moved objects' own Gaussians (``masks``: per object an (N,)
     bool selection of ``g``), moved by ``dTs`` (K, 4, 4), render with alpha > 0.5 at ``cams``,
     eroded by ``erosion_px`` (their outline shows what is behind them)."""
