@@ -156,6 +156,16 @@ class Segment3dStageParams:
     fraction (None = no check; 0.01 lowered 6 of 16 scenes by up to 0.003, raised none)."""
     stereo_fill: int = 3
     """Stereo: mask pixels without a depth take the nearest one's within this many pixels."""
+    stereo_front_range: float | None = 0.5
+    """Stereo: also sweep in front of the hull's depths, to 1 - this times their near end: an
+    object in front inside a move-in mask that merges two changed objects gets its own depth
+    instead of a wrong one behind, which carved the hidden part of the object behind
+    (gscd.change.stereo.StereoParams.front_range; demo: the inserted box lost 24 % of its
+    surface, 0.727 -> 0.766 with the merged pixels' carving gone). Against None on this
+    session's machine: demo 0.9499 -> 0.9513, insert_only seeds 0/1/6 +0.001-0.002, seven
+    other scenes within 0.0005. None = the hull's depths only."""
+    stereo_front_planes: int = 64
+    """Stereo: planes of that front sweep."""
     backend: str = "auto"
     """Renderer backend of that depth (as render_post)."""
     depth_max_scale: float | None = 0.1
@@ -211,7 +221,7 @@ def depth_without(model, drop: np.ndarray, cams, backend: str, depth_max_scale: 
 
 @stage(
     name="segment3d",
-    version="12",
+    version="13",
     params=Segment3dStageParams,
     inputs={
         "objects": "classify.objects", "templates": "associate.templates",
@@ -269,6 +279,10 @@ def segment3d(ctx: Ctx, params: Segment3dStageParams, objects, templates, move_i
     if params.stereo_planes < 2 or params.stereo_top_k < 1:
         raise InputError(f"segment3d.stereo_planes / stereo_top_k: {params.stereo_planes} / {params.stereo_top_k}; "
                          "expected >= 2 / >= 1")
+    if params.stereo_front_range is not None and not 0 < params.stereo_front_range < 1:
+        raise InputError(f"segment3d.stereo_front_range: {params.stereo_front_range}; expected in (0, 1) or None")
+    if params.stereo_front_planes < 0:
+        raise InputError(f"segment3d.stereo_front_planes: {params.stereo_front_planes}; expected >= 0")
     if params.stereo_fill < 0 or (params.stereo_consistency is not None and params.stereo_consistency <= 0):
         raise InputError(f"segment3d.stereo_fill / stereo_consistency: {params.stereo_fill} / "
                          f"{params.stereo_consistency}; expected >= 0 / > 0 or None")

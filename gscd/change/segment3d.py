@@ -172,6 +172,12 @@ class Segment3DParams:
     fraction (None = no check; 0.01 lowered 6 of 16 scenes by up to 0.003, raised none)."""
     stereo_fill: int = 3
     """Stereo: mask pixels without a depth take the nearest one's within this many pixels."""
+    stereo_front_range: float | None = None
+    """Stereo: also sweep in front of the hull's depths, to 1 - this times their near end (an
+    object in front inside a merged mask gets its own depth instead of a wrong one behind;
+    gscd.change.stereo.StereoParams.front_range). None = the hull's depths only."""
+    stereo_front_planes: int = 64
+    """Stereo: planes of that front sweep."""
     seed: int = 0
     """Seed of the inserted-object point sampling."""
 
@@ -179,7 +185,8 @@ class Segment3DParams:
         from gscd.change.stereo import StereoParams
 
         return StereoParams(planes=self.stereo_planes, window=self.stereo_window, min_ncc=self.stereo_min_ncc,
-                            top_k=self.stereo_top_k, consistency=self.stereo_consistency, fill=self.stereo_fill)
+                            top_k=self.stereo_top_k, consistency=self.stereo_consistency, fill=self.stereo_fill,
+                            front_range=self.stereo_front_range, front_planes=self.stereo_front_planes)
 
 
 @dataclass

@@ -50,6 +50,15 @@ class StereoParams:
     z-depth there (geometric consistency, as multi-view stereo fusion). None = no check. 0.01
     dropped the few wrong depths that carve tunnels into an object (mix seed 3: 16 pixels of 4
     views) but also good ones: F1 0.000-0.003 lower on 6 of 16 scenes, none higher."""
+    front_range: float | None = None
+    """(`hull_depth_maps`) also sweep depths in front of the hull's range, down to ``1 -
+    front_range`` times its near end, with ``front_planes`` more planes. Why: a move-in mask
+    that merges two changed objects, one in front of the other, puts the front one's pixels in
+    the stereo of the one behind; with the sweep kept to the hull's depths their best match is a
+    wrong depth behind the true surface, and the nodes in front of it (the hidden part of the
+    object behind) were carved. None = the hull's range only."""
+    front_planes: int = 64
+    """Planes of the front sweep (uniform in inverse depth)."""
     fill: int = 3
     """Mask pixels left without a depth take that of the nearest pixel with one when it is at most
     this many pixels away (0 = no fill). Why: a window on the outline straddles the object and
@@ -111,6 +120,8 @@ def plane_sweep_depth(ref: np.ndarray, K_ref: np.ndarray, w2c_ref: np.ndarray, s
         raise ValueError(f"plane_sweep_depth: depth_range {depth_range} must satisfy 0 < near < far")
     if params.window < 3 or params.window % 2 == 0:
         raise ValueError(f"stereo window: {params.window}; expected an odd size >= 3")
+    if params.front_range is not None and not 0 < params.front_range < 1:
+        raise ValueError(f"stereo front_range: {params.front_range}; expected in (0, 1) or None")
     depth = np.full((H, W), np.nan)
     score = np.full((H, W), np.nan)
     if S == 0 or not mask.any():
@@ -133,6 +144,9 @@ def plane_sweep_depth(ref: np.ndarray, K_ref: np.ndarray, w2c_ref: np.ndarray, s
     flags = cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP
     # Inverse-depth planes: equal steps in pixels of disparity rather than in metres.
     inv = np.linspace(1.0 / near, 1.0 / far, max(2, params.planes))
+    if params.front_range is not None and params.front_planes > 0:
+        front = np.linspace(1.0 / (near * (1.0 - params.front_range)), 1.0 / near, params.front_planes + 1)[:-1]
+        inv = np.concatenate([front, inv])
     best = np.full(a.shape[:2], -np.inf, np.float32)
     best_d = np.full(a.shape[:2], np.nan)
     for z in 1.0 / inv:

@@ -169,3 +169,62 @@ def test_hull_depth_maps_fill_reaches_the_outline(views):
         assert not np.isfinite(f[~m]).any()
         both = np.isfinite(p)
         np.testing.assert_array_equal(f[both], p[both])
+
+
+OCC_Z, OCC = -0.6, (0.1, 0.0, 0.1)  # an occluder square at z = -0.6: centre x, y and half-side
+
+
+def _render_occluded(w2c, plate_tex, occ_tex, wall_tex):
+    """`_render` with a textured square in front of the plate; returns the image, the merged
+    mask (plate or occluder, as a move-in mask of two changed objects) and the occluder mask."""
+    img, on_plate = _render(w2c, plate_tex, wall_tex)
+    c2w = np.linalg.inv(w2c)
+    u, v = np.meshgrid(np.arange(W) + 0.5, np.arange(H) + 0.5)
+    d = np.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], np.ones_like(u)], -1) @ c2w[:3, :3].T
+    o = c2w[:3, 3]
+    t = (OCC_Z - o[2]) / d[..., 2]
+    x, y = o[0] + t * d[..., 0], o[1] + t * d[..., 1]
+    on_occ = (np.abs(x - OCC[0]) <= OCC[2]) & (np.abs(y - OCC[1]) <= OCC[2])
+    img = img.copy()
+    img[on_occ] = _sample(occ_tex, x, y)[on_occ].clip(0, 255).astype(np.uint8)
+    return img, on_plate | on_occ, on_occ
+
+
+@pytest.fixture(scope="module")
+def occluded_views():
+    plate, occ, wall = _texture(0), _texture(2), _texture(1)
+    w2cs = np.stack([look_at_w2c(e, np.add(e, (0, 0, 1)), up=(0, -1, 0)) for e in EYES])
+    out = [_render_occluded(w, plate, occ, wall) for w in w2cs]
+    return [o[0] for o in out], [o[1] for o in out], [o[2] for o in out], np.repeat(K[None], len(EYES), 0), w2cs
+
+
+def test_front_sweep_gives_an_occluder_its_own_depth(occluded_views):
+    imgs, masks, occs, Ks, w2cs = occluded_views
+    src = [0, 2, 3]
+    # The plate's range (z-depth 1.9-2.3) and, with front_range 0.5, down to 0.95: the occluder is at 1.4.
+    depth, _ = plane_sweep_depth(imgs[1], Ks[1], w2cs[1], [imgs[i] for i in src], Ks[src], w2cs[src], masks[1],
+                                 (1.9, 2.3), StereoParams(front_range=0.5, fill=0))
+    on = occs[1] & np.isfinite(depth)
+    assert on.sum() > 0.5 * occs[1].sum()  # the rest: windows across its outline
+    assert np.median(np.abs(depth[on] - 1.4)) < 0.02
+    plain, _ = plane_sweep_depth(imgs[1], Ks[1], w2cs[1], [imgs[i] for i in src], Ks[src], w2cs[src], masks[1],
+                                 (1.9, 2.3), StereoParams(fill=0, min_ncc=0.5))
+    assert np.median(plain[occs[1] & np.isfinite(plain)]) > 1.9  # inside the plate's range, wrong
+    plate = masks[1] & ~occs[1] & np.isfinite(depth)
+    assert np.median(np.abs(depth[plate] - 2.0)) < 0.02
+
+
+def test_front_sweep_keeps_the_object_behind_an_occluder_in_its_mask(occluded_views):
+    imgs, masks, _, Ks, w2cs = occluded_views
+    # The object: the plate's prism from its front face z = 0 to 0.2 behind; the hull is that prism.
+    grid = VoxelGrid(np.ones((30, 30, 12), bool), np.array([-PLATE, -PLATE, 0.0]), np.array([PLATE, PLATE, 0.2]))
+    inner = grid.node_points()[..., 2] >= 0.02
+    kept = {}
+    for front in (None, 0.5):
+        # A low correlation floor lets weak matches through, as the real captures' look-alike
+        # textures do at 0.8: within the hull's depths alone the occluder's pixels then match at
+        # wrong depths behind the plate's face and carve the object there.
+        carved = carve_seen_through(grid, imgs, masks, Ks, w2cs, 0.02, StereoParams(front_range=front, min_ncc=0.3))
+        kept[front] = carved.occupancy[inner].mean()
+    assert kept[0.5] > 0.99
+    assert kept[None] < 0.97
