@@ -19,9 +19,10 @@ def available_cores() -> int:
 
 def torch_threads() -> int:
     """Torch intra-op thread count: env ``GSCD_TORCH_THREADS``, a positive int or ``auto`` (every
-    available core, at most 8). Default 1, which gives byte-identical artifacts on any machine:
-    at 2 threads the trained model of a clean clone differed from one trained earlier under the
-    same cache key (demo F1 0.73 against 0.86), so results were not reproducible."""
+    available core, at most 8). Default 1, which gives byte-identical artifacts from run to run
+    on one machine (not across CPU models, whose float kernels differ): at 2 threads the trained
+    model of a clean clone differed from one trained earlier under the same cache key (demo F1
+    0.73 against 0.86), so results were not reproducible."""
     raw = os.environ.get("GSCD_TORCH_THREADS", "1").strip()
     if raw == "auto":
         return min(8, available_cores())
