@@ -166,6 +166,17 @@ class Segment3dStageParams:
     other scenes within 0.0005. None = the hull's depths only."""
     stereo_front_planes: int = 64
     """Stereo: planes of that front sweep."""
+    stereo_surface_max_seen_through: float | None = 0.9
+    """Inserted objects: sweep the stereo on back to the surface that was there before (the
+    depth test's surface) and drop the grid when the views see that surface through more than
+    this fraction of its nodes: its masks are on what was there before, and where two nearby
+    views' cones cross in front of it the hull's own depths match nothing to carve with
+    (multi_move seed 4 on session 20's machine: a sliver of two false masks on an unchanged box,
+    floating half way to the cameras, seen through 1.00; F1 0.895 -> 0.974, no false object).
+    True inserted objects of 12 scenes: 0.09-0.53. Only the decision uses that sweep; the grid is
+    carved with the hull's depths as before. None = off."""
+    stereo_back_planes: int = 32
+    """Stereo: planes of that sweep from the hull's far end back to the surface."""
     backend: str = "auto"
     """Renderer backend of that depth (as render_post)."""
     depth_max_scale: float | None = 0.1
@@ -221,7 +232,7 @@ def depth_without(model, drop: np.ndarray, cams, backend: str, depth_max_scale: 
 
 @stage(
     name="segment3d",
-    version="13",
+    version="14",
     params=Segment3dStageParams,
     inputs={
         "objects": "classify.objects", "templates": "associate.templates",
@@ -281,8 +292,12 @@ def segment3d(ctx: Ctx, params: Segment3dStageParams, objects, templates, move_i
                          "expected >= 2 / >= 1")
     if params.stereo_front_range is not None and not 0 < params.stereo_front_range < 1:
         raise InputError(f"segment3d.stereo_front_range: {params.stereo_front_range}; expected in (0, 1) or None")
-    if params.stereo_front_planes < 0:
-        raise InputError(f"segment3d.stereo_front_planes: {params.stereo_front_planes}; expected >= 0")
+    if params.stereo_front_planes < 0 or params.stereo_back_planes < 0:
+        raise InputError(f"segment3d.stereo_front_planes / stereo_back_planes: {params.stereo_front_planes} / "
+                         f"{params.stereo_back_planes}; expected >= 0")
+    if params.stereo_surface_max_seen_through is not None and not 0 < params.stereo_surface_max_seen_through <= 1:
+        raise InputError(f"segment3d.stereo_surface_max_seen_through: {params.stereo_surface_max_seen_through}; "
+                         f"expected in (0, 1] or None")
     if params.stereo_fill < 0 or (params.stereo_consistency is not None and params.stereo_consistency <= 0):
         raise InputError(f"segment3d.stereo_fill / stereo_consistency: {params.stereo_fill} / "
                          f"{params.stereo_consistency}; expected >= 0 / > 0 or None")

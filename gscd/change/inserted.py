@@ -110,6 +110,16 @@ def segment_inserted(
     if params.inserted_stereo_margin is not None and images is not None:
         if len(images) != V:
             raise ValueError(f"segment_inserted: {len(images)} images for {V} masks")
+        if params.stereo_surface_max_seen_through is not None and depths is not None:
+            # Sweeping on back to the surface that was there before: a grid the views see that
+            # surface through almost everywhere is not an object (its masks are on that surface).
+            n = grid.occupancy.sum()
+            left = carve_seen_through(grid, images, masks, Ks, w2cs, params.inserted_stereo_margin, params.stereo(),
+                                      depths).occupancy.sum()
+            if n and 1 - left / n > params.stereo_surface_max_seen_through:
+                return Segment3DResult(None, np.arange(V), masks, None,
+                                       f"the views see the surface that was there before through {1 - left / n:.2f} "
+                                       f"of its grid")
         grid = carve_seen_through(grid, images, masks, Ks, w2cs, params.inserted_stereo_margin, params.stereo())
     if params.inserted_erosion > 0:
         from scipy.ndimage import binary_erosion
@@ -168,7 +178,8 @@ def mask_coverage(grid: VoxelGrid, masks: Sequence[np.ndarray], Ks: np.ndarray, 
 
 
 def carve_seen_through(grid: VoxelGrid, images: Sequence[np.ndarray], masks: Sequence[np.ndarray], Ks: np.ndarray,
-                       w2cs: np.ndarray, rel_margin: float, stereo) -> VoxelGrid:
+                       w2cs: np.ndarray, rel_margin: float, stereo, surface: Sequence[np.ndarray] | None = None
+                       ) -> VoxelGrid:
     """The grid without the occupied nodes some view sees through: per view, the stereo depth of
     its mask pixels against the other views (searched over the occupied nodes' depth range),
     and a node in front of it by more than ``rel_margin`` of that depth is empty space."""
@@ -178,7 +189,7 @@ def carve_seen_through(grid: VoxelGrid, images: Sequence[np.ndarray], masks: Seq
     if not occ.any():
         return grid
     nodes = grid.node_points().reshape(-1, 3)[occ]
-    depth = hull_depth_maps(nodes, images, masks, Ks, w2cs, stereo)
+    depth = hull_depth_maps(nodes, images, masks, Ks, w2cs, stereo, surface)
     occ[occ] = ~in_front_of_depth(nodes, depth, Ks, w2cs, rel_margin)
     return VoxelGrid(occ.reshape(grid.resolution), grid.bbox_min, grid.bbox_max)
 

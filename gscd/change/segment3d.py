@@ -178,6 +178,13 @@ class Segment3DParams:
     gscd.change.stereo.StereoParams.front_range). None = the hull's depths only."""
     stereo_front_planes: int = 64
     """Stereo: planes of that front sweep."""
+    stereo_surface_max_seen_through: float | None = None
+    """Inserted objects (with ``depths`` and images): sweep the stereo on back to the depth test's
+    surface and drop the grid when its views see that surface through more than this fraction of
+    its nodes (`gscd.change.stereo.hull_depth_maps` with ``surface``): masks on what was there
+    before give a hull in front of it whose own depths match nothing. None = off."""
+    stereo_back_planes: int = 32
+    """Stereo: planes from the hull's far end back to that surface."""
     seed: int = 0
     """Seed of the inserted-object point sampling."""
 
@@ -186,7 +193,8 @@ class Segment3DParams:
 
         return StereoParams(planes=self.stereo_planes, window=self.stereo_window, min_ncc=self.stereo_min_ncc,
                             top_k=self.stereo_top_k, consistency=self.stereo_consistency, fill=self.stereo_fill,
-                            front_range=self.stereo_front_range, front_planes=self.stereo_front_planes)
+                            front_range=self.stereo_front_range, front_planes=self.stereo_front_planes,
+                            back_planes=self.stereo_back_planes)
 
 
 @dataclass

@@ -59,6 +59,9 @@ class StereoParams:
     object behind) were carved. None = the hull's range only."""
     front_planes: int = 64
     """Planes of the front sweep (uniform in inverse depth)."""
+    back_planes: int = 32
+    """(`hull_depth_maps` with ``surface``) planes from the hull's far end back to the surface that
+    was there before."""
     fill: int = 3
     """Mask pixels left without a depth take that of the nearest pixel with one when it is at most
     this many pixels away (0 = no fill). Why: a window on the outline straddles the object and
@@ -94,13 +97,14 @@ def _box(x: np.ndarray, w: int) -> np.ndarray:
 
 def plane_sweep_depth(ref: np.ndarray, K_ref: np.ndarray, w2c_ref: np.ndarray, sources: Sequence[np.ndarray],
                       K_src: np.ndarray, w2c_src: np.ndarray, mask: np.ndarray, depth_range: tuple[float, float],
-                      params: StereoParams = StereoParams()) -> tuple[np.ndarray, np.ndarray]:
+                      params: StereoParams = StereoParams(), back_to: float | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Depth of the reference view's mask pixels by plane sweep and windowed colour NCC.
 
     Args:
         ref: (H, W, 3) uint8 reference image. K_ref (3, 3), w2c_ref (4, 4).
         sources: S (H_s, W_s, 3) uint8 images; K_src (S, 3, 3); w2c_src (S, 4, 4).
         mask: (H, W) bool pixels to estimate. depth_range: (near, far) z-depths, near > 0.
+        back_to: optional z-depth beyond ``far``: ``params.back_planes`` more planes reach it.
     Returns:
         depth (H, W) float64 z-depth, NaN where no reliable depth (outside the mask, no texture,
         best correlation below ``min_ncc``); score (H, W) float64 best mean correlation (NaN
@@ -147,6 +151,8 @@ def plane_sweep_depth(ref: np.ndarray, K_ref: np.ndarray, w2c_ref: np.ndarray, s
     if params.front_range is not None and params.front_planes > 0:
         front = np.linspace(1.0 / (near * (1.0 - params.front_range)), 1.0 / near, params.front_planes + 1)[:-1]
         inv = np.concatenate([front, inv])
+    if back_to is not None and back_to > far and params.back_planes > 0:
+        inv = np.concatenate([inv, np.linspace(1.0 / far, 1.0 / back_to, params.back_planes + 1)[1:]])
     best = np.full(a.shape[:2], -np.inf, np.float32)
     best_d = np.full(a.shape[:2], np.nan)
     for z in 1.0 / inv:
@@ -224,9 +230,13 @@ def in_front_of_depth(points: np.ndarray, depths: Sequence[np.ndarray], Ks: np.n
 
 
 def hull_depth_maps(nodes: np.ndarray, images: Sequence[np.ndarray], masks: Sequence[np.ndarray], Ks: np.ndarray,
-                    w2cs: np.ndarray, params: StereoParams = StereoParams()) -> list[np.ndarray]:
+                    w2cs: np.ndarray, params: StereoParams = StereoParams(),
+                    surface: Sequence[np.ndarray] | None = None) -> list[np.ndarray]:
     """Per view, the plane-sweep depth of its mask pixels against the other views, searched over
-    the z-depth range of the hull ``nodes`` (M, 3) in that view (grown 10 %).
+    the z-depth range of the hull ``nodes`` (M, 3) in that view (grown 10 %) and, with
+    ``surface`` (V (H, W) z-depth of what was there before), on back to that surface's depth
+    in the mask (its 95th percentile, grown 5 %): what a view sees in its mask is either the
+    new object or, where the mask is wrong, that surface.
 
     Args: images V (H_v, W_v, 3) uint8; masks V (H_v, W_v) bool; Ks (V, 3, 3); w2cs (V, 4, 4).
     Returns V (H_v, W_v) depth maps, NaN where unknown.
@@ -244,8 +254,13 @@ def hull_depth_maps(nodes: np.ndarray, images: Sequence[np.ndarray], masks: Sequ
         span = z.max() - z.min()
         rng = (max(z.min() - 0.1 * span, 1e-3), z.max() + 0.1 * span + 1e-6)
         src = [s for s in range(V) if s != r]
+        back = None
+        if surface is not None:
+            sd = np.asarray(surface[r], np.float64)[np.asarray(masks[r], bool)]
+            sd = sd[np.isfinite(sd) & (sd > 0)]
+            back = 1.05 * float(np.percentile(sd, 95)) if len(sd) else None
         d, _ = plane_sweep_depth(images[r], Ks[r], w2cs[r], [images[s] for s in src], Ks[src], w2cs[src],
-                                 masks[r], rng, replace(params, fill=0))
+                                 masks[r], rng, replace(params, fill=0), back_to=back)
         out.append(d)
     if params.consistency is not None:
         out = consistent_depths(out, Ks, w2cs, params.consistency)

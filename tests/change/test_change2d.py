@@ -189,7 +189,10 @@ def test_change2d_stage_finds_moved_object():
     cams = CameraSet(["rgb_new/a.png", "rgb_new/b.png"], [W, W], [H, H], [K, K], [np.eye(4)] * 2,
                      [True, True], split=["eval", "det"])
     post = np.stack([bg, capture])
-    out = change2d(_Ctx(), Change2dStageParams(), render[None], post, cams.to_table())
+    # No pre-change captures here: their checks (min_pre_seen, max_pre_agreement) are off.
+    out = change2d(_Ctx(), Change2dStageParams(min_pre_seen=None, max_pre_agreement=None), rgb=render[None],
+                   depth=np.full((1, H, W), 2.0, np.float32), post_images=post, cameras=cams.to_table(),
+                   pre_images=None, pre_cameras=None)
     assert out["similarity"].shape == (1, H, W) and out["change_mask"].dtype == np.uint8
     iou = lambda a, b: (a & b).sum() / max((a | b).sum(), 1)
     assert iou(out["change_mask"][0].astype(bool), old | new) > 0.5

@@ -228,3 +228,34 @@ def test_front_sweep_keeps_the_object_behind_an_occluder_in_its_mask(occluded_vi
         kept[front] = carved.occupancy[inner].mean()
     assert kept[0.5] > 0.99
     assert kept[None] < 0.97
+
+
+def test_sweep_to_the_surface_carves_a_hull_in_front_of_what_was_there(views):
+    imgs, masks, Ks, w2cs = views
+    # A false move-in mask (the unchanged plate): its hull, here floating 0.8-1.2 in front of
+    # the plate, has nothing there; the views see the plate (z-depth 2.0) through it.
+    grid = VoxelGrid(np.ones((20, 20, 10), bool), np.array([-0.1, -0.1, -1.2]), np.array([0.1, 0.1, -0.8]))
+    surface = [np.where(m, 2.0, np.nan) for m in masks]
+    kept = carve_seen_through(grid, imgs, masks, Ks, w2cs, 0.02, StereoParams()).occupancy.mean()
+    gone = carve_seen_through(grid, imgs, masks, Ks, w2cs, 0.02, StereoParams(), surface).occupancy.mean()
+    assert kept > 0.9  # the hull's own depths match nothing there
+    assert gone < 0.05
+
+
+def test_segment_inserted_drops_a_grid_the_views_see_the_old_surface_through(views):
+    imgs, masks, Ks, w2cs = views
+    # The plate was there before (the surface's z-depth 2.0 is the plate): its "move-in" masks
+    # are wrong. Points sampled in a box in front of it (z -0.6 to -0.3, as where two nearby
+    # views' cones cross) give a hull whose own depth range holds no match: plain, it stays.
+    lo, hi = np.array([-0.6, -0.6, -0.6]), np.array([0.6, 0.6, -0.3])
+    surface = [np.where(m, 2.0, 2.5) for m in masks]
+    base = dict(resolution=24, inserted_min_views=3, inserted_erosion=0, inserted_stereo_margin=0.02)
+    plain = segment_inserted(masks, Ks, w2cs, lo, hi, Segment3DParams(**base), depths=surface, images=imgs)
+    assert plain.grid is not None and plain.grid.occupancy.any()
+    swept = Segment3DParams(**base, stereo_surface_max_seen_through=0.9)
+    gone = segment_inserted(masks, Ks, w2cs, lo, hi, swept, depths=surface, images=imgs)
+    assert gone.grid is None and "surface that was there before" in gone.reason
+    # The same masks over a surface 0.5 further back (the plate is new) keep their grid.
+    far = [np.full(m.shape, 2.5) for m in masks]
+    kept = segment_inserted(masks, Ks, w2cs, lo, np.array([0.6, 0.6, 0.6]), swept, depths=far, images=imgs)
+    assert kept.grid is not None and kept.grid.occupancy.any()
