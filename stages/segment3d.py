@@ -173,7 +173,7 @@ class Segment3dStageParams:
     views' cones cross in front of it the hull's own depths match nothing to carve with
     (multi_move seed 4 on session 20's machine: a sliver of two false masks on an unchanged box,
     floating half way to the cameras, seen through 1.00; F1 0.895 -> 0.974, no false object).
-    True inserted objects of 12 scenes: 0.09-0.53. Only the decision uses that sweep; the grid is
+    True inserted groups of nine scenes: 0.02-0.53. Only the decision uses that sweep; the grid is
     carved with the hull's depths as before. None = off."""
     stereo_back_planes: int = 32
     """Stereo: planes of that sweep from the hull's far end back to the surface."""
