@@ -162,8 +162,9 @@ class Segment3dStageParams:
     instead of a wrong one behind, which carved the hidden part of the object behind
     (gscd.change.stereo.StereoParams.front_range; demo: the inserted box lost 24 % of its
     surface, 0.727 -> 0.766 with the merged pixels' carving gone). Against None on this
-    session's machine: demo 0.9499 -> 0.9513, insert_only seeds 0/1/6 +0.001-0.002, seven
-    other scenes within 0.0005. None = the hull's depths only."""
+    session's machine: demo 0.9499 -> 0.9513, insert_only seeds 0/1/6 +0.0014-0.0019, mix seed 3
+    -0.0024 (its false object's grid grew), nine other scenes within 0.0007. None = the hull's
+    depths only."""
     stereo_front_planes: int = 64
     """Stereo: planes of that front sweep."""
     stereo_surface_max_seen_through: float | None = 0.9
