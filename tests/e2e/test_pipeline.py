@@ -1,9 +1,9 @@
 """End to end: synthetic scene -> scored change masks through the whole DAG (workflows/cd.toml).
 
-One small synthetic `mix` scene (one moved, one removed, one inserted object; known poses, so
-SfM runs in known-pose mode) with CPU-sized settings. Asserts real outcomes against the scene's
-ground truth: every changed object found with its class, pooled F1 above a bound, moved-object
-pose error bounds, and the two `gscd artifact export` layouts of issue 7.
+The demo scene (`mix`: one moved, one removed, one inserted object; known poses, so SfM runs in
+known-pose mode) with every default, in a fresh cache. Asserts real outcomes against the scene's
+ground truth: every changed object found with its class, no false object, pooled F1 above a
+bound, moved-object pose error bounds, and the two `gscd artifact export` layouts of issue 7.
 """
 
 from __future__ import annotations
@@ -16,20 +16,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-# Settings that keep the whole run inside CI time on 2 cores.
-SETS = [
-    # 320x240: at 160x120 the objects are ~20 px and too few features match for PnP
-    # (every moved object comes out as removed + inserted); 12 pre views keep embed_pre short.
-    "synth.views_pre=12", "synth.views_post=8", "synth.width=320", "synth.height=240",
-    "train.iterations=1500", "train.max_gaussians=20000",
-    "segment3d.resolution=64", "refine.epochs=15", "refine.eval_epochs=15", "refine.patience=5",
-]
-
-
-# Marked slow until upstream 2D detection gives compact templates at CI sizes: on this scene
-# change2d's move-out masks cover up to half the image (pre-change model at ~17.5 dB held-out),
-# so the template clouds, 3D masks and projected masks are far too large (pooled F1 ~0.12 at
-# 2026-12-14). Un-mark it once it passes: it takes ~4 min on 2 cores.
+# The README's main job: the demo scene with every default (~7 min on 2 cores, so slow; the
+# fast suite's tests/e2e/test_pipeline_smoke.py runs a small scene). The bounds are below what
+# two hosts measured (F1 0.951 / 0.956, the moved box 0.21 deg / 0.9 mm and 0.54 deg / 0.5 mm):
+# SfM and training differ across CPU models.
+SCENE, SETS = "demo", []
 pytestmark = pytest.mark.slow
 
 
@@ -40,7 +31,7 @@ def run(tmp_path_factory):
     from gscd.engine.store import Store
 
     cache = str(tmp_path_factory.mktemp("cache"))
-    results = run_dag("tiny", cache=cache, sets=SETS)
+    results = run_dag(SCENE, cache=cache, sets=SETS)
     failed = [f"{r.stage}: {r.reason}" for r in results if r.status == "failed" or r.input_error]
     assert not failed, failed
     by = {r.stage: r for r in results}
@@ -54,9 +45,10 @@ def test_pipeline_scores_and_objects(run):
     assert s["gt_changed_objects"] == 3
     assert s["gt_objects_found"] == 3, s
     assert s["classification_accuracy"] == 1.0, s
-    assert s["f1"] > 0.8, s
-    assert s["max_rotation_error_deg"] is not None and s["max_rotation_error_deg"] < 3.0, s
-    assert s["max_translation_error_mm"] < 20.0, s
+    assert s["false_objects"] == 0, s
+    assert s["f1"] > 0.93, s
+    assert s["max_rotation_error_deg"] is not None and s["max_rotation_error_deg"] < 1.0, s
+    assert s["max_translation_error_mm"] < 5.0, s
     m = run["read"]("evaluate", "metrics", "table").to_pydict()
     assert m["name"][-1] == "pooled" and abs(m["f1"][-1] - s["f1"]) < 1e-3
     # The pooled matrix is the sum of the per-view ones.
@@ -73,7 +65,7 @@ def test_exports(run, tmp_path):
     from gscd.cameras import CameraSet
     from gscd.splat.ply import read_ply
 
-    _export(run["cache"], "tiny:project", tmp_path / "proj")
+    _export(run["cache"], f"{SCENE}:project", tmp_path / "proj")
     cams = CameraSet.from_table(run["read"]("refine", "cameras", "table"))
     numbers = [int(re.findall(r"\d+", Path(n).stem)[-1]) for n, s in zip(cams.names, cams.split) if s == "eval"]
     expect = {f"masks_new/mask_{n:05d}.png" for n in numbers} | {f"masks_new/mask_new_{n:05d}.png" for n in numbers}
@@ -84,7 +76,7 @@ def test_exports(run, tmp_path):
     img = cv2.imread(str(tmp_path / "proj" / sorted(expect)[0]), cv2.IMREAD_UNCHANGED)
     assert img.dtype == np.uint8 and set(np.unique(img)) <= {0, 255}
 
-    _export(run["cache"], "tiny:segment3d/objects", tmp_path / "objs")
+    _export(run["cache"], f"{SCENE}:segment3d/objects", tmp_path / "objs")
     table = run["read"]("segment3d", "object_table", "table").to_pydict()
     plys = sorted((tmp_path / "objs").glob("*.ply"))
     want = [n for n, c in zip(table["n_gaussians"], table["class"]) if c in ("moved", "removed") and n > 0]
