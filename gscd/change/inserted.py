@@ -110,17 +110,15 @@ def segment_inserted(
     if params.inserted_stereo_margin is not None and images is not None:
         if len(images) != V:
             raise ValueError(f"segment_inserted: {len(images)} images for {V} masks")
-        if params.stereo_surface_max_seen_through is not None and depths is not None:
-            # Sweeping on back to the surface that was there before: a grid the views see that
-            # surface through almost everywhere is not an object (its masks are on that surface).
-            n = grid.occupancy.sum()
-            left = carve_seen_through(grid, images, masks, Ks, w2cs, params.inserted_stereo_margin, params.stereo(),
-                                      depths).occupancy.sum()
-            if n and 1 - left / n > params.stereo_surface_max_seen_through:
-                return Segment3DResult(None, np.arange(V), masks, None,
-                                       f"the views see the surface that was there before through {1 - left / n:.2f} "
-                                       f"of its grid")
-        grid = carve_seen_through(grid, images, masks, Ks, w2cs, params.inserted_stereo_margin, params.stereo())
+        decide = params.stereo_surface_max_seen_through is not None and depths is not None
+        # Swept on back to the surface that was there before (for the decision only): a grid the
+        # views see that surface through almost everywhere is not an object (its masks are on it).
+        carved, seen = carve_seen_through_both(grid, images, masks, Ks, w2cs, params.inserted_stereo_margin,
+                                               params.stereo(), depths if decide else None)
+        if decide and seen > params.stereo_surface_max_seen_through:
+            return Segment3DResult(None, np.arange(V), masks, None,
+                                   f"the views see the surface that was there before through {seen:.2f} of its grid")
+        grid = carved
     if params.inserted_erosion > 0:
         from scipy.ndimage import binary_erosion
 
@@ -178,20 +176,29 @@ def mask_coverage(grid: VoxelGrid, masks: Sequence[np.ndarray], Ks: np.ndarray, 
 
 
 def carve_seen_through(grid: VoxelGrid, images: Sequence[np.ndarray], masks: Sequence[np.ndarray], Ks: np.ndarray,
-                       w2cs: np.ndarray, rel_margin: float, stereo, surface: Sequence[np.ndarray] | None = None
-                       ) -> VoxelGrid:
+                       w2cs: np.ndarray, rel_margin: float, stereo) -> VoxelGrid:
     """The grid without the occupied nodes some view sees through: per view, the stereo depth of
     its mask pixels against the other views (searched over the occupied nodes' depth range),
     and a node in front of it by more than ``rel_margin`` of that depth is empty space."""
-    from gscd.change.stereo import hull_depth_maps, in_front_of_depth
+    return carve_seen_through_both(grid, images, masks, Ks, w2cs, rel_margin, stereo, None)[0]
+
+
+def carve_seen_through_both(grid: VoxelGrid, images: Sequence[np.ndarray], masks: Sequence[np.ndarray],
+                            Ks: np.ndarray, w2cs: np.ndarray, rel_margin: float, stereo,
+                            surface: Sequence[np.ndarray] | None) -> tuple[VoxelGrid, float]:
+    """(`carve_seen_through`'s grid, the fraction of its occupied nodes seen through when the
+    sweep goes on back to ``surface``, V (H, W) z-depth of what was there before; 0.0 without
+    it), from one sweep per view (`gscd.change.stereo.hull_depth_maps_both`)."""
+    from gscd.change.stereo import hull_depth_maps_both, in_front_of_depth
 
     occ = grid.occupancy.reshape(-1).copy()
     if not occ.any():
-        return grid
+        return grid, 0.0
     nodes = grid.node_points().reshape(-1, 3)[occ]
-    depth = hull_depth_maps(nodes, images, masks, Ks, w2cs, stereo, surface)
-    occ[occ] = ~in_front_of_depth(nodes, depth, Ks, w2cs, rel_margin)
-    return VoxelGrid(occ.reshape(grid.resolution), grid.bbox_min, grid.bbox_max)
+    to_surface, hull_only = hull_depth_maps_both(nodes, images, masks, Ks, w2cs, stereo, surface)
+    seen = float(in_front_of_depth(nodes, to_surface, Ks, w2cs, rel_margin).mean()) if surface is not None else 0.0
+    occ[occ] = ~in_front_of_depth(nodes, hull_only, Ks, w2cs, rel_margin)
+    return VoxelGrid(occ.reshape(grid.resolution), grid.bbox_min, grid.bbox_max), seen
 
 
 def mask_ray_samples(masks: Sequence[np.ndarray], Ks: np.ndarray, w2cs: np.ndarray, lo: np.ndarray, hi: np.ndarray,

@@ -181,10 +181,10 @@ class Segment3DParams:
     stereo_surface_max_seen_through: float | None = None
     """Inserted objects (with ``depths`` and images): sweep the stereo on back to the depth test's
     surface and drop the grid when its views see that surface through more than this fraction of
-    its nodes (`gscd.change.stereo.hull_depth_maps` with ``surface``): masks on what was there
+    its nodes (`gscd.change.stereo.hull_depth_maps_both` with ``surface``): masks on what was there
     before give a hull in front of it whose own depths match nothing. None = off."""
     stereo_back_planes: int = 32
-    """Stereo: planes from the hull's far end back to that surface."""
+    """Stereo: planes from the hull's far end back to that surface (gscd.change.stereo.hull_depth_maps_both)."""
     seed: int = 0
     """Seed of the inserted-object point sampling."""
 

@@ -60,7 +60,7 @@ class StereoParams:
     front_planes: int = 64
     """Planes of the front sweep (uniform in inverse depth)."""
     back_planes: int = 32
-    """(`hull_depth_maps` with ``surface``) planes from the hull's far end back to the surface that
+    """(`hull_depth_maps_both` with ``surface``) planes from the hull's far end back to the surface that
     was there before."""
     fill: int = 3
     """Mask pixels left without a depth take that of the nearest pixel with one when it is at most
@@ -97,7 +97,8 @@ def _box(x: np.ndarray, w: int) -> np.ndarray:
 
 def plane_sweep_depth(ref: np.ndarray, K_ref: np.ndarray, w2c_ref: np.ndarray, sources: Sequence[np.ndarray],
                       K_src: np.ndarray, w2c_src: np.ndarray, mask: np.ndarray, depth_range: tuple[float, float],
-                      params: StereoParams = StereoParams(), back_to: float | None = None) -> tuple[np.ndarray, np.ndarray]:
+                      params: StereoParams = StereoParams(),
+                      back_to: float | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Depth of the reference view's mask pixels by plane sweep and windowed colour NCC.
 
     Args:
@@ -110,6 +111,12 @@ def plane_sweep_depth(ref: np.ndarray, K_ref: np.ndarray, w2c_ref: np.ndarray, s
         best correlation below ``min_ncc``); score (H, W) float64 best mean correlation (NaN
         outside the mask).
     """
+    return _plane_sweep(ref, K_ref, w2c_ref, sources, K_src, w2c_src, mask, depth_range, params, back_to)[0]
+
+
+def _plane_sweep(ref, K_ref, w2c_ref, sources, K_src, w2c_src, mask, depth_range, params, back_to):
+    """`plane_sweep_depth`'s (depth, score), and the same over the planes before the ``back_to``
+    ones (the result without them; None when no back planes were swept): one sweep gives both."""
     import cv2
 
     ref = np.asarray(ref)
@@ -126,10 +133,8 @@ def plane_sweep_depth(ref: np.ndarray, K_ref: np.ndarray, w2c_ref: np.ndarray, s
         raise ValueError(f"stereo window: {params.window}; expected an odd size >= 3")
     if params.front_range is not None and not 0 < params.front_range < 1:
         raise ValueError(f"stereo front_range: {params.front_range}; expected in (0, 1) or None")
-    depth = np.full((H, W), np.nan)
-    score = np.full((H, W), np.nan)
     if S == 0 or not mask.any():
-        return depth, score
+        return (np.full((H, W), np.nan), np.full((H, W), np.nan)), None
     w, k = params.window, max(1, min(params.top_k, S))
     # Work on the mask's box grown by the window: the windows of its pixels lie inside it, so
     # the figures are those of the whole image at a tenth of the cost.
@@ -151,11 +156,15 @@ def plane_sweep_depth(ref: np.ndarray, K_ref: np.ndarray, w2c_ref: np.ndarray, s
     if params.front_range is not None and params.front_planes > 0:
         front = np.linspace(1.0 / (near * (1.0 - params.front_range)), 1.0 / near, params.front_planes + 1)[:-1]
         inv = np.concatenate([front, inv])
+    n_hull = len(inv)
     if back_to is not None and back_to > far and params.back_planes > 0:
         inv = np.concatenate([inv, np.linspace(1.0 / far, 1.0 / back_to, params.back_planes + 1)[1:]])
     best = np.full(a.shape[:2], -np.inf, np.float32)
     best_d = np.full(a.shape[:2], np.nan)
-    for z in 1.0 / inv:
+    hull_only = None
+    for i, z in enumerate(1.0 / inv):
+        if i == n_hull:  # the back planes start: keep the result without them
+            hull_only = (best.copy(), best_d.copy())
         nccs = np.full((S,) + a.shape[:2], -1.0, np.float32)
         for s in range(S):
             Hm = plane_homography(K_ref, w2c_ref, K_src[s], w2c_src[s], z) @ shift
@@ -173,15 +182,20 @@ def plane_sweep_depth(ref: np.ndarray, K_ref: np.ndarray, w2c_ref: np.ndarray, s
         best[better] = agg[better]
         best_d[better] = z
     crop = mask[r0:r1, c0:c1]
-    ok = crop & textured & (best >= params.min_ncc)
-    depth[r0:r1, c0:c1][ok] = best_d[ok]
-    score[r0:r1, c0:c1][crop] = best[crop]
-    ok = np.isfinite(depth)
-    if params.median > 1 and ok.any():
-        depth = _masked_median(depth, params.median)
-    if params.fill > 0 and ok.any():
-        depth = _fill_nearest(depth, mask, params.fill)
-    return depth, score
+
+    def finish(best, best_d):
+        depth, score = np.full((H, W), np.nan), np.full((H, W), np.nan)
+        ok = crop & textured & (best >= params.min_ncc)
+        depth[r0:r1, c0:c1][ok] = best_d[ok]
+        score[r0:r1, c0:c1][crop] = best[crop]
+        ok = np.isfinite(depth)
+        if params.median > 1 and ok.any():
+            depth = _masked_median(depth, params.median)
+        if params.fill > 0 and ok.any():
+            depth = _fill_nearest(depth, mask, params.fill)
+        return depth, score
+
+    return finish(best, best_d), None if hull_only is None else finish(*hull_only)
 
 
 def _fill_nearest(depth: np.ndarray, mask: np.ndarray, reach: float) -> np.ndarray:
@@ -230,26 +244,36 @@ def in_front_of_depth(points: np.ndarray, depths: Sequence[np.ndarray], Ks: np.n
 
 
 def hull_depth_maps(nodes: np.ndarray, images: Sequence[np.ndarray], masks: Sequence[np.ndarray], Ks: np.ndarray,
-                    w2cs: np.ndarray, params: StereoParams = StereoParams(),
-                    surface: Sequence[np.ndarray] | None = None) -> list[np.ndarray]:
+                    w2cs: np.ndarray, params: StereoParams = StereoParams()) -> list[np.ndarray]:
     """Per view, the plane-sweep depth of its mask pixels against the other views, searched over
-    the z-depth range of the hull ``nodes`` (M, 3) in that view (grown 10 %) and, with
-    ``surface`` (V (H, W) z-depth of what was there before), on back to that surface's depth
-    in the mask (its 95th percentile, grown 5 %): what a view sees in its mask is either the
-    new object or, where the mask is wrong, that surface.
+    the z-depth range of the hull ``nodes`` (M, 3) in that view (grown 10 %; in front of it too
+    with ``params.front_range``).
 
     Args: images V (H_v, W_v, 3) uint8; masks V (H_v, W_v) bool; Ks (V, 3, 3); w2cs (V, 4, 4).
     Returns V (H_v, W_v) depth maps, NaN where unknown.
     """
+    return hull_depth_maps_both(nodes, images, masks, Ks, w2cs, params)[0]
+
+
+def hull_depth_maps_both(nodes: np.ndarray, images: Sequence[np.ndarray], masks: Sequence[np.ndarray], Ks: np.ndarray,
+                         w2cs: np.ndarray, params: StereoParams = StereoParams(),
+                         surface: Sequence[np.ndarray] | None = None) -> tuple[list[np.ndarray], list[np.ndarray]]:
+    """(the depth maps searched on back to ``surface``, `hull_depth_maps`) from one sweep per
+    view. With ``surface`` (V (H, W) z-depth of what was there before) the sweep goes on past
+    the hull to that surface's depth in the mask (95th percentile, grown 5 %;
+    ``params.back_planes`` planes): what a view sees in its mask is the new object or, where the
+    mask is wrong, that surface. The second maps are those of the planes before the back ones;
+    without ``surface`` both are `hull_depth_maps`."""
     V = len(images)
     assert len(masks) == V and np.shape(Ks) == (V, 3, 3) and np.shape(w2cs) == (V, 4, 4)
-    out = []
+    out, hull_only = [], []
     for r in range(V):
         z = nodes @ w2cs[r][2, :3] + w2cs[r][2, 3]
         z = z[z > 1e-6]
         H, W = np.shape(masks[r])
         if len(z) == 0 or V < 2:
             out.append(np.full((H, W), np.nan))
+            hull_only.append(out[-1])
             continue
         span = z.max() - z.min()
         rng = (max(z.min() - 0.1 * span, 1e-3), z.max() + 0.1 * span + 1e-6)
@@ -259,9 +283,15 @@ def hull_depth_maps(nodes: np.ndarray, images: Sequence[np.ndarray], masks: Sequ
             sd = np.asarray(surface[r], np.float64)[np.asarray(masks[r], bool)]
             sd = sd[np.isfinite(sd) & (sd > 0)]
             back = 1.05 * float(np.percentile(sd, 95)) if len(sd) else None
-        d, _ = plane_sweep_depth(images[r], Ks[r], w2cs[r], [images[s] for s in src], Ks[src], w2cs[src],
-                                 masks[r], rng, replace(params, fill=0), back_to=back)
-        out.append(d)
+        full, hull = _plane_sweep(images[r], Ks[r], w2cs[r], [images[s] for s in src], Ks[src], w2cs[src],
+                                  masks[r], rng, replace(params, fill=0), back)
+        out.append(full[0])
+        hull_only.append(full[0] if hull is None else hull[0])
+    fused = _fused(out, masks, Ks, w2cs, params)
+    return fused, fused if surface is None else _fused(hull_only, masks, Ks, w2cs, params)
+
+
+def _fused(out, masks, Ks, w2cs, params: StereoParams) -> list[np.ndarray]:
     if params.consistency is not None:
         out = consistent_depths(out, Ks, w2cs, params.consistency)
     if params.fill > 0:

@@ -5,7 +5,7 @@ import pytest
 from scipy.ndimage import map_coordinates
 
 from gscd.cameras import look_at_w2c, make_K
-from gscd.change.inserted import carve_seen_through, segment_inserted
+from gscd.change.inserted import carve_seen_through, carve_seen_through_both, segment_inserted
 from gscd.change.segment3d import Segment3DParams
 from gscd.change.stereo import (
     StereoParams,
@@ -237,7 +237,8 @@ def test_sweep_to_the_surface_carves_a_hull_in_front_of_what_was_there(views):
     grid = VoxelGrid(np.ones((20, 20, 10), bool), np.array([-0.1, -0.1, -1.2]), np.array([0.1, 0.1, -0.8]))
     surface = [np.where(m, 2.0, np.nan) for m in masks]
     kept = carve_seen_through(grid, imgs, masks, Ks, w2cs, 0.02, StereoParams()).occupancy.mean()
-    gone = carve_seen_through(grid, imgs, masks, Ks, w2cs, 0.02, StereoParams(), surface).occupancy.mean()
+    _, seen = carve_seen_through_both(grid, imgs, masks, Ks, w2cs, 0.02, StereoParams(), surface)
+    gone = 1.0 - seen  # the occupancy left, were it carved with the sweep back to the surface
     assert kept > 0.9  # the hull's own depths match nothing there
     assert gone < 0.05
 

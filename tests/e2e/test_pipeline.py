@@ -20,7 +20,7 @@ import pytest
 # fast suite's tests/e2e/test_pipeline_smoke.py runs a small scene). The bounds are below what
 # two hosts measured (F1 0.951 / 0.956, the moved box 0.21 deg / 0.9 mm and 0.54 deg / 0.5 mm):
 # SfM and training differ across CPU models.
-SCENE, SETS = "demo", []
+SCENE = "demo"
 pytestmark = pytest.mark.slow
 
 
@@ -31,7 +31,7 @@ def run(tmp_path_factory):
     from gscd.engine.store import Store
 
     cache = str(tmp_path_factory.mktemp("cache"))
-    results = run_dag(SCENE, cache=cache, sets=SETS)
+    results = run_dag(SCENE, cache=cache)
     failed = [f"{r.stage}: {r.reason}" for r in results if r.status == "failed" or r.input_error]
     assert not failed, failed
     by = {r.stage: r for r in results}
