@@ -1,5 +1,5 @@
 """Time of the change-detection stages (`render_post` through `evaluate`) with the pre-change
-stages (synth, ingest, sfm, train, embed_pre) cached.
+stages (synth, ingest, sfm, train, embed_pre, render_pre) cached.
 
 The 2-core machines are shared hosts whose speed varies from day to day (session 16's code gave
 58.7 s on one day and 75-81 s on another, run alternately with the newer code): the script

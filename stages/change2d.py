@@ -108,6 +108,14 @@ class Change2dStageParams:
     scenes 0.84-1.12). None = keep all (authors)."""
     pre_views: int = 3
     """Pre-change captures compared per mask: the nearest by camera centre that see 90 % of it."""
+    pre_depth_tolerance: float | None = 0.05
+    """A mask's surface point counts as seen by a pre-change capture only where it lies at most
+    this much (relative) behind the pre-change model's depth there (`render_pre`), and colours
+    are compared on such points only. Why: the nearest captures of a floor patch the model lacks
+    may show the table in front of it; compared with them, the patch looked new (mix and swap
+    seed 3, view 2: 0-23 % of its points unhidden in the 12 nearest captures; every true mask of
+    those scenes 56-100 %). None, or a workflow without `render_pre`: the frustum test alone
+    (sessions 18-20)."""
 
 
 def _check(p: Change2dStageParams) -> None:
@@ -153,20 +161,24 @@ def _check(p: Change2dStageParams) -> None:
         raise InputError(f"change2d.max_pre_agreement: expected > 0 or None, got {p.max_pre_agreement}")
     if p.pre_views < 1:
         raise InputError(f"change2d.pre_views: expected >= 1, got {p.pre_views}")
+    if p.pre_depth_tolerance is not None and not p.pre_depth_tolerance >= 0:
+        raise InputError(f"change2d.pre_depth_tolerance: expected >= 0 or None, got {p.pre_depth_tolerance}")
 
 
 @stage(
     name="change2d",
-    version="13",
+    version="14",
     params=Change2dStageParams,
     inputs={"rgb": "render_post.rgb", "depth": "render_post.depth", "post_images": "ingest.post_images",
-            "cameras": "localize.cameras", "pre_images": "ingest.pre_images", "pre_cameras": "sfm.cameras"},
+            "cameras": "localize.cameras", "pre_images": "ingest.pre_images", "pre_cameras": "sfm.cameras",
+            "pre_depth": "?render_pre.depth"},
     outputs={"similarity": "array", "valid": "array", "change_mask": "array", "move_out": "array",
              "move_in": "array", "masks": "table", "boxes": "table", "stats": "json",
              "render_embeddings": "array", "capture_embeddings": "array"},
     env=("torch_threads",),
 )
-def change2d(ctx: Ctx, params: Change2dStageParams, rgb, depth, post_images, cameras, pre_images, pre_cameras) -> dict:
+def change2d(ctx: Ctx, params: Change2dStageParams, rgb, depth, post_images, cameras, pre_images, pre_cameras,
+             pre_depth=None) -> dict:
     import pyarrow as pa
 
     from gscd.cameras import CameraSet
@@ -188,7 +200,7 @@ def change2d(ctx: Ctx, params: Change2dStageParams, rgb, depth, post_images, cam
     except (ValueError, FileNotFoundError) as e:
         raise InputError(f"change2d.matcher: {e}") from None
     lp = library_params(params, Change2dParams)
-    pre_check = PreCaptureCheck(params, pre_images, pre_cameras) if (
+    pre_check = PreCaptureCheck(params, pre_images, pre_cameras, pre_depth) if (
         params.min_pre_seen is not None or params.max_pre_agreement is not None) else None
 
     sims, valids, changes, outs, ins, emb_r, emb_c = [], [], [], [], [], [], []
@@ -262,7 +274,7 @@ class PreCaptureCheck:
     """`change2d.min_pre_seen` / `max_pre_agreement`: drop masks whose content the pre-change
     captures show unchanged, or never saw (`gscd.change.seen_before`)."""
 
-    def __init__(self, params: Change2dStageParams, pre_images, pre_cameras) -> None:
+    def __init__(self, params: Change2dStageParams, pre_images, pre_cameras, pre_depth=None) -> None:
         from gscd.cameras import CameraSet
 
         cams = CameraSet.from_table(pre_cameras)
@@ -274,6 +286,13 @@ class PreCaptureCheck:
         self.Ks, self.w2cs = cams.K[self.posed], cams.w2c[self.posed]
         self.size = (int(pre_images.shape[2]), int(pre_images.shape[1]))
         self.images, self.params, self._blurred = pre_images, params, {}
+        self.depth = None
+        if pre_depth is not None and params.pre_depth_tolerance is not None:
+            if tuple(pre_depth.shape) != (len(cams), *pre_images.shape[1:3]):
+                raise InputError(f"render_pre.depth has shape {tuple(pre_depth.shape)}; expected "
+                                 f"{(len(cams), *pre_images.shape[1:3])} (one depth map per sfm.cameras row)")
+            self.depth = pre_depth
+        self._depths: dict[int, np.ndarray] = {}
 
     def _pre_blurred(self, j: int) -> np.ndarray:
         from gscd.change.change2d import blur
@@ -281,6 +300,11 @@ class PreCaptureCheck:
         if j not in self._blurred:
             self._blurred[j] = blur(np.asarray(self.images[self.posed[j]]), self.params.blur_frac).astype(np.float32)
         return self._blurred[j]
+
+    def _pre_depth(self, j: int) -> np.ndarray:
+        if j not in self._depths:
+            self._depths[j] = np.asarray(self.depth[self.posed[j]], np.float64)
+        return self._depths[j]
 
     def filter(self, r, render, capture, depth, K, w2c):
         """``r`` (a `ChangeResult`) without the masks that fail the tests; counts in ``r.stats``."""
@@ -300,7 +324,9 @@ class PreCaptureCheck:
             keep = np.ones(len(masks), bool)
             for i, m in enumerate(masks):
                 sb = seen_before(m, capture_b, render_b, surface, w2c, self.Ks, self.w2cs, self.size,
-                                 self._pre_blurred, n_views=p.pre_views)
+                                 self._pre_blurred, n_views=p.pre_views,
+                                 pre_depth=None if self.depth is None else self._pre_depth,
+                                 depth_tolerance=p.pre_depth_tolerance or 0.0)
                 if p.min_pre_seen is not None and sb.seen_fraction < p.min_pre_seen:
                     keep[i] = False
                     stats[f"dropped_unseen_{kind[5:]}"] = stats.get(f"dropped_unseen_{kind[5:]}", 0) + 1

@@ -32,13 +32,15 @@ class RenderPostParams:
     """... the alpha of those Gaussians above which their depth is used."""
 
 
-def render_views(arrays, cams, params: RenderPostParams, progress=lambda it, **k: it, scene_scale: float | None = None):
+def render_views(arrays, cams, params: RenderPostParams, progress=lambda it, **k: it, scene_scale: float | None = None,
+                 depth_only: bool = False, desc: str = "render_post"):
     """Render the Gaussian model arrays at cameras.
 
     Args: arrays: mapping with means (N,3), quats (N,4) wxyz, log_scales (N,3), logit_opacities (N,),
         sh (N,K,3); cams: gscd.cameras.CameraSet; scene_scale: the model's scene scale (needed
         when ``params.depth_max_scale`` is set).
-    Returns: rgb (C,H,W,3) uint8, depth (C,H,W) float32, alpha (C,H,W) float32 (of all Gaussians).
+    Returns: rgb (C,H,W,3) uint8 (None with ``depth_only``), depth (C,H,W) float32, alpha (C,H,W)
+        float32 (of all Gaussians).
     Raises ValueError naming a missing array or a wrong shape.
     """
     import torch
@@ -54,13 +56,17 @@ def render_views(arrays, cams, params: RenderPostParams, progress=lambda it, **k
         surface = g.subset(keep) if not bool(keep.all()) else None
     bg = torch.tensor([params.background], dtype=torch.float32)
     rgbs, depths, alphas = [], [], []
-    for i in progress(range(len(cams)), total=len(cams), desc="render_post"):
+    for i in progress(range(len(cams)), total=len(cams), desc=desc):
         W, H = int(cams.width[i]), int(cams.height[i])
         w2c = torch.as_tensor(cams.w2c[i:i + 1], dtype=torch.float32)
         K = torch.as_tensor(cams.K[i:i + 1], dtype=torch.float32)
-        out, alpha, _ = render(g, w2c, K, W, H, backgrounds=bg, render_mode="RGB+ED", backend=params.backend)
-        rgb = out[0, ..., :3].clamp(0, 1).numpy()
-        depth = out[0, ..., 3].numpy().astype(np.float32)
+        if depth_only:
+            out, alpha, _ = render(g, w2c, K, W, H, render_mode="ED", backend=params.backend)
+            rgb, depth = None, out[0, ..., 0].numpy().astype(np.float32)
+        else:
+            out, alpha, _ = render(g, w2c, K, W, H, backgrounds=bg, render_mode="RGB+ED", backend=params.backend)
+            rgb = out[0, ..., :3].clamp(0, 1).numpy()
+            depth = out[0, ..., 3].numpy().astype(np.float32)
         a = alpha[0, ..., 0].numpy().astype(np.float32)
         if surface is not None and len(surface.means):
             d2, a2, _ = render(surface, w2c, K, W, H, render_mode="ED", backend=params.backend)
@@ -70,12 +76,13 @@ def render_views(arrays, cams, params: RenderPostParams, progress=lambda it, **k
         if empty.any():
             depth = depth.copy()
             depth[empty] = depth[~empty].max() if (~empty).any() else 0.0
-        rgbs.append(np.round(rgb * 255).astype(np.uint8))
+        if rgb is not None:
+            rgbs.append(np.round(rgb * 255).astype(np.uint8))
         depths.append(depth)
         alphas.append(a)
-    if not rgbs:
+    if not depths:
         return np.zeros((0, 0, 0, 3), np.uint8), np.zeros((0, 0, 0), np.float32), np.zeros((0, 0, 0), np.float32)
-    return np.stack(rgbs), np.stack(depths), np.stack(alphas)
+    return (None if depth_only else np.stack(rgbs)), np.stack(depths), np.stack(alphas)
 
 
 def check_depth_max_scale(value, stage_name: str) -> None:

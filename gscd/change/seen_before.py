@@ -13,6 +13,10 @@ surface behind it; a true move-out mask shows the background in the capture, whi
 pre-change captures show the object that stood there: both disagree with the old photos about as
 much as with the render (ratio 0.84-1.12 over the 78 true masks of five scenes; 0.17 for a floor
 stripe the model blurred).
+
+With the pre-change model's depth at the pre-change views, a point counts as seen by a capture
+only where nothing the model holds stands in front of it there: the nearest captures of a floor
+patch may show the table that hides it, and a comparison with them compares with the table.
 """
 
 from __future__ import annotations
@@ -31,7 +35,8 @@ class SeenBefore:
 
     seen_fraction: float
     """Fraction of the mask's pixels whose surface point (at the rendered depth) falls inside,
-    and in front of, at least one pre-change capture."""
+    and in front of, at least one pre-change capture (and, given the pre-change depths, is not
+    hidden there)."""
     agreement_ratio: float
     """Colour error of the capture against the nearest pre-change captures (median over them)
     divided by its error against the render, on the mask; NaN when no pre-change capture sees
@@ -40,10 +45,23 @@ class SeenBefore:
     """Indices (into the given pre-change cameras) of the captures compared."""
 
 
-def _in_view(points: np.ndarray, K: np.ndarray, w2c: np.ndarray, W: int, H: int) -> tuple[np.ndarray, np.ndarray]:
+def _in_view(points: np.ndarray, K: np.ndarray, w2c: np.ndarray, W: int, H: int):
+    """(uv (M, 2), z (M,), in front of the camera and inside its image (M,) bool)."""
     uv, z = project(points, K, w2c)
     ok = (z > 1e-6) & (uv[:, 0] >= 0) & (uv[:, 0] < W) & (uv[:, 1] >= 0) & (uv[:, 1] < H)
-    return uv, ok
+    return uv, z, ok
+
+
+def _unhidden(uv: np.ndarray, z: np.ndarray, ok: np.ndarray, depth: np.ndarray, tolerance: float) -> np.ndarray:
+    """``ok`` less the points the model's surface hides: (M,) bool, true where the point's depth
+    ``z`` is at most ``(1 + tolerance)`` x the expected depth ``depth`` (H, W) at its pixel."""
+    Hd, Wd = depth.shape
+    out = ok.copy()
+    idx = np.flatnonzero(ok)
+    c = np.clip(uv[idx, 0].astype(np.int64), 0, Wd - 1)
+    r = np.clip(uv[idx, 1].astype(np.int64), 0, Hd - 1)
+    out[idx] = z[idx] <= np.asarray(depth, np.float64)[r, c] * (1.0 + tolerance)
+    return out
 
 
 def _sample(image: np.ndarray, uv: np.ndarray) -> np.ndarray:
@@ -66,6 +84,8 @@ def seen_before(
     pre_image_b,
     n_views: int = 3,
     min_view_fraction: float = 0.9,
+    pre_depth=None,
+    depth_tolerance: float = 0.05,
 ) -> SeenBefore:
     """Compare one change mask of a post-change view with the pre-change captures.
 
@@ -82,9 +102,13 @@ def seen_before(
             only for the views compared; the caller caches).
         n_views: compare with this many captures, the nearest by camera centre among those that
             see at least ``min_view_fraction`` of the mask's points.
+        pre_depth: optional callable ``j -> (H_j, W_j)`` expected depth of the pre-change model at
+            capture j; given, a point counts as seen by j only where it lies at most
+            ``depth_tolerance`` (relative) behind that depth, and colours are compared there only.
+            None: the frustum test alone.
     """
     assert mask.ndim == 2 and mask.shape == surface.shape[:2] == capture_b.shape[:2] == render_b.shape[:2]
-    assert n_views >= 1 and 0 < min_view_fraction <= 1
+    assert n_views >= 1 and 0 < min_view_fraction <= 1 and depth_tolerance >= 0
     ys, xs = np.nonzero(mask)
     if not len(xs):
         return SeenBefore(0.0, float("nan"), [])
@@ -96,7 +120,9 @@ def seen_before(
     errors, used = [], []
     Wp, Hp = pre_size
     for j in np.argsort(dist, kind="stable"):
-        uv, ok = _in_view(X, pre_Ks[j], pre_w2cs[j], Wp, Hp)
+        uv, z, ok = _in_view(X, pre_Ks[j], pre_w2cs[j], Wp, Hp)
+        if pre_depth is not None and ok.any():
+            ok = _unhidden(uv, z, ok, pre_depth(int(j)), depth_tolerance)
         seen |= ok
         if len(used) < n_views and ok.mean() >= min_view_fraction:
             errors.append(float(np.abs(C[ok] - _sample(pre_image_b(int(j)), uv[ok])).mean()))

@@ -90,7 +90,17 @@ def parse_source(text: str, where: str) -> Source:
 # --------------------------------------------------------------------------- params
 
 def _field_docs(cls: type) -> dict[str, str]:
-    """Docstrings of dataclass fields: the string literal right after each annotated field."""
+    """Docstrings of dataclass fields: the string literal right after each annotated field, in
+    the class or, for inherited fields, in the base that declares them."""
+    docs: dict[str, str] = {}
+    for base in reversed(cls.__mro__[1:]):
+        if dataclasses.is_dataclass(base):
+            docs.update(_own_field_docs(base))
+    docs.update(_own_field_docs(cls))
+    return docs
+
+
+def _own_field_docs(cls: type) -> dict[str, str]:
     try:
         src = textwrap.dedent(inspect.getsource(cls))
     except (OSError, TypeError):

@@ -192,7 +192,7 @@ def test_change2d_stage_finds_moved_object():
     # No pre-change captures here: their checks (min_pre_seen, max_pre_agreement) are off.
     out = change2d(_Ctx(), Change2dStageParams(min_pre_seen=None, max_pre_agreement=None), rgb=render[None],
                    depth=np.full((1, H, W), 2.0, np.float32), post_images=post, cameras=cams.to_table(),
-                   pre_images=None, pre_cameras=None)
+                   pre_images=None, pre_cameras=None, pre_depth=None)
     assert out["similarity"].shape == (1, H, W) and out["change_mask"].dtype == np.uint8
     iou = lambda a, b: (a & b).sum() / max((a | b).sum(), 1)
     assert iou(out["change_mask"][0].astype(bool), old | new) > 0.5
@@ -239,6 +239,35 @@ def test_render_post_depth_and_empty_pixels():
     with pytest.raises(InputError, match="render_post.depth_max_scale"):
         render_post(_Ctx(), RenderPostParams(backend="torch", depth_max_scale=0.0), model, cams.to_table(),
                     cams.to_table())
+
+
+def test_render_pre_depth_of_every_posed_pre_change_view():
+    """The same opaque Gaussian seen from two posed pre-change cameras 2 and 3 units away: their
+    depth there; an unposed camera's row stays 0; bad params and no pose are named."""
+    from gscd.cameras import CameraSet
+    from gscd.engine import InputError
+    from gscd.splat.model import rgb_to_sh_dc
+    from stages.render_pre import RenderPreParams, render_pre
+
+    H, W = 48, 64
+    K = np.array([[60, 0, W / 2], [0, 60, H / 2], [0, 0, 1.0]])
+    model = {
+        "means": np.array([[0.0, 0.0, 2.0]], np.float32), "quats": np.array([[1.0, 0, 0, 0]], np.float32),
+        "log_scales": np.log(np.array([[0.3, 0.3, 0.01]], np.float32)), "logit_opacities": np.array([8.0], np.float32),
+        "sh": rgb_to_sh_dc(torch.tensor([[0.5, 0.5, 0.5]])).numpy()[:, None, :].astype(np.float32),
+    }
+    back = np.eye(4)
+    back[2, 3] = 1.0  # the camera 1 unit further back
+    cams = CameraSet(["a", "b", "c"], [W] * 3, [H] * 3, [K] * 3, [np.eye(4), back, np.eye(4)], [True, True, False])
+    depth = render_pre(_Ctx(), RenderPreParams(backend="torch", depth_max_scale=None), model, cams.to_table())["depth"]
+    assert depth.shape == (3, H, W) and depth.dtype == np.float32
+    assert abs(depth[0, H // 2, W // 2] - 2.0) < 0.02 and abs(depth[1, H // 2, W // 2] - 3.0) < 0.02
+    assert not depth[2].any()
+    with pytest.raises(InputError, match="render_pre.depth_cover_alpha"):
+        render_pre(_Ctx(), RenderPreParams(depth_cover_alpha=1.0), model, cams.to_table())
+    none = CameraSet(["a"], [W], [H], [K], [np.eye(4)], [False])
+    with pytest.raises(InputError, match="no posed pre-change camera"):
+        render_pre(_Ctx(), RenderPreParams(backend="torch"), model, none.to_table())
 
 
 def test_color_change_separates_blur_from_a_real_change():

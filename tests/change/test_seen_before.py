@@ -1,5 +1,6 @@
 """gscd.change.seen_before on a textured plane seen by known cameras."""
 
+import cv2
 import numpy as np
 
 from gscd.cameras import backproject_depth, make_K
@@ -97,3 +98,52 @@ def test_the_stage_check_drops_the_mask_the_old_photos_show_and_names_bad_inputs
     assert out.stats["n_move_in"] == 1
     with pytest.raises(InputError, match="ingest.pre_images has 3 frames, sfm.cameras 4 rows"):
         PreCaptureCheck(Change2dStageParams(), pre_images[:3], cams.to_table())
+    with pytest.raises(InputError, match=r"render_pre.depth has shape \(3, 60, 80\); expected \(4, 60, 80\)"):
+        PreCaptureCheck(Change2dStageParams(), pre_images, cams.to_table(), np.zeros((3, H, W), np.float32))
+    # With the pre-change depths (nothing in front of the plane) the same mask goes.
+    deep = check.filter(r, render, capture, np.full((H, W), Z), K, _w2c(0.0))
+    check = PreCaptureCheck(Change2dStageParams(), pre_images, cams.to_table(), np.full((n, H, W), Z, np.float32))
+    out = check.filter(r, render, capture, np.full((H, W), Z), K, _w2c(0.0))
+    assert out.move_in_box.tolist() == deep.move_in_box.tolist() == [1]
+
+
+def _hidden_in(centre, surface_points):
+    """Pre-change capture at ``centre`` whose model has a red occluder at Z / 2 in front of the
+    given points: (image, depth)."""
+    from gscd.cameras import project
+
+    img = _image(*centre)
+    depth = np.full((H, W), Z)
+    uv, _ = project(surface_points, K, _w2c(*centre))
+    c, r = uv[:, 0].astype(int), uv[:, 1].astype(int)
+    ok = (c >= 0) & (c < W) & (r >= 0) & (r < H)
+    hide = np.zeros((H, W), bool)
+    hide[r[ok], c[ok]] = True
+    hide = cv2.dilate(hide.astype(np.uint8), np.ones((5, 5), np.uint8)) > 0
+    img[hide] = (220.0, 20.0, 20.0)
+    depth[hide] = Z / 2
+    return img, depth
+
+
+def test_captures_whose_model_hides_the_mask_do_not_count():
+    surface = backproject_depth(np.full((H, W), Z), K, _w2c(0.0))
+    points = surface[MASK]
+    capture = _image(0.0)
+    render = capture.copy()
+    render[MASK] = 90.0  # the model lacks this patch: not a change
+    near = [(0.1, 0.0), (-0.1, 0.05), (0.0, -0.1)]
+    far = (0.3, 0.2)
+    hidden = [_hidden_in(c, points) for c in near]
+    pre = [blur(im.astype(np.uint8)).astype(np.float32) for im, _ in hidden + [(_image(*far), None)]]
+    depths = [d for _, d in hidden] + [np.full((H, W), Z)]
+    pre_w2cs = np.stack([_w2c(*c) for c in near + [far]])
+    Ks = np.repeat(K[None], 4, 0)
+    args = (MASK, blur(capture.astype(np.uint8)), blur(render.astype(np.uint8)), surface, _w2c(0.0), Ks, pre_w2cs,
+            (W, H), lambda j: pre[j])
+    blind = seen_before(*args)  # the nearest three show the occluder: the patch looks new
+    assert sorted(blind.views) == [0, 1, 2] and blind.agreement_ratio > 0.5, blind
+    sb = seen_before(*args, pre_depth=lambda j: depths[j])
+    assert sb.views == [3] and sb.seen_fraction == 1.0 and sb.agreement_ratio < 0.2, sb
+    # With the unhidden capture gone, no capture sees the patch: unseen.
+    none = seen_before(*args[:5], Ks[:3], pre_w2cs[:3], (W, H), lambda j: pre[j], pre_depth=lambda j: depths[j])
+    assert none.seen_fraction == 0.0 and np.isnan(none.agreement_ratio) and none.views == []

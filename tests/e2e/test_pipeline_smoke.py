@@ -21,7 +21,7 @@ SETS = [
     "train.iterations=150", "train.max_gaussians=8000",
     "segment3d.resolution=32", "refine.epochs=3", "refine.eval_epochs=3", "refine.patience=2",
 ]
-UPSTREAM_OF_CHANGE2D = {"synth", "ingest", "sfm", "train", "localize", "render_post", "embed_pre"}
+UPSTREAM_OF_CHANGE2D = {"synth", "ingest", "sfm", "train", "localize", "render_post", "embed_pre", "render_pre"}
 
 
 @pytest.fixture(scope="module")
@@ -47,8 +47,8 @@ def test_every_stage_runs_and_rerun_hits(run):
     cache, results = run
     status = {r.stage: (r.status, r.reason) for r in results}
     assert all(s == "ran" for s, _ in status.values()), status
-    assert {"synth", "ingest", "sfm", "train", "localize", "render_post", "embed_pre", "change2d", "associate",
-            "classify", "segment3d", "refine", "project", "evaluate", "reset_plan"} <= set(status)
+    assert {"synth", "ingest", "sfm", "train", "localize", "render_post", "embed_pre", "render_pre", "change2d",
+            "associate", "classify", "segment3d", "refine", "project", "evaluate", "reset_plan"} <= set(status)
     again = run_dag("tiny", cache=cache, sets=SETS)
     assert {r.stage: r.status for r in again} == {r.stage: "hit" for r in results}
     assert [r.key for r in again] == [r.key for r in results]

@@ -202,3 +202,13 @@ def test_optional_stage_runs_only_with_enable(scene, tmp_path):
     assert statuses(res)["double"] == "ran" and statuses(res)["clip"] == "hit"
     with pytest.raises(InputError, match="not an optional stage"):
         run_dag(str(scene), workflow=wf, cache=str(cache), enable=["nope"])
+
+
+def test_params_info_takes_inherited_field_docs_from_the_base_that_declares_them():
+    from stages.render_post import RenderPostParams
+    from stages.render_pre import RenderPreParams
+    from gscd.engine.spec import params_info
+
+    base = {p.name: p.doc for p in params_info(RenderPostParams)}
+    sub = {p.name: p.doc for p in params_info(RenderPreParams)}
+    assert sub == base and sub["depth_max_scale"].startswith("Expected depth from the Gaussians")

@@ -1,0 +1,55 @@
+"""Stage render_pre: expected depth of the pre-change model at every posed pre-change view.
+
+Computed once per pre-change scene, like `embed_pre`, and reused by every later post-change
+session. change2d uses it to tell which pre-change captures actually see a change mask's
+surface, rather than something in front of it (`gscd.change.seen_before`).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from gscd.engine import Ctx, InputError, stage
+from stages.render_post import RenderPostParams, check_depth_max_scale, model_scene_scale, render_views
+
+
+@dataclass
+class RenderPreParams(RenderPostParams):
+    """As render_post's (the depth is rendered the same way, so the two views' surfaces agree)."""
+
+
+@stage(
+    name="render_pre",
+    version="1",
+    params=RenderPreParams,
+    inputs={"model": "train.model", "pre_cameras": "sfm.cameras"},
+    outputs={"depth": "array"},
+    env=("torch_threads", "renderer"),
+)
+def render_pre(ctx: Ctx, params: RenderPreParams, model, pre_cameras) -> dict:
+    """depth: (N, H, W) float32 per row of sfm.cameras; 0 where a camera has no pose."""
+    from gscd.cameras import CameraSet
+
+    check_depth_max_scale(params.depth_max_scale, "render_pre")
+    if not 0 < params.depth_cover_alpha < 1:
+        raise InputError(f"render_pre.depth_cover_alpha: {params.depth_cover_alpha}; expected in (0, 1)")
+    cams = CameraSet.from_table(pre_cameras)
+    posed = np.flatnonzero(cams.has_pose)
+    if not len(posed):
+        raise InputError("sfm.cameras: no posed pre-change camera to render")
+    sizes = {(int(cams.width[i]), int(cams.height[i])) for i in range(len(cams))}
+    if len(sizes) != 1:
+        raise InputError(f"sfm.cameras: the pre-change cameras have {len(sizes)} image sizes {sorted(sizes)}; "
+                         "render_pre expects one")
+    (W, H), = sizes
+    try:
+        _, depth, _ = render_views(model, cams.subset(posed), params, ctx.progress, model_scene_scale(pre_cameras),
+                                   depth_only=True, desc="render_pre")
+    except ValueError as e:
+        raise InputError(f"train.model: {e}") from None
+    out = np.zeros((len(cams), H, W), np.float32)
+    out[posed] = depth
+    ctx.log(f"rendered the depth of {len(posed)} pre-change views at {W}x{H}")
+    return {"depth": out}
