@@ -14,6 +14,9 @@ import numpy as np
 from gscd.engine import Ctx, InputError, stage
 from stages.render_post import RenderPostParams, check_depth_max_scale, model_scene_scale, render_views
 
+CHUNK = 8
+"""Views rendered per call (their depth and alpha maps are held until written out)."""
+
 
 @dataclass
 class RenderPreParams(RenderPostParams):
@@ -22,14 +25,14 @@ class RenderPreParams(RenderPostParams):
 
 @stage(
     name="render_pre",
-    version="1",
+    version="2",
     params=RenderPreParams,
     inputs={"model": "train.model", "pre_cameras": "sfm.cameras"},
     outputs={"depth": "array"},
     env=("torch_threads", "renderer"),
 )
 def render_pre(ctx: Ctx, params: RenderPreParams, model, pre_cameras) -> dict:
-    """depth: (N, H, W) float32 per row of sfm.cameras; 0 where a camera has no pose."""
+    """depth: (N, H, W) float16 per row of sfm.cameras; 0 where a camera has no pose."""
     from gscd.cameras import CameraSet
 
     check_depth_max_scale(params.depth_max_scale, "render_pre")
@@ -44,12 +47,16 @@ def render_pre(ctx: Ctx, params: RenderPreParams, model, pre_cameras) -> dict:
         raise InputError(f"sfm.cameras: the pre-change cameras have {len(sizes)} image sizes {sorted(sizes)}; "
                          "render_pre expects one")
     (W, H), = sizes
-    try:
-        _, depth, _ = render_views(model, cams.subset(posed), params, ctx.progress, model_scene_scale(pre_cameras),
-                                   depth_only=True, desc="render_pre")
-    except ValueError as e:
-        raise InputError(f"train.model: {e}") from None
-    out = np.zeros((len(cams), H, W), np.float32)
-    out[posed] = depth
+    scale = model_scene_scale(pre_cameras)
+    # float16 (relative error 5e-4, far below the 5 % the check allows) and a few views at a
+    # time: 300 captures at 1920x1080 are 1.2 GB so, 2.5 GB as float32 plus the alpha maps.
+    out = np.zeros((len(cams), H, W), np.float16)
+    chunks = [posed[i:i + CHUNK] for i in range(0, len(posed), CHUNK)]
+    for chunk in ctx.progress(chunks, total=len(chunks), desc=f"render_pre ({CHUNK} views a step)"):
+        try:
+            _, depth, _ = render_views(model, cams.subset(chunk), params, scene_scale=scale, depth_only=True)
+        except ValueError as e:
+            raise InputError(f"train.model: {e}") from None
+        out[chunk] = depth
     ctx.log(f"rendered the depth of {len(posed)} pre-change views at {W}x{H}")
     return {"depth": out}

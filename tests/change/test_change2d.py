@@ -241,7 +241,7 @@ def test_render_post_depth_and_empty_pixels():
                     cams.to_table())
 
 
-def test_render_pre_depth_of_every_posed_pre_change_view():
+def test_render_pre_depth_of_every_posed_pre_change_view(monkeypatch):
     """The same opaque Gaussian seen from two posed pre-change cameras 2 and 3 units away: their
     depth there; an unposed camera's row stays 0; bad params and no pose are named."""
     from gscd.cameras import CameraSet
@@ -260,9 +260,14 @@ def test_render_pre_depth_of_every_posed_pre_change_view():
     back[2, 3] = 1.0  # the camera 1 unit further back
     cams = CameraSet(["a", "b", "c"], [W] * 3, [H] * 3, [K] * 3, [np.eye(4), back, np.eye(4)], [True, True, False])
     depth = render_pre(_Ctx(), RenderPreParams(backend="torch", depth_max_scale=None), model, cams.to_table())["depth"]
-    assert depth.shape == (3, H, W) and depth.dtype == np.float32
+    assert depth.shape == (3, H, W) and depth.dtype == np.float16
     assert abs(depth[0, H // 2, W // 2] - 2.0) < 0.02 and abs(depth[1, H // 2, W // 2] - 3.0) < 0.02
     assert not depth[2].any()
+    import stages.render_pre
+
+    monkeypatch.setattr(stages.render_pre, "CHUNK", 1)  # one view a step: the same maps
+    again = render_pre(_Ctx(), RenderPreParams(backend="torch", depth_max_scale=None), model, cams.to_table())["depth"]
+    assert np.array_equal(again, depth)
     with pytest.raises(InputError, match="render_pre.depth_cover_alpha"):
         render_pre(_Ctx(), RenderPreParams(depth_cover_alpha=1.0), model, cams.to_table())
     none = CameraSet(["a"], [W], [H], [K], [np.eye(4)], [False])
