@@ -90,15 +90,16 @@ class Segment3dStageParams:
     """Inserted objects: drop points behind the pre-change surface seen at the detection views
     (rendered depth) by more than this fraction of its depth; where the object is visible it is in
     front of what was there. None = off (authors)."""
-    inserted_max_hidden: float | None = None
+    inserted_max_hidden: float | None = 0.5
     """Inserted objects: a detection view does not vote on a point outside the object's mask that
     lies behind the pre-change surface there by ``inserted_depth_margin`` (an unchanged object in
     front hides it); a point hidden in more than this fraction of the views framing it is empty.
-    None = every view votes and a point behind that surface in any view goes (authors' vote).
-    0.5 keeps the hidden parts of a new object behind an unchanged one (held-out insert_only
-    seed 6 0.846 -> 0.914, the demo 0.956 -> 0.961) but lets more hull through elsewhere (six
-    of the sixteen scenes run 0.001-0.008 lower) and has not been run on most swap and
-    multi_move scenes, whose phantom groups it may let pass; off until it is."""
+    None = every view votes and a point behind that surface in any view goes (authors' vote;
+    the default until session 21). 0.5 keeps the hidden parts of a new object behind an
+    unchanged one: session 21's host, insert_only seed 0 0.837 -> 0.891, seed 6 0.849 -> 0.917,
+    the demo 0.956 -> 0.961; seed 3 and mix seed 3 -0.003 (more hull let through); the scenes
+    and figures of the change are in docs/change-detection.md (session 21). Session 17's host:
+    insert_only seed 6 0.846 -> 0.914, six of sixteen scenes 0.001-0.008 lower."""
     inserted_percentile: float = 80.0
     """Inserted objects: keep the samples within this percentile of distance to their median."""
     inserted_erosion: int = 1
@@ -132,7 +133,10 @@ class Segment3dStageParams:
     inserted_largest_component: bool = True
     """Inserted objects: keep only the grid's largest connected part (an object is one piece;
     where views abstain on hidden points, cones can cross in detached blobs: with
-    ``inserted_max_hidden`` 0.5 and without this the demo fell to 0.929). False = all (authors)."""
+    ``inserted_max_hidden`` 0.5 and without this the demo fell to 0.929). With
+    ``inserted_max_hidden``, the part with the most nodes no view hides: on session 20's host
+    the erosion cut insert_only seed 0's can in two and the larger part was a hidden-side
+    extension (F1 0.672). False = all (authors)."""
     inserted_footprint_margin: float | None = 1.0
     """Inserted objects: keep only the grid nodes within this many voxel spacings, in plan along
     the support normal, of the convex hull of the nodes the views see first (a shape prior: the
@@ -233,7 +237,7 @@ def depth_without(model, drop: np.ndarray, cams, backend: str, depth_max_scale: 
 
 @stage(
     name="segment3d",
-    version="14",
+    version="15",
     params=Segment3dStageParams,
     inputs={
         "objects": "classify.objects", "templates": "associate.templates",

@@ -3,7 +3,8 @@
 An inserted object has no pre-change views: its grid is voted over the detection views' move-in
 masks (the authors sample points in the scene box and keep those inside every mask), then cut
 where the pre-change surface is in front, carved where stereo sees through it
-(`gscd.change.stereo`), eroded, kept to its largest piece, cut to the footprint of its visible
+(`gscd.change.stereo`), eroded, kept to its largest piece (where views abstain on hidden
+nodes, the piece with the most nodes no view hides), cut to the footprint of its visible
 surface (`gscd.change.footprint`), and dropped when its silhouettes do not cover its masks.
 Parameters are `gscd.change.segment3d.Segment3DParams`'s ``inserted_*`` and ``stereo_*``.
 """
@@ -124,7 +125,15 @@ def segment_inserted(
 
         grid = VoxelGrid(binary_erosion(grid.occupancy, iterations=params.inserted_erosion), grid.bbox_min, grid.bbox_max)
     if params.inserted_largest_component and grid.occupancy.any():
-        grid = VoxelGrid(largest_component(grid.occupancy), grid.bbox_min, grid.bbox_max)
+        weight = None
+        if occluded:
+            # Where views abstain on hidden nodes, a piece only hidden views allow can outgrow the
+            # part every view sees (erosion may cut the two apart): count the nodes no view hides.
+            nodes = grid.node_points().reshape(-1, 3)[grid.occupancy.reshape(-1)]
+            weight = np.zeros(grid.occupancy.shape)
+            weight[grid.occupancy] = occluded_mask_votes(nodes, masks, depths, Ks, w2cs,
+                                                         params.inserted_depth_margin)[2] == 0
+        grid = VoxelGrid(largest_component(grid.occupancy, weight), grid.bbox_min, grid.bbox_max)
     if params.inserted_footprint_margin is not None and up is not None and grid.occupancy.any():
         from gscd.change.footprint import cut_to_footprint, max_elevation_deg
 
@@ -145,15 +154,20 @@ def segment_inserted(
     return Segment3DResult(grid, np.arange(V), masks, None)
 
 
-def largest_component(occupancy: np.ndarray) -> np.ndarray:
-    """(X, Y, Z) bool -> the same with only its largest 26-connected component."""
+def largest_component(occupancy: np.ndarray, weight: np.ndarray | None = None) -> np.ndarray:
+    """(X, Y, Z) bool -> the same with only its largest 26-connected component; with ``weight``
+    (X, Y, Z) >= 0, the component of the largest weight sum (ties: the larger one)."""
     from scipy.ndimage import label
 
     lab, n = label(occupancy, structure=np.ones((3, 3, 3), bool))
     if n <= 1:
         return occupancy.copy()
     sizes = np.bincount(lab.ravel())[1:]
-    return lab == (1 + int(np.argmax(sizes)))
+    if weight is None:
+        return lab == (1 + int(np.argmax(sizes)))
+    assert weight.shape == occupancy.shape, (weight.shape, occupancy.shape)
+    sums = np.bincount(lab.ravel(), weights=np.asarray(weight, np.float64).ravel(), minlength=n + 1)[1:]
+    return lab == (1 + int(np.lexsort((sizes, sums))[-1]))
 
 
 def mask_coverage(grid: VoxelGrid, masks: Sequence[np.ndarray], Ks: np.ndarray, w2cs: np.ndarray,

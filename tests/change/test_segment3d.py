@@ -380,3 +380,11 @@ def test_largest_component_keeps_the_biggest_piece():
     out = largest_component(occ)
     assert out.sum() == 65 and out[5, 5, 5] and not out[7:9, 7:9, 7:9].any()
     assert (largest_component(np.zeros((3, 3, 3), bool)) == 0).all()
+    # Weighted (the nodes no view hides): the small piece every view sees beats a bigger one
+    # that only views abstaining on it allowed; equal weights fall back to size.
+    seen = np.zeros(occ.shape)
+    seen[7:9, 7:9, 7:9] = 1.0
+    seen[1, 1, 1] = 1.0
+    w = largest_component(occ, seen)
+    assert w.sum() == 8 and w[7:9, 7:9, 7:9].all()
+    assert largest_component(occ, np.zeros(occ.shape)).sum() == 65
