@@ -33,7 +33,7 @@ class RenderPostParams:
 
 
 def render_views(arrays, cams, params: RenderPostParams, progress=lambda it, **k: it, scene_scale: float | None = None,
-                 depth_only: bool = False, desc: str = "render_post"):
+                 depth_only: bool = False):
     """Render the Gaussian model arrays at cameras.
 
     Args: arrays: mapping with means (N,3), quats (N,4) wxyz, log_scales (N,3), logit_opacities (N,),
@@ -56,7 +56,7 @@ def render_views(arrays, cams, params: RenderPostParams, progress=lambda it, **k
         surface = g.subset(keep) if not bool(keep.all()) else None
     bg = torch.tensor([params.background], dtype=torch.float32)
     rgbs, depths, alphas = [], [], []
-    for i in progress(range(len(cams)), total=len(cams), desc=desc):
+    for i in progress(range(len(cams)), total=len(cams), desc="render_post"):
         W, H = int(cams.width[i]), int(cams.height[i])
         w2c = torch.as_tensor(cams.w2c[i:i + 1], dtype=torch.float32)
         K = torch.as_tensor(cams.K[i:i + 1], dtype=torch.float32)

@@ -100,11 +100,16 @@ def segment_inserted(
                          max_hidden=params.inserted_max_hidden, min_seen=min(2, need))
     else:
         grid = vote_grid(blo, bhi, params.resolution, masks, Ks, w2cs, params.vote_threshold, min_views, dil)
+    unhidden = None  # with views abstaining: (X, Y, Z) bool, nodes no view hides
     if carve:
         occ = grid.occupancy.reshape(-1).copy()
         nodes = grid.node_points().reshape(-1, 3)
         if occluded:
-            occ[occ] = ~occluded_mask_votes(nodes[occ], masks, depths, Ks, w2cs, params.inserted_depth_margin)[3]
+            _, _, hidden, vetoed = occluded_mask_votes(nodes[occ], masks, depths, Ks, w2cs, params.inserted_depth_margin)
+            unhidden = np.zeros(occ.shape, bool)
+            unhidden[np.flatnonzero(occ)] = hidden == 0
+            unhidden = unhidden.reshape(grid.resolution)
+            occ[occ] = ~vetoed
         else:
             occ[occ] = ~behind_surface(nodes[occ], depths, Ks, w2cs, params.inserted_depth_margin)
         grid = VoxelGrid(occ.reshape(grid.resolution), grid.bbox_min, grid.bbox_max)
@@ -125,14 +130,9 @@ def segment_inserted(
 
         grid = VoxelGrid(binary_erosion(grid.occupancy, iterations=params.inserted_erosion), grid.bbox_min, grid.bbox_max)
     if params.inserted_largest_component and grid.occupancy.any():
-        weight = None
-        if occluded:
-            # Where views abstain on hidden nodes, a piece only hidden views allow can outgrow the
-            # part every view sees (erosion may cut the two apart): count the nodes no view hides.
-            nodes = grid.node_points().reshape(-1, 3)[grid.occupancy.reshape(-1)]
-            weight = np.zeros(grid.occupancy.shape)
-            weight[grid.occupancy] = occluded_mask_votes(nodes, masks, depths, Ks, w2cs,
-                                                         params.inserted_depth_margin)[2] == 0
+        # Where views abstain on hidden nodes, a piece only hidden views allow can outgrow the
+        # part every view sees (erosion may cut the two apart): count the nodes no view hides.
+        weight = None if unhidden is None else unhidden & grid.occupancy
         grid = VoxelGrid(largest_component(grid.occupancy, weight), grid.bbox_min, grid.bbox_max)
     if params.inserted_footprint_margin is not None and up is not None and grid.occupancy.any():
         from gscd.change.footprint import cut_to_footprint, max_elevation_deg
