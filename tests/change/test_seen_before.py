@@ -100,11 +100,12 @@ def test_the_stage_check_drops_the_mask_the_old_photos_show_and_names_bad_inputs
         PreCaptureCheck(Change2dStageParams(), pre_images[:3], cams.to_table())
     with pytest.raises(InputError, match=r"render_pre.depth has shape \(3, 60, 80\); expected \(4, 60, 80\)"):
         PreCaptureCheck(Change2dStageParams(), pre_images, cams.to_table(), np.zeros((3, H, W), np.float32))
-    # With the pre-change depths (nothing in front of the plane) the same mask goes.
-    deep = check.filter(r, render, capture, np.full((H, W), Z), K, _w2c(0.0))
+    # With the pre-change depths (nothing in front of the plane) the same mask goes as with the
+    # frustum test alone.
+    frustum_only = check.filter(r, render, capture, np.full((H, W), Z), K, _w2c(0.0))
     check = PreCaptureCheck(Change2dStageParams(), pre_images, cams.to_table(), np.full((n, H, W), Z, np.float32))
     out = check.filter(r, render, capture, np.full((H, W), Z), K, _w2c(0.0))
-    assert out.move_in_box.tolist() == deep.move_in_box.tolist() == [1]
+    assert out.move_in_box.tolist() == frustum_only.move_in_box.tolist() == [1]
 
 
 def _hidden_in(centre, surface_points):
