@@ -53,8 +53,8 @@ class Segment3dStageParams:
     """A node must be seen by at least this many fused views to be occupied."""
     vote_hidden_margin: float | None = 0.05
     """Moved and removed objects: a pre view does not vote on a node outside its mask that lies
-    behind the pre-change model's surface there (rendered depth, as `depth_max_scale`) by more
-    than this fraction of that depth: another object hides it, so the mask says nothing there.
+    behind the pre-change model's surface there (`render_pre.depth` where the workflow has that
+    stage, else rendered here as `depth_max_scale`) by more than this fraction of that depth: another object hides it, so the mask says nothing there.
     None = every view that frames a node votes (authors). Why: the 95 % vote dropped what other
     objects hide in a few pre views (mix seed 2's can_1 lost its bottom quarter: 6 % of its
     lowest eighth inside the grid; in five of its 57 views under half of its lowest quarter
@@ -183,7 +183,8 @@ class Segment3dStageParams:
     stereo_back_planes: int = 32
     """Stereo: planes of that sweep from the hull's far end back to the surface."""
     backend: str = "auto"
-    """Renderer backend of that depth (as render_post)."""
+    """Renderer backend of the depth rendered here (as render_post): the detection views' for
+    inserted objects, and the pre-change views' when no `render_pre.depth` is given."""
     depth_max_scale: float | None = 0.1
     """... its depth from the Gaussians no larger than this x the scene scale where they cover a
     pixel (as `render_post.depth_max_scale`)."""
@@ -235,9 +236,32 @@ def depth_without(model, drop: np.ndarray, cams, backend: str, depth_max_scale: 
     return render_views({key: np.asarray(model[key])[keep] for key in model}, cams, rp, scene_scale=scene_scale)[1]
 
 
+class RowsAsFloat32:
+    """Rows ``rows`` of an (N, H, W) array as float32 maps, each read when indexed (a Zarr
+    array's: the vote reads only the views it keeps)."""
+
+    def __init__(self, array, rows) -> None:
+        self.array, self.rows = array, np.asarray(rows, np.int64)
+
+    def __len__(self) -> int:
+        return len(self.rows)
+
+    def __getitem__(self, i: int) -> np.ndarray:
+        return np.asarray(self.array[int(self.rows[i])], np.float32)
+
+
+def pre_view_depths(pre_depth, n_cameras: int, hw, posed) -> RowsAsFloat32:
+    """`render_pre.depth` ((n_cameras, H, W), one map per sfm.cameras row) -> the maps of the
+    posed rows ``posed``, in that order. Raises InputError on another shape."""
+    if tuple(pre_depth.shape) != (n_cameras, *hw):
+        raise InputError(f"render_pre.depth has shape {tuple(pre_depth.shape)}; expected "
+                         f"{(n_cameras, *hw)} (one depth map per sfm.cameras row)")
+    return RowsAsFloat32(pre_depth, posed)
+
+
 @stage(
     name="segment3d",
-    version="15",
+    version="16",
     params=Segment3dStageParams,
     inputs={
         "objects": "classify.objects", "templates": "associate.templates",
@@ -245,14 +269,15 @@ def depth_without(model, drop: np.ndarray, cams, backend: str, depth_max_scale: 
         "pre_images": "ingest.pre_images", "pre_cameras": "sfm.cameras", "points": "sfm.points",
         "model": "train.model", "move_in": "change2d.move_in", "masks": "change2d.masks",
         "post_cameras": "localize.cameras", "render_depth": "render_post.depth",
-        "post_images": "ingest.post_images",
+        "post_images": "ingest.post_images", "pre_depth": "?render_pre.depth",
     },
     outputs={"grids": "arrays", "gaussians": "arrays", "object_table": "table", "views": "table",
              "objects": "dir"},
     env=("torch_threads", "renderer"),
 )
 def segment3d(ctx: Ctx, params: Segment3dStageParams, objects, templates, move_in_groups, embeddings, pre_images,
-              pre_cameras, points, model, move_in, masks, post_cameras, render_depth, post_images) -> dict:
+              pre_cameras, points, model, move_in, masks, post_cameras, render_depth, post_images,
+              pre_depth=None) -> dict:
     import pyarrow as pa
 
     from gscd.cameras import CameraSet
@@ -353,8 +378,11 @@ def segment3d(ctx: Ctx, params: Segment3dStageParams, objects, templates, move_i
         sizes = np.stack([pre.width[posed], pre.height[posed]], 1)
         depths = None
         if params.vote_hidden_margin is not None:  # what hides an object in each pre view
-            depths = depth_without(model, np.zeros(0, np.int64), pre.subset(posed), params.backend,
-                                   params.depth_max_scale, model_scene_scale(pre_cameras))
+            if pre_depth is not None:  # rendered once per pre-change scene
+                depths = pre_view_depths(pre_depth, len(pre), pre_images.shape[1:3], posed)
+            else:
+                depths = depth_without(model, np.zeros(0, np.int64), pre.subset(posed), params.backend,
+                                       params.depth_max_scale, model_scene_scale(pre_cameras))
         if old:
             res = segment_objects(clouds, pre.K[posed], pre.w2c[posed], sizes, segment_fn, lib, depths)
             results.update(zip(old, res))

@@ -27,7 +27,7 @@ import cv2
 import numpy as np
 
 from gscd.cameras import camera_center
-from gscd.change.voxels import pixel_index
+from gscd.change.voxels import pixel_index, pixel_index_views
 
 
 @dataclass
@@ -114,10 +114,11 @@ class SilhouetteScore:
             ys, xs = np.nonzero(m)
             self.mask_box.append((ys.min(), ys.max() + 1, xs.min(), xs.max() + 1) if len(xs) else None)
         self.calls = 0
+        self._seen: dict[bytes, np.ndarray] = {}
 
-    def _iou(self, v: int, pts: np.ndarray) -> float:
+    def _iou(self, v: int, r: np.ndarray, c: np.ndarray) -> float:
+        """IoU in view v of the footprint of points landing in pixels (r, c) (in-image only)."""
         H, W = self.masks.shape[1:]
-        r, c = _pixels(pts, self.Ks[v], self.w2cs[v], H, W)
         if not len(c):
             return 0.0
         rad = self.radii[v]
@@ -136,10 +137,16 @@ class SilhouetteScore:
         return inter / max(int(sil.sum()) + int(self.mask_area[v]) - inter, 1)
 
     def per_view(self, dT: np.ndarray) -> np.ndarray:
-        """(V,) IoU per view."""
+        """(V,) IoU per view (copy)."""
         self.calls += 1
-        pts = self.points @ dT[:3, :3].T + dT[:3, 3]
-        return np.array([self._iou(v, pts) for v in range(len(self.masks))])
+        # Coordinate descent steps back onto poses it has scored (a quarter of the calls).
+        key = np.round(np.asarray(dT, np.float64), 9).tobytes()
+        if key not in self._seen:
+            H, W = self.masks.shape[1:]
+            pts = self.points @ dT[:3, :3].T + dT[:3, 3]
+            rows, cols, ok = pixel_index_views(pts, self.Ks, self.w2cs, W, H)
+            self._seen[key] = np.array([self._iou(v, rows[v][ok[v]], cols[v][ok[v]]) for v in range(len(self.masks))])
+        return self._seen[key].copy()
 
     def __call__(self, dT: np.ndarray) -> float:
         return float(np.median(self.per_view(dT)))

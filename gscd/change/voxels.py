@@ -217,6 +217,24 @@ def pixel_index(points: np.ndarray, K: np.ndarray, w2c: np.ndarray, W: int, H: i
     return rows, cols, ok
 
 
+def pixel_index_views(points: np.ndarray, Ks: np.ndarray, w2cs: np.ndarray, W: int, H: int, near: float = 1e-6):
+    """`pixel_index` of (M, 3) world points in V views at once (Ks (V, 3, 3), w2cs (V, 4, 4)):
+    (row (V, M), col (V, M), ok (V, M) bool), the same values view by view, in a few array
+    operations instead of a dozen per view (the pose searches call this thousands of times)."""
+    Ks, w2cs = np.asarray(Ks, np.float64), np.asarray(w2cs, np.float64)
+    assert Ks.ndim == 3 and Ks.shape[1:] == (3, 3) and w2cs.shape == (len(Ks), 4, 4), (Ks.shape, w2cs.shape)
+    Xc = np.matmul(points[None], w2cs[:, :3, :3].transpose(0, 2, 1)) + w2cs[:, None, :3, 3]
+    z = Xc[..., 2]
+    front = z > near
+    zs = np.where(front, z, 1.0)
+    u = Ks[:, 0, 0, None] * Xc[..., 0] / zs + Ks[:, 0, 2, None]
+    v = Ks[:, 1, 1, None] * Xc[..., 1] / zs + Ks[:, 1, 2, None]
+    ok = front & (u >= 0) & (u < W) & (v >= 0) & (v < H)
+    cols = np.where(ok, u, 0.0).astype(np.int64)
+    rows = np.where(ok, v, 0.0).astype(np.int64)
+    return rows, cols, ok
+
+
 def vote_grid(
     bbox_min: np.ndarray,
     bbox_max: np.ndarray,

@@ -150,6 +150,11 @@ def test_windowed_silhouette_iou_equals_the_whole_image_one():
             whole.append((s & masks[v]).sum() / max((s | masks[v]).sum(), 1))
         np.testing.assert_allclose(score.per_view(cand), whole, atol=1e-12)
     assert score.per_view(dT).min() > 0.8
+    # A pose scored again is answered from the cache, as a copy the caller may change.
+    first = score.per_view(dT)
+    first[:] = -1
+    np.testing.assert_array_equal(score.per_view(dT), score.per_view(dT.copy()))
+    assert score.per_view(dT).min() > 0.8
 
 
 def test_diagonal_polish_descends_a_valley_across_the_axes():

@@ -11,6 +11,8 @@ from gscd.change.voxels import (
     expand_box,
     grid_nodes,
     mask_votes,
+    pixel_index,
+    pixel_index_views,
     query_occupancy,
     vote_grid,
 )
@@ -183,3 +185,18 @@ def test_bad_inputs_raise():
         grid_nodes(np.zeros(3), np.ones(3), 1)
     with pytest.raises(ValueError, match="vote_threshold"):
         vote_grid(np.zeros(3), np.ones(3), 4, np.zeros((1, 4, 4), bool), np.eye(3)[None], np.eye(4)[None], 1.5)
+
+
+def test_pixel_index_views_equals_pixel_index_view_by_view():
+    rng = np.random.default_rng(0)
+    Ks, w2cs = orbit_cameras(5, 3.0, heights=(0.5,), W=96, H=72, f=160.0)
+    # Points around the object, far outside the frame and behind some of the cameras.
+    pts = np.concatenate([rng.normal(0, 0.4, (300, 3)), rng.normal(0, 6.0, (300, 3))])
+    rows, cols, ok = pixel_index_views(pts, Ks, w2cs, 96, 72)
+    assert rows.shape == cols.shape == ok.shape == (len(Ks), len(pts))
+    for v in range(len(Ks)):
+        r, c, o = pixel_index(pts, Ks[v], w2cs[v], 96, 72)
+        np.testing.assert_array_equal(ok[v], o)
+        np.testing.assert_array_equal(rows[v], r)
+        np.testing.assert_array_equal(cols[v], c)
+    assert 0 < ok.mean() < 1

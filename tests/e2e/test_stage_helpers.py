@@ -231,3 +231,14 @@ def test_member_weights_are_the_share_the_members_explain():
     assert w[0, 10:22, 4:10].max() < 0.2
     assert w[0, :, :3].max() < 0.05  # the wall
     assert not member_weights(g, np.zeros(n, bool), cams).any()
+
+
+def test_pre_view_depths_reads_the_posed_rows_of_render_pre():
+    from gscd.engine import InputError
+    from stages.segment3d import pre_view_depths
+
+    stored = (np.arange(4)[:, None, None] + np.zeros((4, 3, 5))).astype(np.float16)  # row i holds i
+    maps = pre_view_depths(stored, 4, (3, 5), np.array([1, 3]))
+    assert len(maps) == 2 and maps[1].dtype == np.float32 and (maps[0] == 1).all() and (maps[1] == 3).all()
+    with pytest.raises(InputError, match=r"render_pre.depth has shape \(4, 3, 5\); expected \(5, 3, 5\)"):
+        pre_view_depths(stored, 5, (3, 5), np.array([1]))
