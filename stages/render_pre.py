@@ -25,14 +25,14 @@ class RenderPreParams(RenderPostParams):
 
 @stage(
     name="render_pre",
-    version="2",
+    version="3",
     params=RenderPreParams,
     inputs={"model": "train.model", "pre_cameras": "sfm.cameras"},
     outputs={"depth": "array"},
     env=("torch_threads", "renderer"),
 )
 def render_pre(ctx: Ctx, params: RenderPreParams, model, pre_cameras) -> dict:
-    """depth: (N, H, W) float16 per row of sfm.cameras; 0 where a camera has no pose."""
+    """depth: (N, H, W) float32 per row of sfm.cameras; 0 where a camera has no pose."""
     from gscd.cameras import CameraSet
 
     check_depth_max_scale(params.depth_max_scale, "render_pre")
@@ -48,9 +48,11 @@ def render_pre(ctx: Ctx, params: RenderPreParams, model, pre_cameras) -> dict:
                          "render_pre expects one")
     (W, H), = sizes
     scale = model_scene_scale(pre_cameras)
-    # float16 (relative error 5e-4, far below the 5 % the check allows) and a few views at a
-    # time: 300 captures at 1920x1080 are 1.2 GB so, 2.5 GB as float32 plus the alpha maps.
-    out = np.zeros((len(cams), H, W), np.float16)
+    # float32, bit for bit the depth segment3d's vote rendered itself before it read this: float16
+    # (relative error 5e-4) was enough for change2d's 5 % check, but a node at the vote's hidden
+    # margin flipped (mix seed 2: one grid changed, its refined pose 0.81 -> 2.05 deg). A few
+    # views a step; 300 captures at 1920x1080 hold 2.5 GB.
+    out = np.zeros((len(cams), H, W), np.float32)
     chunks = [posed[i:i + CHUNK] for i in range(0, len(posed), CHUNK)]
     for chunk in ctx.progress(chunks, total=len(chunks), desc=f"render_pre ({CHUNK} views a step)"):
         try:

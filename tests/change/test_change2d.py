@@ -260,7 +260,7 @@ def test_render_pre_depth_of_every_posed_pre_change_view(monkeypatch):
     back[2, 3] = 1.0  # the camera 1 unit further back
     cams = CameraSet(["a", "b", "c"], [W] * 3, [H] * 3, [K] * 3, [np.eye(4), back, np.eye(4)], [True, True, False])
     depth = render_pre(_Ctx(), RenderPreParams(backend="torch", depth_max_scale=None), model, cams.to_table())["depth"]
-    assert depth.shape == (3, H, W) and depth.dtype == np.float16
+    assert depth.shape == (3, H, W) and depth.dtype == np.float32
     assert abs(depth[0, H // 2, W // 2] - 2.0) < 0.02 and abs(depth[1, H // 2, W // 2] - 3.0) < 0.02
     assert not depth[2].any()
     import stages.render_pre

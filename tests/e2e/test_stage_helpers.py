@@ -237,7 +237,7 @@ def test_pre_view_depths_reads_the_posed_rows_of_render_pre():
     from gscd.engine import InputError
     from stages.segment3d import pre_view_depths
 
-    stored = (np.arange(4)[:, None, None] + np.zeros((4, 3, 5))).astype(np.float16)  # row i holds i
+    stored = (np.arange(4)[:, None, None] + np.zeros((4, 3, 5))).astype(np.float64)  # row i holds i
     maps = pre_view_depths(stored, 4, (3, 5), np.array([1, 3]))
     assert len(maps) == 2 and maps[1].dtype == np.float32 and (maps[0] == 1).all() and (maps[1] == 3).all()
     with pytest.raises(InputError, match=r"render_pre.depth has shape \(4, 3, 5\); expected \(5, 3, 5\)"):
