@@ -54,7 +54,8 @@ class Segment3dStageParams:
     vote_hidden_margin: float | None = 0.05
     """Moved and removed objects: a pre view does not vote on a node outside its mask that lies
     behind the pre-change model's surface there (`render_pre.depth` where the workflow has that
-    stage, else rendered here as `depth_max_scale`) by more than this fraction of that depth: another object hides it, so the mask says nothing there.
+    stage, else rendered here as `depth_max_scale`) by more than this fraction of that depth:
+    another object hides it, so the mask says nothing there.
     None = every view that frames a node votes (authors). Why: the 95 % vote dropped what other
     objects hide in a few pre views (mix seed 2's can_1 lost its bottom quarter: 6 % of its
     lowest eighth inside the grid; in five of its 57 views under half of its lowest quarter
