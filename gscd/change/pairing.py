@@ -140,7 +140,7 @@ class SilhouetteScore:
         """(V,) IoU per view (copy)."""
         self.calls += 1
         # Coordinate descent steps back onto poses it has scored (a quarter of the calls).
-        key = np.round(np.asarray(dT, np.float64), 9).tobytes()
+        key = _pose_key(dT)
         if key not in self._seen:
             H, W = self.masks.shape[1:]
             pts = self.points @ dT[:3, :3].T + dT[:3, 3]
@@ -150,6 +150,12 @@ class SilhouetteScore:
 
     def __call__(self, dT: np.ndarray) -> float:
         return float(np.median(self.per_view(dT)))
+
+
+def _pose_key(dT: np.ndarray) -> bytes:
+    """Cache key of a pose change: poses equal to 1e-9 are one (the searches step back onto
+    poses they have scored, up to rounding)."""
+    return np.round(np.asarray(dT, np.float64), 9).tobytes()
 
 
 def _about(R: np.ndarray, c: np.ndarray, t: np.ndarray) -> np.ndarray:
@@ -255,7 +261,7 @@ class AppearanceScore:
         self.renders = 0
 
     def __call__(self, dT: np.ndarray) -> float:
-        key = np.round(np.asarray(dT, np.float64), 9).tobytes()
+        key = _pose_key(dT)
         if key not in self._seen:
             self._seen[key] = self._score(dT)
         return self._seen[key]

@@ -204,17 +204,7 @@ def pixel_index(points: np.ndarray, K: np.ndarray, w2c: np.ndarray, W: int, H: i
     there so they can still index safely.
     """
     Xc = points @ w2c[:3, :3].T + w2c[:3, 3]
-    z = Xc[:, 2]
-    front = z > near
-    zs = np.where(front, z, 1.0)
-    u = K[0, 0] * Xc[:, 0] / zs + K[0, 2]
-    v = K[1, 1] * Xc[:, 1] / zs + K[1, 2]
-    ok = front & (u >= 0) & (u < W) & (v >= 0) & (v < H)
-    # Outside the image (NaN included: its comparisons are False) index pixel 0 instead; cheaper
-    # than nan_to_num + clip, and the same pixels where ok.
-    cols = np.where(ok, u, 0.0).astype(np.int64)
-    rows = np.where(ok, v, 0.0).astype(np.int64)
-    return rows, cols, ok
+    return _camera_pixels(Xc, K[0, 0], K[1, 1], K[0, 2], K[1, 2], W, H, near)
 
 
 def pixel_index_views(points: np.ndarray, Ks: np.ndarray, w2cs: np.ndarray, W: int, H: int, near: float = 1e-6):
@@ -224,12 +214,20 @@ def pixel_index_views(points: np.ndarray, Ks: np.ndarray, w2cs: np.ndarray, W: i
     Ks, w2cs = np.asarray(Ks, np.float64), np.asarray(w2cs, np.float64)
     assert Ks.ndim == 3 and Ks.shape[1:] == (3, 3) and w2cs.shape == (len(Ks), 4, 4), (Ks.shape, w2cs.shape)
     Xc = np.matmul(points[None], w2cs[:, :3, :3].transpose(0, 2, 1)) + w2cs[:, None, :3, 3]
+    col = lambda a: a[:, None]  # noqa: E731  (V,) -> (V, 1), against the (V, M) coordinates
+    return _camera_pixels(Xc, col(Ks[:, 0, 0]), col(Ks[:, 1, 1]), col(Ks[:, 0, 2]), col(Ks[:, 1, 2]), W, H, near)
+
+
+def _camera_pixels(Xc: np.ndarray, fx, fy, cx, cy, W: int, H: int, near: float):
+    """(..., 3) camera-frame points -> (row, col, ok) of shape (...) (see `pixel_index`)."""
     z = Xc[..., 2]
     front = z > near
     zs = np.where(front, z, 1.0)
-    u = Ks[:, 0, 0, None] * Xc[..., 0] / zs + Ks[:, 0, 2, None]
-    v = Ks[:, 1, 1, None] * Xc[..., 1] / zs + Ks[:, 1, 2, None]
+    u = fx * Xc[..., 0] / zs + cx
+    v = fy * Xc[..., 1] / zs + cy
     ok = front & (u >= 0) & (u < W) & (v >= 0) & (v < H)
+    # Outside the image (NaN included: its comparisons are False) index pixel 0 instead; cheaper
+    # than nan_to_num + clip, and the same pixels where ok.
     cols = np.where(ok, u, 0.0).astype(np.int64)
     rows = np.where(ok, v, 0.0).astype(np.int64)
     return rows, cols, ok
