@@ -288,9 +288,9 @@ class PreCaptureCheck:
         self.images, self.params, self._blurred = pre_images, params, {}
         self.depth = None
         if pre_depth is not None and params.pre_depth_tolerance is not None:
-            if tuple(pre_depth.shape) != (len(cams), *pre_images.shape[1:3]):
-                raise InputError(f"render_pre.depth has shape {tuple(pre_depth.shape)}; expected "
-                                 f"{(len(cams), *pre_images.shape[1:3])} (one depth map per sfm.cameras row)")
+            from stages.render_pre import check_depth_shape
+
+            check_depth_shape(pre_depth, len(cams), pre_images.shape[1:3])
             self.depth = pre_depth
         self._depths: dict[int, np.ndarray] = {}
 

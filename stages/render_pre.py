@@ -18,6 +18,14 @@ CHUNK = 8
 """Views rendered per call (their depth and alpha maps are held until written out)."""
 
 
+def check_depth_shape(depth, n_cameras: int, hw) -> None:
+    """Raise InputError unless ``depth`` (this stage's output) is (n_cameras, H, W) for the
+    consumer's sfm.cameras rows and image size ``hw`` (H, W)."""
+    if tuple(depth.shape) != (n_cameras, *hw):
+        raise InputError(f"render_pre.depth has shape {tuple(depth.shape)}; expected "
+                         f"{(n_cameras, *hw)} (one depth map per sfm.cameras row)")
+
+
 @dataclass
 class RenderPreParams(RenderPostParams):
     """As render_post's (the depth is rendered the same way, so the two views' surfaces agree)."""

@@ -254,9 +254,9 @@ class RowsAsFloat32:
 def pre_view_depths(pre_depth, n_cameras: int, hw, posed) -> RowsAsFloat32:
     """`render_pre.depth` ((n_cameras, H, W), one map per sfm.cameras row) -> the maps of the
     posed rows ``posed``, in that order. Raises InputError on another shape."""
-    if tuple(pre_depth.shape) != (n_cameras, *hw):
-        raise InputError(f"render_pre.depth has shape {tuple(pre_depth.shape)}; expected "
-                         f"{(n_cameras, *hw)} (one depth map per sfm.cameras row)")
+    from stages.render_pre import check_depth_shape
+
+    check_depth_shape(pre_depth, n_cameras, hw)
     return RowsAsFloat32(pre_depth, posed)
 
 
