@@ -148,6 +148,20 @@ class Segment3dStageParams:
     surface (rays past the object's sides reach into the wedge)."""
     inserted_footprint_min_elevation: float = 15.0
     """Footprint prior: only when some view looks down on the object by at least this (degrees)."""
+    inserted_footprint_min_confirmed: float | None = 0.2
+    """Footprint prior: a view's visible nodes count only when at least this fraction of them
+    lie within ``inserted_stereo_margin`` of its stereo depth (a view from the far side of the
+    object has no partner view for its stereo, and its first nodes are the hull's front, which
+    reaches past the object along its rays; gscd.change.footprint.confirmed_views). None =
+    every view (session 17)."""
+    inserted_footprint_min_neighbours: int = 3
+    """Footprint prior: a visible node counts only when at least this many of its 26 grid
+    neighbours are visible too (a lone first node is a ray through a gap; one out on the wedge
+    widens the plan hull to it; gscd.change.footprint.surface_patch_nodes). 0 = every one."""
+    inserted_footprint_cross_angle: float = 60.0
+    """Footprint prior: a view whose stereo does not confirm its visible nodes still counts when
+    another view's rays cross its own, in plan, by at least this many degrees (its hull is then
+    bounded along its rays; gscd.change.footprint.crossed_views)."""
     stereo_planes: int = 64
     """Stereo: depth hypotheses per view over the hull's depth range."""
     stereo_window: int = 7
@@ -313,6 +327,15 @@ def segment3d(ctx: Ctx, params: Segment3dStageParams, objects, templates, move_i
                                                          or params.inserted_footprint_erode_px < 0):
         raise InputError(f"segment3d.inserted_footprint_margin / inserted_footprint_erode_px: "
                          f"{params.inserted_footprint_margin} / {params.inserted_footprint_erode_px}; expected >= 0")
+    if params.inserted_footprint_min_confirmed is not None and not 0 <= params.inserted_footprint_min_confirmed <= 1:
+        raise InputError(f"segment3d.inserted_footprint_min_confirmed: {params.inserted_footprint_min_confirmed}; "
+                         "expected in [0, 1] or None")
+    if params.inserted_footprint_min_neighbours < 0 or params.inserted_footprint_min_neighbours > 26:
+        raise InputError(f"segment3d.inserted_footprint_min_neighbours: {params.inserted_footprint_min_neighbours}; "
+                         "expected 0-26")
+    if not 0 <= params.inserted_footprint_cross_angle <= 90:
+        raise InputError(f"segment3d.inserted_footprint_cross_angle: {params.inserted_footprint_cross_angle}; "
+                         "expected in [0, 90] degrees")
     if not -90 <= params.inserted_footprint_min_elevation <= 90:
         raise InputError(f"segment3d.inserted_footprint_min_elevation: {params.inserted_footprint_min_elevation}; "
                          "expected degrees in [-90, 90]")

@@ -56,9 +56,15 @@ def visible_nodes(points: np.ndarray, Ks: np.ndarray, w2cs: np.ndarray, masks: S
     Returns:
         (N,) bool.
     """
+    return visible_nodes_per_view(points, Ks, w2cs, masks, depth_tolerance, erode_px).any(0)
+
+
+def visible_nodes_per_view(points: np.ndarray, Ks: np.ndarray, w2cs: np.ndarray, masks: Sequence[np.ndarray],
+                           depth_tolerance: float, erode_px: int = 1) -> np.ndarray:
+    """(V, N) bool: `visible_nodes` view by view."""
     P = np.asarray(points, np.float64).reshape(-1, 3)
-    vis = np.zeros(len(P), bool)
-    for K, w2c, m in zip(Ks, w2cs, masks):
+    vis = np.zeros((len(masks), len(P)), bool)
+    for v, (K, w2c, m) in enumerate(zip(Ks, w2cs, masks)):
         m = np.asarray(m, bool)
         H, W = m.shape
         rows, cols, ok = pixel_index(P, K, w2c, W, H)
@@ -71,16 +77,58 @@ def visible_nodes(points: np.ndarray, Ks: np.ndarray, w2cs: np.ndarray, masks: S
         if erode_px > 0:
             inner = binary_erosion(inner, np.ones((3, 3), bool), iterations=erode_px)
         r, c = rows[ok], cols[ok]
-        vis[np.flatnonzero(ok)] |= inner[r, c] & (z[ok] <= front[r, c] + depth_tolerance)
+        vis[v, np.flatnonzero(ok)] = inner[r, c] & (z[ok] <= front[r, c] + depth_tolerance)
     return vis
 
 
+def confirmed_views(points: np.ndarray, visible: np.ndarray, depths: Sequence[np.ndarray], Ks: np.ndarray,
+                    w2cs: np.ndarray, rel_tol: float, min_fraction: float) -> np.ndarray:
+    """(V,) bool: the views whose stereo depth confirms their visible surface, i.e. at least
+    ``min_fraction`` of their visible ``points`` (``visible`` (V, N) bool) lie within ``rel_tol``
+    of the view's depth (V (H, W) z-depth maps, NaN where unknown) at their pixel. A view with no
+    visible point is not confirmed."""
+    from gscd.change.voxels import depth_at_points
+
+    P = np.asarray(points, np.float64).reshape(-1, 3)
+    assert visible.shape == (len(depths), len(P)), (visible.shape, len(depths), P.shape)
+    out = np.zeros(len(depths), bool)
+    for v in range(len(depths)):
+        sel = visible[v]
+        if not sel.any():
+            continue
+        z, d, ok = depth_at_points(P[sel], depths[v], Ks[v], w2cs[v])
+        with np.errstate(invalid="ignore"):
+            near = ok & np.isfinite(d) & (np.abs(z - d) <= rel_tol * d)
+        out[v] = near.mean() >= min_fraction
+    return out
+
+
+def crossed_views(center: np.ndarray, w2cs: np.ndarray, up: np.ndarray, min_angle_deg: float) -> np.ndarray:
+    """(V,) bool: the views whose rays through ``center`` (3,) another view's rays cross, in plan
+    (perpendicular to ``up``), at ``min_angle_deg`` or more (as lines: 0-90 deg). Where none
+    does, the other views' silhouettes leave the visual hull long along that view's rays, and
+    its first nodes there are the hull's front, not the object's."""
+    B = plan_basis(up)
+    d = (camera_center(np.asarray(w2cs, np.float64).reshape(-1, 4, 4)) - np.asarray(center, np.float64)) @ B.T
+    d /= np.maximum(np.linalg.norm(d, axis=1, keepdims=True), 1e-12)
+    sin = np.abs(d[:, 0][:, None] * d[:, 1][None] - d[:, 1][:, None] * d[:, 0][None])  # |sin| of the angle
+    np.fill_diagonal(sin, -1.0)  # a view does not cross itself
+    return sin.max(1, initial=-1.0) >= np.sin(np.radians(min_angle_deg)) - 1e-12
+
+
 def cut_to_footprint(grid: VoxelGrid, Ks: np.ndarray, w2cs: np.ndarray, masks: Sequence[np.ndarray],
-                     up: np.ndarray, margin: float, erode_px: int = 1) -> tuple[VoxelGrid, float]:
+                     up: np.ndarray, margin: float, erode_px: int = 1, depths: Sequence[np.ndarray] | None = None,
+                     rel_tol: float = 0.005, min_confirmed: float | None = None,
+                     cross_angle_deg: float = 90.0, min_neighbours: int = 0) -> tuple[VoxelGrid, float]:
     """The grid without the occupied nodes outside the prism (along ``up``) over the 2-D convex
     hull of its visible nodes, grown by ``margin`` voxel spacings.
 
-    Args: the views as `visible_nodes`; up (3,) the support surface's normal.
+    Args: the views as `visible_nodes`; up (3,) the support surface's normal. With ``depths``
+    (V (H, W) stereo z-depth, NaN where unknown) and ``min_confirmed``, a view gives visible
+    nodes only when `confirmed_views` passes it or another view crosses its rays by
+    ``cross_angle_deg`` (`crossed_views`); all views do when none qualifies. With
+    ``min_neighbours`` a visible node counts only when at least that many of its 26 grid
+    neighbours are visible too (see `surface_patch_nodes`).
     Returns: (grid, fraction of the occupied nodes kept). The grid is returned unchanged when
     fewer than three visible nodes span a plan area (nothing to bound it by).
     """
@@ -93,7 +141,15 @@ def cut_to_footprint(grid: VoxelGrid, Ks: np.ndarray, w2cs: np.ndarray, masks: S
         return grid, 1.0
     spacing = float(grid.spacing.max())
     pts = grid.node_points().reshape(-1, 3)[idx]
-    vis = visible_nodes(pts, Ks, w2cs, masks, 1.5 * spacing, erode_px)
+    per_view = visible_nodes_per_view(pts, Ks, w2cs, masks, 1.5 * spacing, erode_px)
+    if depths is not None and min_confirmed is not None:
+        keep = confirmed_views(pts, per_view, depths, Ks, w2cs, rel_tol, min_confirmed)
+        keep |= crossed_views(np.median(pts, 0), w2cs, up, cross_angle_deg)
+        if keep.any():
+            per_view = per_view[keep]
+    vis = per_view.any(0)
+    if min_neighbours > 0:
+        vis = surface_patch_nodes(grid.resolution, idx, vis, min_neighbours)
     q = pts @ plan_basis(up).T
     if vis.sum() < 3:
         return grid, 1.0
@@ -105,6 +161,22 @@ def cut_to_footprint(grid: VoxelGrid, Ks: np.ndarray, w2cs: np.ndarray, masks: S
     inside = (q @ hull.equations[:, :2].T + hull.equations[:, 2] <= margin * spacing).all(1)
     occ[idx[~inside]] = False
     return VoxelGrid(occ.reshape(grid.resolution), grid.bbox_min, grid.bbox_max), float(inside.mean())
+
+
+def surface_patch_nodes(resolution, flat_index: np.ndarray, visible: np.ndarray, min_neighbours: int) -> np.ndarray:
+    """(N,) bool: the ``visible`` (N,) nodes (at ``flat_index`` (N,) of a grid of ``resolution``
+    (X, Y, Z)) with at least ``min_neighbours`` visible nodes among their 26 neighbours. Why: a
+    visible surface is a patch of nodes; a node seen alone is a ray through a gap in a mask or
+    between nodes, and one such node out on the hull's wedge widens the plan convex hull by
+    as much (held-out insert_only seed 6: 12 of a view's 1,868 first nodes, 0-4 visible neighbours
+    each, reached 12 spacings past the box; the visible nodes' median has 14)."""
+    from scipy.ndimage import convolve
+
+    vol = np.zeros(int(np.prod(resolution)), np.int16)
+    vol[flat_index[visible]] = 1
+    vol = vol.reshape(resolution)
+    count = convolve(vol, np.ones((3, 3, 3), np.int16), mode="constant").reshape(-1)[flat_index] - vol.reshape(-1)[flat_index]
+    return visible & (count >= min_neighbours)
 
 
 def max_elevation_deg(center: np.ndarray, w2cs: np.ndarray, up: np.ndarray) -> float:

@@ -101,6 +101,7 @@ def segment_inserted(
     else:
         grid = vote_grid(blo, bhi, params.resolution, masks, Ks, w2cs, params.vote_threshold, min_views, dil)
     unhidden = None  # with views abstaining: (X, Y, Z) bool, nodes no view hides
+    stereo_depths = None  # the stereo carving's depth maps, for the footprint prior
     if carve:
         occ = grid.occupancy.reshape(-1).copy()
         nodes = grid.node_points().reshape(-1, 3)
@@ -119,8 +120,8 @@ def segment_inserted(
         decide = params.stereo_surface_max_seen_through is not None and depths is not None
         # Swept on back to the surface that was there before (for the decision only): a grid the
         # views see that surface through almost everywhere is not an object (its masks are on it).
-        carved, seen = carve_seen_through_both(grid, images, masks, Ks, w2cs, params.inserted_stereo_margin,
-                                               params.stereo(), depths if decide else None)
+        carved, seen, stereo_depths = _carve(grid, images, masks, Ks, w2cs, params.inserted_stereo_margin,
+                                             params.stereo(), depths if decide else None)
         if decide and seen > params.stereo_surface_max_seen_through:
             return Segment3DResult(None, np.arange(V), masks, None,
                                    f"the views see the surface that was there before through {seen:.2f} of its grid")
@@ -140,7 +141,9 @@ def segment_inserted(
         centre = np.median(grid.occupied_points(), 0)
         if max_elevation_deg(centre, w2cs, up) >= params.inserted_footprint_min_elevation:
             grid, _ = cut_to_footprint(grid, Ks, w2cs, masks, up, params.inserted_footprint_margin,
-                                       params.inserted_footprint_erode_px)
+                                       params.inserted_footprint_erode_px, stereo_depths,
+                                       params.inserted_stereo_margin or 0.0, params.inserted_footprint_min_confirmed,
+                                       params.inserted_footprint_cross_angle, params.inserted_footprint_min_neighbours)
     if params.inserted_min_coverage is not None or params.inserted_median_coverage is not None:
         cover = mask_coverage(grid, masks, Ks, w2cs)  # V >= 1 here
         best, median = float(cover.max()), float(np.median(cover))
@@ -203,16 +206,21 @@ def carve_seen_through_both(grid: VoxelGrid, images: Sequence[np.ndarray], masks
     """(`carve_seen_through`'s grid, the fraction of its occupied nodes seen through when the
     sweep goes on back to ``surface``, V (H, W) z-depth of what was there before; 0.0 without
     it), from one sweep per view (`gscd.change.stereo.hull_depth_maps_both`)."""
+    return _carve(grid, images, masks, Ks, w2cs, rel_margin, stereo, surface)[:2]
+
+
+def _carve(grid, images, masks, Ks, w2cs, rel_margin, stereo, surface):
+    """`carve_seen_through_both` and the V (H, W) depth maps it carved with (None for an empty grid)."""
     from gscd.change.stereo import hull_depth_maps_both, in_front_of_depth
 
     occ = grid.occupancy.reshape(-1).copy()
     if not occ.any():
-        return grid, 0.0
+        return grid, 0.0, None
     nodes = grid.node_points().reshape(-1, 3)[occ]
     to_surface, hull_only = hull_depth_maps_both(nodes, images, masks, Ks, w2cs, stereo, surface)
     seen = float(in_front_of_depth(nodes, to_surface, Ks, w2cs, rel_margin).mean()) if surface is not None else 0.0
     occ[occ] = ~in_front_of_depth(nodes, hull_only, Ks, w2cs, rel_margin)
-    return VoxelGrid(occ.reshape(grid.resolution), grid.bbox_min, grid.bbox_max), seen
+    return VoxelGrid(occ.reshape(grid.resolution), grid.bbox_min, grid.bbox_max), seen, hull_only
 
 
 def mask_ray_samples(masks: Sequence[np.ndarray], Ks: np.ndarray, w2cs: np.ndarray, lo: np.ndarray, hi: np.ndarray,

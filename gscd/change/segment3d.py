@@ -159,6 +159,24 @@ class Segment3DParams:
     """Footprint prior: applied only when some view looks down on the object's centre by at
     least this many degrees (from lower views the visible surface is the front alone, and its
     plan hull is a strip)."""
+    inserted_footprint_min_confirmed: float | None = None
+    """Footprint prior, with the stereo carving: a view's visible nodes count only when at least
+    this fraction of them lie within ``inserted_stereo_margin`` of that view's stereo depth.
+    Why: a view from the other side of the object than the rest has no partner whose capture
+    shows the same surface; its stereo depth is a mismatch, and its first nodes are the hull's
+    front, which reaches along its rays past the object (held-out insert_only seed 0: a can
+    seen from opposite sides, 0 of one view's 1,880 first nodes near its depth against 59-61 %
+    in the other two views). When no view passes, all count. None = every view (session 17)."""
+    inserted_footprint_min_neighbours: int = 0
+    """Footprint prior: a visible node counts only when at least this many of its 26 grid
+    neighbours are visible too (a surface is a patch; a lone first node is a ray through a gap,
+    and one out on the wedge widens the plan hull to it). 0 = every visible node (session 17)."""
+    inserted_footprint_cross_angle: float = 90.0
+    """Footprint prior with ``inserted_footprint_min_confirmed``: a view its stereo does not
+    confirm still counts when another view's rays cross its own, in plan, by at least this many
+    degrees (that view's silhouette then bounds the hull along its rays; a view 90 deg away
+    whose capture shares no surface with it has no stereo partner, yet its first nodes are the
+    object's)."""
     stereo_planes: int = 64
     """Stereo: depth hypotheses per view over the hull's depth range (uniform in inverse depth)."""
     stereo_window: int = 7

@@ -3,8 +3,9 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from cd2_geometry import box_mask, look_at_w2c, orbit_cameras
-from gscd.change.footprint import cut_to_footprint, max_elevation_deg, plan_basis, visible_nodes
+from cd2_geometry import box_mask, look_at_w2c, orbit_cameras, raycast_boxes_depth
+from gscd.change.footprint import (confirmed_views, crossed_views, cut_to_footprint, max_elevation_deg, plan_basis, visible_nodes,
+                                  visible_nodes_per_view)
 from gscd.change.inserted import segment_inserted
 from gscd.change.segment3d import Segment3DParams
 from gscd.change.voxels import VoxelGrid
@@ -100,3 +101,69 @@ def test_cut_to_footprint_keeps_a_grid_with_no_plan_extent():
     assert cut_to_footprint(g, np.eye(3)[None], np.eye(4)[None], [np.ones((H, W), bool)], UP, 1.0)[1] == 1.0
     with pytest.raises(AssertionError):
         cut_to_footprint(g, np.eye(3)[None], np.eye(4)[None], [np.ones((H, W), bool)], UP, -1.0)
+
+
+def test_confirmed_views_ask_the_visible_nodes_to_lie_at_the_views_depth():
+    """A 9 x 9 patch at z-depth 3 in one view: confirmed where the depth map says 3 (within the
+    tolerance), not where it says 3.1 or nothing; half and half gives half of the nodes."""
+    K = orbit_cameras(1, 3.0, heights=(0.0,), W=W, H=H, f=220.0)[0][0]
+    w2c = look_at_w2c((0.0, -3.0, 0.0), (0.0, 0.0, 0.0))
+    xs = np.linspace(-0.1, 0.1, 9)
+    pts = np.array([[x, 0.0, z] for x in xs for z in xs])
+    vis = visible_nodes_per_view(pts, K[None], w2c[None], [np.ones((H, W), bool)], 0.01, erode_px=0)
+    assert vis.shape == (1, len(pts)) and vis.all()
+    half = np.full((H, W), 3.1)
+    half[:, : W // 2] = 3.0  # the patch's left half (x < 0 in this view) at its depth
+    for depth, fraction in ((np.full((H, W), 3.0), 1.0), (np.full((H, W), 3.1), 0.0),
+                            (np.full((H, W), np.nan), 0.0), (half, 4 / 9)):
+        for need, expect in ((max(fraction - 0.01, 0.01), fraction > 0), (fraction + 0.01, False)):
+            got = confirmed_views(pts, vis, [depth], K[None], w2c[None], 0.005, need)
+            assert got.tolist() == [expect], (fraction, need)
+
+
+def test_the_footprint_leaves_out_a_view_whose_stereo_misses_its_first_nodes():
+    """A hull with a tail behind the box (as two views from opposite sides leave): the front
+    views' first nodes are the box, a view from behind sees the tail's end first. Its stereo
+    depth, a mismatch in front of everything, confirms none of them, so with ``min_confirmed``
+    the footprint is the front views' (the box's plan) and the tail goes; without, it stays."""
+    tail = (np.array([-0.1, 0.08, 0.0]), np.array([0.1, 0.3, 0.2]))
+    Ks, w2cs = _front_views()
+    back = look_at_w2c((0.0, 3.0, 0.2 + 3.0 * np.sin(np.radians(10.0))), (0.0, 0.0, 0.2))
+    Ks, w2cs = np.concatenate([Ks, Ks[:1]]), np.concatenate([w2cs, back[None]])
+    res, lo, hi = 64, np.array([-0.4, -0.2, -0.05]), np.array([0.4, 0.45, 0.45])
+    g = VoxelGrid(np.zeros((res,) * 3, bool), lo, hi)
+    p = g.node_points().reshape(-1, 3)
+    in_tail = np.all((p >= tail[0]) & (p <= tail[1]), 1)
+    g = VoxelGrid((_inside_box(p) | in_tail).reshape((res,) * 3), lo, hi)
+    masks = [box_mask(*BOX, K, T, W, H) | box_mask(*tail, K, T, W, H) for K, T in zip(Ks, w2cs)]
+    depths = [raycast_boxes_depth([BOX], K, T, W, H) for K, T in zip(Ks[:4], w2cs[:4])]
+    depths.append(0.8 * raycast_boxes_depth([BOX, tail], Ks[4], w2cs[4], W, H))
+    pts = g.occupied_points()
+    n_tail = lambda grid: np.all((grid.occupied_points() >= tail[0]) & (grid.occupied_points() <= tail[1])
+                                 & (grid.occupied_points()[:, 1:2] > BOX[1][1] + 0.05), 1).sum()
+    assert n_tail(g) > 100
+    kept, _ = cut_to_footprint(g, Ks, w2cs, masks, UP, 1.0)
+    assert n_tail(kept) > 0.9 * n_tail(g)  # the back view's first nodes span the tail in plan
+    cut, _ = cut_to_footprint(g, Ks, w2cs, masks, UP, 1.0, depths=depths, rel_tol=0.01, min_confirmed=0.5)
+    assert n_tail(cut) == 0
+    assert _inside_box(cut.occupied_points()).sum() >= 0.97 * _inside_box(pts).sum()
+    # When no view passes, every view counts (as without depths).
+    none, _ = cut_to_footprint(g, Ks, w2cs, masks, UP, 1.0, depths=[0.5 * d for d in depths], rel_tol=0.01, min_confirmed=0.5)
+    assert (none.occupancy == kept.occupancy).all()
+
+
+def test_crossed_views_are_those_another_view_looks_across():
+    """Plan directions 0, 30 and 180 deg (elevation aside): at 60 deg none crosses another (180
+    is the 0 deg line again); a fourth view at 100 deg crosses the 0, 30 and 180 deg views at 80, 70
+    and 80 deg, and they it."""
+    def view(az_deg, elev=0.4):
+        a = np.radians(az_deg)
+        return look_at_w2c((3 * np.cos(a), 3 * np.sin(a), elev), (0.0, 0.0, 0.0))
+
+    w2cs = np.stack([view(0), view(30), view(180, 1.5)])
+    assert crossed_views(np.zeros(3), w2cs, UP, 60.0).tolist() == [False, False, False]
+    assert crossed_views(np.zeros(3), w2cs, UP, 25.0).tolist() == [True, True, True]
+    w2cs = np.concatenate([w2cs, view(100)[None]])
+    assert crossed_views(np.zeros(3), w2cs, UP, 60.0).tolist() == [True, True, True, True]
+    assert crossed_views(np.zeros(3), w2cs, UP, 75.0).tolist() == [True, False, True, True]
+    assert crossed_views(np.zeros(3), w2cs[:1], UP, 0.0).tolist() == [False]  # no other view to cross it
