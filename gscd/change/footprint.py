@@ -175,8 +175,8 @@ def surface_patch_nodes(resolution, flat_index: np.ndarray, visible: np.ndarray,
     vol = np.zeros(int(np.prod(resolution)), np.int16)
     vol[flat_index[visible]] = 1
     vol = vol.reshape(resolution)
-    count = convolve(vol, np.ones((3, 3, 3), np.int16), mode="constant").reshape(-1)[flat_index] - vol.reshape(-1)[flat_index]
-    return visible & (count >= min_neighbours)
+    around = convolve(vol, np.ones((3, 3, 3), np.int16), mode="constant") - vol  # visible neighbours
+    return visible & (around.reshape(-1)[flat_index] >= min_neighbours)
 
 
 def max_elevation_deg(center: np.ndarray, w2cs: np.ndarray, up: np.ndarray) -> float:

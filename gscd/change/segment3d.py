@@ -165,7 +165,7 @@ class Segment3DParams:
     Why: a view from the other side of the object than the rest has no partner whose capture
     shows the same surface; its stereo depth is a mismatch, and its first nodes are the hull's
     front, which reaches along its rays past the object (held-out insert_only seed 0: a can
-    seen from opposite sides, 0 of one view's 1,880 first nodes near its depth against 59-61 %
+    seen from opposite sides, 0 of one view's 1,880 first nodes near its depth against 59-62 %
     in the other two views). When no view passes, all count. None = every view (session 17)."""
     inserted_footprint_min_neighbours: int = 0
     """Footprint prior: a visible node counts only when at least this many of its 26 grid

@@ -4,8 +4,8 @@ import numpy as np
 import pytest
 
 from cd2_geometry import box_mask, look_at_w2c, orbit_cameras, raycast_boxes_depth
-from gscd.change.footprint import (confirmed_views, crossed_views, cut_to_footprint, max_elevation_deg, plan_basis, visible_nodes,
-                                  visible_nodes_per_view)
+from gscd.change.footprint import (confirmed_views, crossed_views, cut_to_footprint, max_elevation_deg, plan_basis,
+                                  visible_nodes, visible_nodes_per_view)
 from gscd.change.inserted import segment_inserted
 from gscd.change.segment3d import Segment3DParams
 from gscd.change.voxels import VoxelGrid
@@ -139,8 +139,11 @@ def test_the_footprint_leaves_out_a_view_whose_stereo_misses_its_first_nodes():
     depths = [raycast_boxes_depth([BOX], K, T, W, H) for K, T in zip(Ks[:4], w2cs[:4])]
     depths.append(0.8 * raycast_boxes_depth([BOX, tail], Ks[4], w2cs[4], W, H))
     pts = g.occupied_points()
-    n_tail = lambda grid: np.all((grid.occupied_points() >= tail[0]) & (grid.occupied_points() <= tail[1])
-                                 & (grid.occupied_points()[:, 1:2] > BOX[1][1] + 0.05), 1).sum()
+
+    def n_tail(grid):  # occupied nodes of the tail clear of the box
+        q = grid.occupied_points()
+        return int((np.all((q >= tail[0]) & (q <= tail[1]), 1) & (q[:, 1] > BOX[1][1] + 0.05)).sum())
+
     assert n_tail(g) > 100
     kept, _ = cut_to_footprint(g, Ks, w2cs, masks, UP, 1.0)
     assert n_tail(kept) > 0.9 * n_tail(g)  # the back view's first nodes span the tail in plan
@@ -148,7 +151,8 @@ def test_the_footprint_leaves_out_a_view_whose_stereo_misses_its_first_nodes():
     assert n_tail(cut) == 0
     assert _inside_box(cut.occupied_points()).sum() >= 0.97 * _inside_box(pts).sum()
     # When no view passes, every view counts (as without depths).
-    none, _ = cut_to_footprint(g, Ks, w2cs, masks, UP, 1.0, depths=[0.5 * d for d in depths], rel_tol=0.01, min_confirmed=0.5)
+    none, _ = cut_to_footprint(g, Ks, w2cs, masks, UP, 1.0, depths=[0.5 * d for d in depths], rel_tol=0.01,
+                               min_confirmed=0.5)
     assert (none.occupancy == kept.occupancy).all()
 
 
