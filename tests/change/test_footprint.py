@@ -5,7 +5,7 @@ import pytest
 
 from cd2_geometry import box_mask, look_at_w2c, orbit_cameras, raycast_boxes_depth
 from gscd.change.footprint import (confirmed_views, crossed_views, cut_to_footprint, max_elevation_deg, plan_basis,
-                                  visible_nodes, visible_nodes_per_view)
+                                  surface_patch_nodes, visible_nodes, visible_nodes_per_view)
 from gscd.change.inserted import segment_inserted
 from gscd.change.segment3d import Segment3DParams
 from gscd.change.voxels import VoxelGrid
@@ -171,3 +171,17 @@ def test_crossed_views_are_those_another_view_looks_across():
     assert crossed_views(np.zeros(3), w2cs, UP, 60.0).tolist() == [True, True, True, True]
     assert crossed_views(np.zeros(3), w2cs, UP, 75.0).tolist() == [True, False, True, True]
     assert crossed_views(np.zeros(3), w2cs[:1], UP, 0.0).tolist() == [False]  # no other view to cross it
+
+
+def test_surface_patch_nodes_drop_a_lone_visible_node():
+    """A 5 x 5 patch of visible nodes on a plane of a 10^3 grid (a corner node has 3 visible
+    neighbours), one lone visible node away from it, and a pair: at 3 neighbours the patch stays
+    whole and the lone node and the pair go; at 0 all stay; an invisible node never counts."""
+    res = (10, 10, 10)
+    cells = [(i, j, 2) for i in range(5) for j in range(5)] + [(8, 8, 8), (8, 1, 7), (8, 2, 7), (0, 0, 3)]
+    flat = np.ravel_multi_index(np.array(cells).T, res)
+    visible = np.ones(len(cells), bool)
+    visible[-1] = False  # an occupied node above the patch's corner that no view sees first
+    kept = surface_patch_nodes(res, flat, visible, 3)
+    assert kept[:25].all() and not kept[25:].any()
+    assert (surface_patch_nodes(res, flat, visible, 0) == visible).all()
