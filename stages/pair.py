@@ -20,14 +20,16 @@ objects (``unexplained_trade``): one that fits takes that group and pose.
 A moved object that neither cue supports at any pose and that took no other group is reported
 removed (``demote_unsupported``), unless its group with one view left out fits it
 (``leave_one_view_out``). Inserted objects segment3d gave no 3D mask that pair with
-nothing leave the table (``drop_maskless_inserted``).
+nothing leave the table (``drop_maskless_inserted``), and so do removed objects whose old place
+still shows them at the detection views (``removed_min_changed``, `gscd.change.old_place`).
 Classify's candidate rows (templates seen in too few views, `associate.candidates`) are tried on
 the inserted objects' groups as removed objects are; one that pairs becomes a moved object, the
 others leave the table (they are not objects, and with ``enabled = false`` none is kept).
 
 Outputs: ``objects`` (the `gscd.objects` schema of `classify.objects`, ids kept; a group a
 moved object gave up is a new inserted row, with the next free id), ``pairs`` (one
-row per pair tried), ``pose_checks`` (one row per moved object checked), ``stats``.
+row per pair tried), ``pose_checks`` (one row per moved object checked), ``old_places`` (per
+removed object and detection view, its visible old place and how much of it changed), ``stats``.
 """
 
 from __future__ import annotations
@@ -124,6 +126,20 @@ class PairStageParams:
     to project or export; every one in seeds 1-4 was a phantom or a duplicate (swap seed 4: a
     phantom and can_2's own group, counted as two false objects). `stats` lists them. False:
     they stay, as classify (and the give-up) made them."""
+    removed_min_changed: float | None = 0.9
+    """A removed object stays in the table only when at least this fraction of its old place's
+    visible pixels at the detection views (pooled; its grid projected with the occlusion check
+    against `render_post.depth`) differ between render and capture by `removed_pixel_change`.
+    Where it was, a removed object's captures show what was behind it (98.9-100 % changed in six
+    scenes); an object still there that something new covers where change detection saw it
+    shows itself wherever nothing covers it (held-out mix seed 8: a flat disk under an inserted
+    box, 86 % pooled, 2 % in one view). None = keep every removed object (authors)."""
+    removed_pixel_change: float = 8.0
+    """... the mean absolute RGB difference (0-255) of the blurred, exposure-matched images that
+    counts as changed (as `change2d.min_pixel_change`)."""
+    removed_min_visible: float = 0.002
+    """... and the test decides only when that old place shows in at least this fraction of one
+    view's pixels, pooled over the views (fewer: no evidence, the object stays)."""
     final_polish_below: float = 0.8
     """Polish a best pose whose appearance ratio is below this once more, with diagonal
     translation steps and half-degree turns (`gscd.change.pairing.PairParams.final_polish_steps`):
@@ -156,19 +172,20 @@ class _PoseCheck(NamedTuple):
 
 @stage(
     name="pair",
-    version="22",
+    version="23",
     params=PairStageParams,
     inputs={
         "objects": "classify.objects", "grids": "segment3d.grids", "gaussians": "segment3d.gaussians",
         "move_in_groups": "associate.move_in_groups", "move_in": "change2d.move_in", "masks": "change2d.masks",
         "post_cameras": "localize.cameras", "post_images": "ingest.post_images", "model": "train.model",
-        "pre_cameras": "sfm.cameras", "points": "sfm.points",
+        "pre_cameras": "sfm.cameras", "points": "sfm.points", "render_rgb": "render_post.rgb",
+        "render_depth": "render_post.depth", "change_stats": "change2d.stats",
     },
-    outputs={"objects": "table", "pairs": "table", "pose_checks": "table", "stats": "json"},
+    outputs={"objects": "table", "pairs": "table", "pose_checks": "table", "old_places": "table", "stats": "json"},
     env=("torch_threads", "renderer"),
 )
 def pair(ctx: Ctx, params: PairStageParams, objects, grids, gaussians, move_in_groups, move_in, masks,
-         post_cameras, post_images, model, pre_cameras, points) -> dict:
+         post_cameras, post_images, model, pre_cameras, points, render_rgb, render_depth, change_stats) -> dict:
     import pyarrow as pa
 
     from gscd.cameras import CameraSet
@@ -183,6 +200,11 @@ def pair(ctx: Ctx, params: PairStageParams, objects, grids, gaussians, move_in_g
     if not 0 < params.min_silhouette_iou <= 1 or params.max_appearance_ratio <= 0:
         raise InputError(f"pair: min_silhouette_iou {params.min_silhouette_iou} must be in (0, 1] and "
                          f"max_appearance_ratio {params.max_appearance_ratio} > 0")
+    if params.removed_min_changed is not None and not 0 < params.removed_min_changed <= 1:
+        raise InputError(f"pair.removed_min_changed: {params.removed_min_changed}; expected in (0, 1] or None")
+    if not 0 <= params.removed_pixel_change <= 255 or not 0 < params.removed_min_visible <= 1:
+        raise InputError(f"pair.removed_pixel_change / removed_min_visible: {params.removed_pixel_change} / "
+                         f"{params.removed_min_visible}; expected in [0, 255] / (0, 1]")
     if params.yaw_steps < 1 or params.max_points < 8:
         raise InputError(f"pair: yaw_steps {params.yaw_steps} must be >= 1 and max_points {params.max_points} >= 8")
     try:
@@ -354,6 +376,20 @@ def pair(ctx: Ctx, params: PairStageParams, objects, grids, gaussians, move_in_g
             if e.move_in_group in held:
                 ctx.log(f"group {e.move_in_group}, given up, is held by another object: no inserted row for it")
         extra = [e for e in extra if e.move_in_group not in held]
+    places = {}
+    if params.removed_min_changed is not None:
+        places = _old_places([k for k, o in enumerate(out) if k not in drop and o.cls == "removed"], ids, grids,
+                             post_cameras, post_images, render_rgb, render_depth, change_stats, params)
+        from gscd.change.old_place import still_there
+
+        min_pixels = max(1, int(params.removed_min_visible * render_depth.shape[1] * render_depth.shape[2]))
+        for k, pl in places.items():
+            if still_there(pl, params.removed_min_changed, min_pixels):
+                drop.add(k)
+                vis, ch = sum(p.visible for p in pl), sum(p.changed for p in pl)
+                ctx.log(f"removed object {ids[k]}: {ch / vis:.2f} of its old place's {vis} visible pixels changed "
+                        f"(below {params.removed_min_changed}): still there, left out")
+    still = [ids[k] for k in places if k in drop]
     keep = [k for k in range(len(out)) if k not in drop]
     table = objects_table([out[k] for k in keep] + extra)
     new_ids = list(range(max(ids, default=-1) + 1, max(ids, default=-1) + 1 + len(extra)))
@@ -375,11 +411,40 @@ def pair(ctx: Ctx, params: PairStageParams, objects, grids, gaussians, move_in_g
         "silhouette_iou_pnp": pa.array([c.silhouette_pnp for c in checks], pa.float64()),
         "replaced": pa.array([c.replaced for c in checks], pa.bool_()),
     })
-    return {"objects": table, "pairs": pairs, "pose_checks": pose_checks,
+    old_places = pa.table({
+        "id": pa.array([ids[k] for k, pl in places.items() for _ in pl], pa.int64()),
+        "view": pa.array([v for pl in places.values() for v in range(len(pl))], pa.int64()),
+        "visible": pa.array([p.visible for pl in places.values() for p in pl], pa.int64()),
+        "changed": pa.array([p.changed for pl in places.values() for p in pl], pa.int64()),
+    })
+    return {"objects": table, "pairs": pairs, "pose_checks": pose_checks, "old_places": old_places,
             "stats": {"enabled": params.enabled, "tried": len(results), "accepted": int(sum(r.accepted for r in results)),
                       "poses_replaced": int(sum(c.replaced for c in checks)), "demoted": len(demoted),
                       "groups_given_up": len(extra), "unsupported_moved": lost, "kept_by_views_left_out": kept_by_views,
-                      "inserted_without_mask": maskless, "candidates_left_out": unpaired}}
+                      "inserted_without_mask": maskless, "candidates_left_out": unpaired,
+                      "removed_still_there": still}}
+
+
+def _old_places(rows, ids, grids, post_cameras, post_images, render_rgb, render_depth, change_stats, params) -> dict:
+    """{row: [OldPlace per detection view]} of the removed objects ``rows`` that have a grid."""
+    from gscd.cameras import CameraSet
+    from gscd.change.old_place import old_places
+    from stages.segment3d import read_grids
+
+    gr = {k: g for k in rows if (g := read_grids(grids, [ids[k]]).get(ids[k])) is not None}
+    if not gr:
+        return {}
+    cams = CameraSet.from_table(post_cameras)
+    det = [k for k, s in enumerate(cams.split) if s == "det"]
+    views = change_stats.get("views") if isinstance(change_stats, dict) else None
+    if not isinstance(views, list) or len(views) != len(det) or any("homography" not in v for v in views):
+        raise InputError(f"change2d.stats: expected a 'views' list of {len(det)} entries with a 'homography' each")
+    try:
+        return dict(zip(gr, old_places(list(gr.values()), cams.K[det], cams.w2c[det], render_rgb,
+                                       [post_images[f] for f in det], render_depth,
+                                       [v["homography"] for v in views], params.removed_pixel_change)))
+    except ValueError as e:
+        raise InputError(f"render_post / ingest.post_images: {e}") from None
 
 
 def _one_view_center(points, mask, K, w2c):

@@ -60,6 +60,14 @@ def _render(g, w2cs, Ks):
     return out[..., :3].clamp(0, 1).numpy(), alpha[..., 0].numpy()
 
 
+def _pre_renders(g, w2cs, Ks):
+    """render_post's rgb (uint8) and z-depth of the pre-change model ``g`` at the views."""
+    with torch.no_grad():
+        out, _, _ = render(g, torch.tensor(w2cs, dtype=torch.float32), torch.tensor(Ks, dtype=torch.float32), W, H,
+                           backgrounds=torch.zeros(len(w2cs), 3), render_mode="RGB+ED", backend="torch")
+    return np.round(out[..., :3].clamp(0, 1).numpy() * 255).astype(np.uint8), out[..., 3].numpy()
+
+
 def _inputs(same_object=True):
     rng = np.random.default_rng(0)
     gx, gy = np.meshgrid(np.linspace(-1, 1, 18), np.linspace(-1, 1, 18))
@@ -100,7 +108,9 @@ def _inputs(same_object=True):
     pre_K, pre_w2c = orbit_cameras(8, 1.8, [1.0], W=W, H=H)
     pre = CameraSet([f"rgb/{i}.png" for i in range(8)], [W] * 8, [H] * 8, list(pre_K), list(pre_w2c), [True] * 8)
     points = pa.table({"x": floor[:, 0], "y": floor[:, 1], "z": floor[:, 2]})
-    return dict(objects=objects, grids=grids, gaussians={"o0": np.arange(len(floor), len(floor) + len(box))},
+    render_rgb, render_depth = _pre_renders(model, w2cs[:3], Ks[:3])
+    stats = {"views": [{"view": v, "homography": np.eye(3).tolist()} for v in range(3)]}
+    return dict(objects=objects, render_rgb=render_rgb, render_depth=render_depth, change_stats=stats, grids=grids, gaussians={"o0": np.arange(len(floor), len(floor) + len(box))},
                 move_in_groups={"g0.views": np.array([0, 1, 2]), "g0.mask_index": np.array([0, 0, 0])},
                 move_in=move_in, masks=masks, post_cameras=cams.to_table(), post_images=post,
                 model=model.to_arrays(), pre_cameras=pre.to_table(), points=points), dT
@@ -132,6 +142,37 @@ def test_pair_stage_joins_a_removed_and_an_inserted_object_only_when_it_is_the_s
     assert t["id"] == [0] and t["class"] == ["moved"] and t["move_in_group"] == [0]
     e = _error(t["dT"][0], dT_true)
     assert e.rotation_deg < 4.0 and e.center_displacement < 0.02, e
+
+
+def test_pair_stage_leaves_out_a_removed_object_its_captures_still_show():
+    # The removed box is still in its old place in the captures (another box was inserted
+    # elsewhere, and the template matched nothing): its old place did not change, so it is
+    # not an object. With the box gone from the captures it stays removed.
+    from stages.pair import PairStageParams, pair
+
+    inputs, dT = _inputs(same_object=False)
+    g = Gaussians.from_arrays(inputs["model"])
+    cams = CameraSet.from_table(inputs["post_cameras"])
+    box = _box_surface()
+    rng = np.random.default_rng(0)  # _inputs' draws, in order: floor, old box, inserted box
+    rng.uniform(0.1, 0.9, (18 * 18, 3))
+    rng.uniform(0.0, 1.0, (len(box), 3))
+    new_box = _gaussians(box @ dT[:3, :3].T + dT[:3, 3], 0.025, rng.uniform(0.0, 1.0, (len(box), 3)))
+    post_without = inputs["post_images"]
+    post_rgb, _ = _render(_cat(g, new_box), cams.w2c, cams.K)  # the old box still there
+    inputs["post_images"] = np.round(post_rgb * 255).astype(np.uint8)
+    out = pair(_Ctx(), PairStageParams(), **inputs)
+    t, places = out["objects"].to_pydict(), out["old_places"].to_pydict()
+    assert t["class"] == ["inserted"] and t["id"] == [1] and out["stats"]["removed_still_there"] == [0]
+    assert places["id"] == [0, 0, 0] and sum(places["visible"]) > 50
+    assert sum(places["changed"]) < 0.2 * sum(places["visible"])
+    kept = pair(_Ctx(), PairStageParams(removed_min_changed=None), **inputs)
+    assert kept["objects"].to_pydict()["class"] == ["removed", "inserted"] and kept["old_places"].num_rows == 0
+    inputs["post_images"] = post_without  # the box gone: its old place changed
+    out = pair(_Ctx(), PairStageParams(), **inputs)
+    places = out["old_places"].to_pydict()
+    assert out["objects"].to_pydict()["class"] == ["removed", "inserted"] and out["stats"]["removed_still_there"] == []
+    assert sum(places["changed"]) > 0.9 * sum(places["visible"]) > 45
 
 
 def test_pair_stage_passes_objects_through_when_disabled():
@@ -181,7 +222,9 @@ def test_pair_stage_with_a_single_detection_view():
 
 @pytest.mark.parametrize("bad, match", [({"min_silhouette_iou": 0.0}, "min_silhouette_iou"),
                                         ({"max_appearance_ratio": -1.0}, "max_appearance_ratio"),
-                                        ({"yaw_steps": 0}, "yaw_steps")])
+                                        ({"yaw_steps": 0}, "yaw_steps"),
+                                        ({"removed_min_changed": 0.0}, "removed_min_changed"),
+                                        ({"removed_min_visible": 2.0}, "removed_min_visible")])
 def test_pair_stage_names_a_bad_param(bad, match):
     from gscd.engine import InputError
     from stages.pair import PairStageParams, pair
@@ -222,7 +265,10 @@ def _add_box_b(inputs, g, off, b_rgb):
     """Add to the model (Gaussians ``g``) a second box B at ``off`` with colours ``b_rgb``, as
     object 1: its Gaussians and its solid grid."""
     box = _box_surface()
-    inputs["model"] = _cat(g, _gaussians(box + off, 0.025, b_rgb)).to_arrays()
+    model = _cat(g, _gaussians(box + off, 0.025, b_rgb))
+    inputs["model"] = model.to_arrays()
+    cams = CameraSet.from_table(inputs["post_cameras"])
+    inputs["render_rgb"], inputs["render_depth"] = _pre_renders(model, cams.w2c[:3], cams.K[:3])
     inputs["gaussians"]["o1"] = np.arange(len(g), len(g) + len(box))
     blo, bhi = expand_box(LO + off, HI + off, 1.8)
     nodes = grid_nodes(blo, bhi, 30)
