@@ -8,7 +8,7 @@ normal and slid until its silhouettes cover the inserted object's move-in masks,
 Gaussians, moved there, must explain the captures inside those masks much better than the model
 without them. An accepted pair becomes a moved object (the removed row, with the pose change
 found and the inserted row's move-in group); the inserted row goes. The 3DGS-CD paper has no
-such step (method notes step 6): ``enabled = false`` passes classify's table through unchanged.
+such step (method notes step 6): ``enabled = false`` tests no pair and no pose.
 
 Each moved object's PnP pose change is checked the same way (``check_moved``): a fresh search
 from where PnP puts the object (and, when that explains the captures badly too, from its masks'
@@ -46,7 +46,8 @@ from stages import support_up
 @dataclass
 class PairStageParams:
     enabled: bool = True
-    """Test removed / inserted pairs (False: classify's objects pass through, as the authors)."""
+    """Test removed / inserted pairs and moved objects' poses (False: classify's objects pass
+    through, as the authors, but for the candidate rows and `removed_min_changed`)."""
     min_silhouette_iou: float = 0.5
     """Median IoU of the moved grid's silhouettes with the inserted object's move-in masks."""
     max_appearance_ratio: float = 0.65
