@@ -30,6 +30,30 @@ def support_up(pre_cameras, points):
     return support_normal(xyz, up_axis(pre.w2c[pre.has_pose]))
 
 
+def detection_change_maps(post_cameras, render_rgb, render_depth, post_images, change_stats, min_change: float):
+    """(CameraSet of the detection views, `gscd.change.old_place.ViewMaps` of them) from the
+    `localize.cameras`, `render_post.rgb` / `depth`, `ingest.post_images` and `change2d.stats`
+    inputs. Raises InputError naming the input that does not match."""
+    from gscd.cameras import CameraSet
+    from gscd.change.old_place import view_maps
+    from gscd.engine import InputError
+
+    cams = CameraSet.from_table(post_cameras)
+    det = [k for k, s in enumerate(cams.split) if s == "det"]
+    views = change_stats.get("views") if isinstance(change_stats, dict) else None
+    if not isinstance(views, list) or len(views) != len(det) or any("homography" not in v for v in views):
+        raise InputError(f"change2d.stats: expected a 'views' list of {len(det)} entries with a 'homography' each")
+    if len(render_rgb) != len(det) or len(render_depth) != len(det):
+        raise InputError(f"render_post.rgb / depth: {len(render_rgb)} / {len(render_depth)} views; "
+                         f"localize.cameras has {len(det)} detection views")
+    try:
+        maps = view_maps(render_rgb, [post_images[f] for f in det], render_depth, [v["homography"] for v in views],
+                         min_change)
+    except ValueError as e:
+        raise InputError(f"render_post / ingest.post_images (detection views): {e}") from None
+    return cams.subset(det), maps
+
+
 @env_fact("renderer")
 def renderer_backend() -> str:
     """The renderer backend an 'auto' request resolves to on this machine (cpu / torch / gsplat)."""

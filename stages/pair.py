@@ -428,24 +428,16 @@ def pair(ctx: Ctx, params: PairStageParams, objects, grids, gaussians, move_in_g
 
 def _old_places(rows, ids, grids, post_cameras, post_images, render_rgb, render_depth, change_stats, params) -> dict:
     """{row: [OldPlace per detection view]} of the removed objects ``rows`` that have a grid."""
-    from gscd.cameras import CameraSet
-    from gscd.change.old_place import old_places
+    from gscd.change.old_place import old_place
+    from stages import detection_change_maps
     from stages.segment3d import read_grids
 
     gr = {k: g for k in rows if (g := read_grids(grids, [ids[k]]).get(ids[k])) is not None}
     if not gr:
         return {}
-    cams = CameraSet.from_table(post_cameras)
-    det = [k for k, s in enumerate(cams.split) if s == "det"]
-    views = change_stats.get("views") if isinstance(change_stats, dict) else None
-    if not isinstance(views, list) or len(views) != len(det) or any("homography" not in v for v in views):
-        raise InputError(f"change2d.stats: expected a 'views' list of {len(det)} entries with a 'homography' each")
-    try:
-        return dict(zip(gr, old_places(list(gr.values()), cams.K[det], cams.w2c[det], render_rgb,
-                                       [post_images[f] for f in det], render_depth,
-                                       [v["homography"] for v in views], params.removed_pixel_change)))
-    except ValueError as e:
-        raise InputError(f"render_post / ingest.post_images: {e}") from None
+    det, maps = detection_change_maps(post_cameras, render_rgb, render_depth, post_images, change_stats,
+                                      params.removed_pixel_change)
+    return {k: old_place(g, det.K, det.w2c, maps) for k, g in gr.items()}
 
 
 def _one_view_center(points, mask, K, w2c):

@@ -64,47 +64,81 @@ def changed_map(render: np.ndarray, capture: np.ndarray, homography: np.ndarray,
     return changed_pixels(render_b, warped_b, valid, min_change), valid
 
 
-def old_place(grid: VoxelGrid, Ks: np.ndarray, w2cs: np.ndarray, depths: Sequence[np.ndarray],
-              changed: Sequence[np.ndarray], valid: Sequence[np.ndarray] | None = None) -> list[OldPlace]:
-    """Per view, the object's visible old place and how much of it changed.
+class ViewMaps(NamedTuple):
+    """Per detection view, what `old_place` and `unchanged_surface` compare: V (H, W) bool
+    changed and valid maps (`changed_map`) and V (H, W) float32 depth maps of the renders."""
 
-    Args:
-        grid: the object's voxel grid (pre-change frame). Ks: (V, 3, 3); w2cs: (V, 4, 4).
-        depths: V (H, W) z-depth maps of the pre-change model (with the object) at the views.
-        changed, valid: V (H, W) bool maps each (`changed_map`; valid None: all pixels); a
-            visible pixel outside ``valid`` is not counted.
-    """
-    assert len(Ks) == len(w2cs) == len(depths) == len(changed), (len(Ks), len(w2cs), len(depths), len(changed))
-    out = []
-    for v in range(len(Ks)):
-        H, W = np.shape(depths[v])
-        seen = project_masks([grid], [None], Ks[v], w2cs[v], W, H, np.asarray(depths[v]), ProjectParams()).mask
-        if valid is not None:
-            seen &= valid[v]
-        out.append(OldPlace(int(seen.sum()), int((seen & changed[v]).sum())))
-    return out
+    changed: list
+    valid: list
+    depths: list
 
 
-def old_places(grids: Sequence[VoxelGrid], Ks: np.ndarray, w2cs: np.ndarray, renders, captures, depths,
-               homographies, min_change: float) -> list[list[OldPlace]]:
-    """`old_place` of each grid at V views, from the views' images.
-
-    Args:
-        renders, captures: V uint8 (H, W, 3) pre-change renders and post-change captures;
-        depths: V (H, W) z-depth of the renders; homographies: V (3, 3) (`changed_map`).
-    Raises ValueError naming the view whose images do not match.
-    """
-    if not len(renders) == len(captures) == len(depths) == len(homographies) == len(Ks):
-        raise ValueError(f"{len(Ks)} views but {len(renders)} renders, {len(captures)} captures, {len(depths)} "
-                         f"depth maps and {len(homographies)} homographies")
-    changed, valid, ds = [], [], []
-    for v in range(len(Ks)):
+def view_maps(renders, captures, depths, homographies, min_change: float) -> ViewMaps:
+    """`ViewMaps` of V views from their uint8 (H, W, 3) renders and captures, (H, W) render
+    depths and (3, 3) capture -> render homographies (`changed_map`).
+    Raises ValueError naming the view whose images do not match."""
+    if not len(renders) == len(captures) == len(depths) == len(homographies):
+        raise ValueError(f"{len(renders)} renders, {len(captures)} captures, {len(depths)} depth maps and "
+                         f"{len(homographies)} homographies: expected one of each per view")
+    out = ViewMaps([], [], [])
+    for v in range(len(renders)):
         rgb, cap, d = np.asarray(renders[v]), np.asarray(captures[v]), np.asarray(depths[v], np.float32)
         if rgb.shape != cap.shape or rgb.ndim != 3 or d.shape != rgb.shape[:2]:
             raise ValueError(f"view {v}: render {rgb.shape}, capture {cap.shape} and depth {d.shape} do not match")
         c, ok = changed_map(rgb, cap, np.asarray(homographies[v], np.float64), min_change)
-        changed.append(c), valid.append(ok), ds.append(d)
-    return [old_place(g, Ks, w2cs, ds, changed, valid) for g in grids]
+        out.changed.append(c), out.valid.append(ok), out.depths.append(d)
+    return out
+
+
+def old_place(grid: VoxelGrid, Ks: np.ndarray, w2cs: np.ndarray, maps: ViewMaps) -> list[OldPlace]:
+    """Per view, the object's visible old place and how much of it changed.
+
+    Args:
+        grid: the object's voxel grid (pre-change frame). Ks: (V, 3, 3); w2cs: (V, 4, 4).
+        maps: the views' `ViewMaps` (depths: the pre-change model, with the object, rendered
+            there); a visible pixel outside ``maps.valid`` is not counted.
+    """
+    assert len(Ks) == len(w2cs) == len(maps.depths) == len(maps.changed), (len(Ks), len(w2cs), len(maps.depths))
+    out = []
+    for v in range(len(Ks)):
+        H, W = np.shape(maps.depths[v])
+        seen = project_masks([grid], [None], Ks[v], w2cs[v], W, H, maps.depths[v], ProjectParams()).mask
+        seen &= maps.valid[v]
+        out.append(OldPlace(int(seen.sum()), int((seen & maps.changed[v]).sum())))
+    return out
+
+
+def unchanged_surface(grid: VoxelGrid, Ks: np.ndarray, w2cs: np.ndarray, maps: ViewMaps,
+                      margin_nodes: float = 2.0) -> np.ndarray:
+    """(Nx, Ny, Nz) bool: occupied nodes on the visible surface of some view (within
+    ``margin_nodes`` node spacings of the rendered depth where they land) whose pixel is unchanged
+    in every view that sees them so. Such a node is not the object: where an object left, all
+    of what was seen of it changed (a flat patch painted beside it that its masks took in stays).
+
+    Args: grid (pre-change frame); Ks (V, 3, 3); w2cs (V, 4, 4); maps: the V views' `ViewMaps`.
+    """
+    depths, changed, valid = maps.depths, maps.changed, maps.valid
+    assert len(Ks) == len(w2cs) == len(depths) == len(changed) == len(valid)
+    from gscd.change.voxels import pixel_index
+
+    occ = grid.occupancy
+    idx = np.flatnonzero(occ)
+    out = np.zeros(occ.shape, bool)
+    if not len(idx):
+        return out
+    P = grid.occupied_points()
+    n_seen = np.zeros(len(P), np.int32)
+    n_same = np.zeros(len(P), np.int32)
+    margin = margin_nodes * float(grid.spacing.max())
+    for v in range(len(Ks)):
+        D = np.asarray(depths[v], np.float64)
+        rows, cols, ok = pixel_index(P, Ks[v], w2cs[v], D.shape[1], D.shape[0])
+        z = P @ w2cs[v][2, :3] + w2cs[v][2, 3]
+        seen = ok & (np.abs(z - D[rows, cols]) <= margin) & np.asarray(valid[v])[rows, cols]
+        n_seen += seen
+        n_same += seen & ~np.asarray(changed[v])[rows, cols]
+    out.reshape(-1)[idx] = (n_seen > 0) & (n_same == n_seen)
+    return out
 
 
 def still_there(places: Sequence[OldPlace], min_changed: float, min_pixels: int) -> bool:
