@@ -101,17 +101,6 @@ class Segment3dStageParams:
     the demo 0.956 -> 0.961; seed 3 and mix seed 3 -0.003 (more hull let through); the scenes
     and figures of the change are in docs/change-detection.md (session 21). Session 17's host:
     insert_only seed 6 0.846 -> 0.914, six of sixteen scenes 0.001-0.008 lower."""
-    carve_unchanged: bool = True
-    """Moved and removed objects (and candidates): empty the grid nodes on the visible surface of
-    some detection view whose pixels did not change in any view that sees them so
-    (`gscd.change.old_place.unchanged_surface`): where an object left, all that was seen of it
-    changed, so those nodes are something its pre-change masks took in that stayed (mix seed 7:
-    the moved can's masks took in part of a painted square beside it, 432 of its 10,284 visible
-    surface nodes; 0-1.9 % in eleven other objects, on their outlines). False = keep them
-    (authors)."""
-    carve_pixel_change: float = 8.0
-    """... the mean absolute RGB difference (0-255) of the blurred, exposure-matched render and
-    capture that counts as changed (as `pair.removed_pixel_change`)."""
     inserted_percentile: float = 80.0
     """Inserted objects: keep the samples within this percentile of distance to their median."""
     inserted_erosion: int = 1
@@ -228,28 +217,6 @@ class Segment3dStageParams:
     """efficientsam: path of efficient_sam_vitt_decoder.onnx."""
 
 
-def _carve_unchanged(results, rows, post_cameras, render_rgb, render_depth, post_images, change_stats, min_change,
-                     ctx, ids) -> dict:
-    """``results`` with the grids of rows ``rows`` less their nodes unchanged at the detection
-    views (`gscd.change.old_place.unchanged_surface`)."""
-    from dataclasses import replace
-
-    from gscd.change.old_place import unchanged_surface
-    from gscd.change.voxels import VoxelGrid
-    from stages import detection_change_maps
-
-    det, maps = detection_change_maps(post_cameras, render_rgb, render_depth, post_images, change_stats, min_change)
-    out = dict(results)
-    for k in rows:
-        g = results[k].grid
-        if g is None:
-            continue
-        cut = unchanged_surface(g, det.K, det.w2c, maps)
-        ctx.log(f"object {ids[k]}: {int(cut.sum())} of {int(g.occupancy.sum())} nodes unchanged at the detection views")
-        out[k] = replace(results[k], grid=VoxelGrid(g.occupancy & ~cut, g.bbox_min, g.bbox_max))
-    return out
-
-
 def read_grids(grids, object_ids) -> dict:
     """`segment3d.grids` -> {object id: VoxelGrid} for the ids that have a grid."""
     from gscd.change.voxels import VoxelGrid
@@ -309,7 +276,7 @@ def pre_view_depths(pre_depth, n_cameras: int, hw, posed) -> RowsAsFloat32:
 
 @stage(
     name="segment3d",
-    version="17",
+    version="16",
     params=Segment3dStageParams,
     inputs={
         "objects": "classify.objects", "templates": "associate.templates",
@@ -318,7 +285,6 @@ def pre_view_depths(pre_depth, n_cameras: int, hw, posed) -> RowsAsFloat32:
         "model": "train.model", "move_in": "change2d.move_in", "masks": "change2d.masks",
         "post_cameras": "localize.cameras", "render_depth": "render_post.depth",
         "post_images": "ingest.post_images", "pre_depth": "?render_pre.depth",
-        "render_rgb": "render_post.rgb", "change_stats": "change2d.stats",
     },
     outputs={"grids": "arrays", "gaussians": "arrays", "object_table": "table", "views": "table",
              "objects": "dir"},
@@ -326,7 +292,7 @@ def pre_view_depths(pre_depth, n_cameras: int, hw, posed) -> RowsAsFloat32:
 )
 def segment3d(ctx: Ctx, params: Segment3dStageParams, objects, templates, move_in_groups, embeddings, pre_images,
               pre_cameras, points, model, move_in, masks, post_cameras, render_depth, post_images,
-              render_rgb, change_stats, pre_depth=None) -> dict:
+              pre_depth=None) -> dict:
     import pyarrow as pa
 
     from gscd.cameras import CameraSet
@@ -338,8 +304,6 @@ def segment3d(ctx: Ctx, params: Segment3dStageParams, objects, templates, move_i
     from stages.embed_pre import load_segmenter
     from stages.render_post import check_depth_max_scale, model_scene_scale
 
-    if not 0 <= params.carve_pixel_change <= 255:
-        raise InputError(f"segment3d.carve_pixel_change: {params.carve_pixel_change}; expected in [0, 255]")
     if params.resolution < 2:
         raise InputError(f"segment3d.resolution: {params.resolution}; expected >= 2 nodes per axis")
     if params.inserted_depth_margin is not None and params.inserted_depth_margin < 0:
@@ -449,9 +413,6 @@ def segment3d(ctx: Ctx, params: Segment3dStageParams, objects, templates, move_i
         if candidates:  # their own calls: the other objects' masks do not depend on them
             res = segment_objects(clouds_of(candidates), pre.K[posed], pre.w2c[posed], sizes, segment_fn, lib, depths)
             results.update(zip(candidates, res))
-    if params.carve_unchanged and (old or candidates):
-        results = _carve_unchanged(results, old + candidates, post_cameras, render_rgb, render_depth, post_images,
-                                   change_stats, params.carve_pixel_change, ctx, ids)
     # The Gaussians inside each moved / removed / candidate object's grid (an inserted object's
     # grid is in the post-change frame, where the model has no Gaussians of it).
     inside = {k: gaussians_inside(results[k].grid, means) for k in old + candidates if results[k].grid is not None}

@@ -65,7 +65,7 @@ def changed_map(render: np.ndarray, capture: np.ndarray, homography: np.ndarray,
 
 
 class ViewMaps(NamedTuple):
-    """Per detection view, what `old_place` and `unchanged_surface` compare: V (H, W) bool
+    """Per detection view, what `old_place` compares: V (H, W) bool
     changed and valid maps (`changed_map`) and V (H, W) float32 depth maps of the renders."""
 
     changed: list
@@ -105,39 +105,6 @@ def old_place(grid: VoxelGrid, Ks: np.ndarray, w2cs: np.ndarray, maps: ViewMaps)
         seen = project_masks([grid], [None], Ks[v], w2cs[v], W, H, maps.depths[v], ProjectParams()).mask
         seen &= maps.valid[v]
         out.append(OldPlace(int(seen.sum()), int((seen & maps.changed[v]).sum())))
-    return out
-
-
-def unchanged_surface(grid: VoxelGrid, Ks: np.ndarray, w2cs: np.ndarray, maps: ViewMaps,
-                      margin_nodes: float = 2.0) -> np.ndarray:
-    """(Nx, Ny, Nz) bool: occupied nodes on the visible surface of some view (within
-    ``margin_nodes`` node spacings of the rendered depth where they land) whose pixel is unchanged
-    in every view that sees them so. Such a node is not the object: where an object left, all
-    of what was seen of it changed (a flat patch painted beside it that its masks took in stays).
-
-    Args: grid (pre-change frame); Ks (V, 3, 3); w2cs (V, 4, 4); maps: the V views' `ViewMaps`.
-    """
-    depths, changed, valid = maps.depths, maps.changed, maps.valid
-    assert len(Ks) == len(w2cs) == len(depths) == len(changed) == len(valid)
-    from gscd.change.voxels import pixel_index
-
-    occ = grid.occupancy
-    idx = np.flatnonzero(occ)
-    out = np.zeros(occ.shape, bool)
-    if not len(idx):
-        return out
-    P = grid.occupied_points()
-    n_seen = np.zeros(len(P), np.int32)
-    n_same = np.zeros(len(P), np.int32)
-    margin = margin_nodes * float(grid.spacing.max())
-    for v in range(len(Ks)):
-        D = np.asarray(depths[v], np.float64)
-        rows, cols, ok = pixel_index(P, Ks[v], w2cs[v], D.shape[1], D.shape[0])
-        z = P @ w2cs[v][2, :3] + w2cs[v][2, 3]
-        seen = ok & (np.abs(z - D[rows, cols]) <= margin) & np.asarray(valid[v])[rows, cols]
-        n_seen += seen
-        n_same += seen & ~np.asarray(changed[v])[rows, cols]
-    out.reshape(-1)[idx] = (n_seen > 0) & (n_same == n_seen)
     return out
 
 

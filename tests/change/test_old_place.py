@@ -7,7 +7,7 @@ import pytest
 
 from cd2_geometry import box_mask, look_at_w2c, raycast_boxes_depth
 from gscd.cameras import make_K
-from gscd.change.old_place import OldPlace, ViewMaps, old_place, still_there, view_maps
+from gscd.change.old_place import OldPlace, old_place, still_there, view_maps
 from gscd.change.voxels import VoxelGrid, expand_box, grid_nodes
 
 W, H = 160, 120
@@ -114,29 +114,3 @@ def test_views_whose_images_do_not_match_are_named():
     with pytest.raises(ValueError, match="1 renders, 2 captures"):
         view_maps([render], [render, render], [depth, depth], [EYE3, EYE3], 8.0)
 
-
-def test_the_unchanged_surface_of_a_grid_is_what_stayed():
-    # The grid holds the cube and a flat patch beside it (a painted square its masks took in).
-    # The cube left, the patch stayed: the patch's visible nodes are unchanged, the cube's not.
-    from gscd.change.old_place import unchanged_surface
-
-    patch = (np.array([-0.35, -0.215, -0.2]), np.array([-0.27, -0.2, 0.2]))  # 3.5 px from the cube
-    depth = raycast_boxes_depth([CUBE, patch, WALL], K, W2C, W, H).astype(np.float32)
-    render, _ = _scene([CUBE, WALL])
-    d_patch = raycast_boxes_depth([patch], K, W2C, W, H, background=np.inf)
-    on_patch = np.abs(depth - d_patch) < 1e-4
-    render[on_patch] = (230, 220, 60)
-    capture = _wall_image()
-    capture[on_patch] = (230, 220, 60)
-    blo, bhi = expand_box(*CUBE, 1.8)
-    nodes = grid_nodes(blo, bhi, 80)
-    in_cube = np.all((nodes >= CUBE[0]) & (nodes <= CUBE[1]), -1)
-    in_patch = np.all((nodes >= patch[0]) & (nodes <= patch[1]), -1)
-    grid = VoxelGrid(in_cube | in_patch, blo, bhi)
-    maps = view_maps([render], [capture], [depth], [EYE3], 8.0)
-    cut = unchanged_surface(grid, K[None], W2C[None], maps)
-    assert cut[in_patch].mean() > 0.9
-    assert cut[in_cube].mean() < 0.01
-    # Nothing changed: every visible node is unchanged, the hidden ones are not cut.
-    same = unchanged_surface(grid, K[None], W2C[None], ViewMaps([np.zeros_like(maps.changed[0])], maps.valid, maps.depths))
-    assert same[in_cube].mean() < 0.5 and same[in_patch].mean() > 0.9

@@ -324,15 +324,14 @@ def test_inserted_phantom_covering_one_mask_only_gives_no_grid():
                                         ({"vote_max_hidden": 1.5}, "vote_max_hidden"),
                                         ({"stereo_front_range": 1.0}, "stereo_front_range"),
                                         ({"stereo_front_planes": -1}, "stereo_front_planes"),
-                                        ({"stereo_surface_max_seen_through": 0.0}, "stereo_surface_max_seen_through"),
-                                        ({"carve_pixel_change": -1.0}, "carve_pixel_change")])
+                                        ({"stereo_surface_max_seen_through": 0.0}, "stereo_surface_max_seen_through")])
 def test_segment3d_stage_names_a_bad_param(bad, match):
     # The params are checked before any input is read (the inputs here are placeholders).
     from gscd.engine import InputError
     from stages.segment3d import Segment3dStageParams, segment3d
 
     names = ("objects", "templates", "move_in_groups", "embeddings", "pre_images", "pre_cameras", "points",
-             "model", "move_in", "masks", "post_cameras", "render_depth", "post_images", "render_rgb", "change_stats")
+             "model", "move_in", "masks", "post_cameras", "render_depth", "post_images")
     with pytest.raises(InputError, match=match):
         segment3d(None, Segment3dStageParams(**bad), **{n: None for n in names})
 
