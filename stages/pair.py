@@ -379,10 +379,10 @@ def pair(ctx: Ctx, params: PairStageParams, objects, grids, gaussians, move_in_g
         extra = [e for e in extra if e.move_in_group not in held]
     places = {}
     if params.removed_min_changed is not None:
-        places = _old_places([k for k, o in enumerate(out) if k not in drop and o.cls == "removed"], ids, grids,
-                             post_cameras, post_images, render_rgb, render_depth, change_stats, params)
         from gscd.change.old_place import still_there
 
+        places = _old_places([k for k, o in enumerate(out) if k not in drop and o.cls == "removed"], ids, grids,
+                             post_cameras, post_images, render_rgb, render_depth, change_stats, params)
         min_pixels = max(1, int(params.removed_min_visible * render_depth.shape[1] * render_depth.shape[2]))
         for k, pl in places.items():
             if still_there(pl, params.removed_min_changed, min_pixels):

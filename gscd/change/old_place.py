@@ -6,8 +6,9 @@ change detection saw it (held-out mix seed 8: a flat disk under an inserted box;
 masks changed because the box is on them). What tells the two apart is the rest of its old
 place: where a removed object was visible the captures show what was behind it, so nearly
 every pixel changed (98-100 % in every detection view of six scenes' removed objects), while an
-object still there shows itself unchanged wherever nothing covers it (the disk: 78-90 % changed
-in the views where the box covers most of it, 7 % in one that sees it beside the box).
+object still there shows itself unchanged wherever nothing covers it (the disk: 79-99 % changed
+in the views where the box covers most of it, 2 % of the 48 px one view sees beside the box;
+86 % pooled).
 
 Pipeline per detection view: the object's voxel grid is projected with the occlusion check of
 `gscd.change.project` against the pre-change model's depth (its visible surface, what an
@@ -49,8 +50,8 @@ def changed_map(render: np.ndarray, capture: np.ndarray, homography: np.ndarray,
         render, capture: uint8 (H, W, 3) pre-change render and post-change capture of one view.
         homography: (3, 3) capture -> render pixels, +0.5 convention (`change2d.stats`' per view).
         min_change: mean absolute RGB difference (0-255) of the blurred images that counts.
-    The capture's exposure is matched to the
-    render first, so that a photo under other light does not read as changed everywhere.
+    The capture's exposure is matched to the render first, so that a photo under other light
+    does not read as changed everywhere.
     """
     assert render.shape == capture.shape and render.ndim == 3, (render.shape, capture.shape)
     assert np.shape(homography) == (3, 3), np.shape(homography)
@@ -65,8 +66,8 @@ def changed_map(render: np.ndarray, capture: np.ndarray, homography: np.ndarray,
 
 
 class ViewMaps(NamedTuple):
-    """Per detection view, what `old_place` compares: V (H, W) bool
-    changed and valid maps (`changed_map`) and V (H, W) float32 depth maps of the renders."""
+    """What `old_place` compares at V views: (H, W) bool changed and valid maps (`changed_map`)
+    and (H, W) float32 depth maps of the renders, one of each per view."""
 
     changed: list
     valid: list

@@ -110,7 +110,8 @@ def _inputs(same_object=True):
     points = pa.table({"x": floor[:, 0], "y": floor[:, 1], "z": floor[:, 2]})
     render_rgb, render_depth = _pre_renders(model, w2cs[:3], Ks[:3])
     stats = {"views": [{"view": v, "homography": np.eye(3).tolist()} for v in range(3)]}
-    return dict(objects=objects, render_rgb=render_rgb, render_depth=render_depth, change_stats=stats, grids=grids, gaussians={"o0": np.arange(len(floor), len(floor) + len(box))},
+    return dict(objects=objects, render_rgb=render_rgb, render_depth=render_depth, change_stats=stats, grids=grids,
+                gaussians={"o0": np.arange(len(floor), len(floor) + len(box))},
                 move_in_groups={"g0.views": np.array([0, 1, 2]), "g0.mask_index": np.array([0, 0, 0])},
                 move_in=move_in, masks=masks, post_cameras=cams.to_table(), post_images=post,
                 model=model.to_arrays(), pre_cameras=pre.to_table(), points=points), dT
@@ -173,6 +174,16 @@ def test_pair_stage_leaves_out_a_removed_object_its_captures_still_show():
     places = out["old_places"].to_pydict()
     assert out["objects"].to_pydict()["class"] == ["removed", "inserted"] and out["stats"]["removed_still_there"] == []
     assert sum(places["changed"]) > 0.9 * sum(places["visible"]) > 45
+
+
+def test_pair_stage_names_change_stats_without_homographies():
+    from gscd.engine import InputError
+    from stages.pair import PairStageParams, pair
+
+    inputs, _ = _inputs(same_object=False)  # the removed box pairs with nothing: its old place is tested
+    inputs["change_stats"] = {"views": [{"view": 0}]}
+    with pytest.raises(InputError, match="change2d.stats"):
+        pair(_Ctx(), PairStageParams(), **inputs)
 
 
 def test_pair_stage_passes_objects_through_when_disabled():
