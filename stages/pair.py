@@ -381,8 +381,10 @@ def pair(ctx: Ctx, params: PairStageParams, objects, grids, gaussians, move_in_g
     if params.removed_min_changed is not None:
         from gscd.change.old_place import still_there
 
-        places = _old_places([k for k, o in enumerate(out) if k not in drop and o.cls == "removed"], ids, grids,
-                             post_cameras, post_images, render_rgb, render_depth, change_stats, params)
+        rows = [k for k, o in enumerate(out) if k not in drop and o.cls == "removed"]
+        grids_of = gr if params.enabled else read_grids(grids, [ids[k] for k in rows])
+        places = _old_places(rows, ids, grids_of, post_cameras, post_images, render_rgb, render_depth, change_stats,
+                             params)
         min_pixels = max(1, int(params.removed_min_visible * render_depth.shape[1] * render_depth.shape[2]))
         for k, pl in places.items():
             if still_there(pl, params.removed_min_changed, min_pixels):
@@ -426,13 +428,14 @@ def pair(ctx: Ctx, params: PairStageParams, objects, grids, gaussians, move_in_g
                       "removed_still_there": still}}
 
 
-def _old_places(rows, ids, grids, post_cameras, post_images, render_rgb, render_depth, change_stats, params) -> dict:
-    """{row: [OldPlace per detection view]} of the removed objects ``rows`` that have a grid."""
+def _old_places(rows, ids, grids: dict, post_cameras, post_images, render_rgb, render_depth, change_stats,
+                params) -> dict:
+    """{row: [OldPlace per detection view]} of the removed objects ``rows`` that have a grid
+    (``grids``: {object id: VoxelGrid})."""
     from gscd.change.old_place import old_place
     from stages import detection_change_maps
-    from stages.segment3d import read_grids
 
-    gr = {k: g for k in rows if (g := read_grids(grids, [ids[k]]).get(ids[k])) is not None}
+    gr = {k: grids[ids[k]] for k in rows if ids[k] in grids}
     if not gr:
         return {}
     det, maps = detection_change_maps(post_cameras, render_rgb, render_depth, post_images, change_stats,
