@@ -216,6 +216,18 @@ def prealign_homography(capture: np.ndarray, render: np.ndarray, matcher, ransac
     return warped, valid, _SHIFT @ Hcv @ _UNSHIFT, n_inl
 
 
+def warp_to_render(capture: np.ndarray, homography: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(warped (H, W, 3), valid (H, W) bool): ``capture`` (H, W, 3) brought onto the render by
+    ``homography`` (3, 3, capture -> render pixels, +0.5 convention: `prealign_homography`'s, as
+    `change2d.stats` stores it), 0 and False where the warped capture does not reach."""
+    H, W = capture.shape[:2]
+    Hcv = _UNSHIFT @ np.asarray(homography, np.float64) @ _SHIFT
+    warped = cv2.warpPerspective(capture, Hcv, (W, H), flags=cv2.INTER_LINEAR, borderValue=0)
+    valid = cv2.warpPerspective(np.ones((H, W), np.uint8), Hcv, (W, H), flags=cv2.INTER_NEAREST,
+                                borderValue=0).astype(bool)
+    return warped, valid
+
+
 def blur_kernel_size(W: int, frac: float = 0.03) -> int:
     """Gaussian kernel side int(frac W), made odd by +1 when even (at least 1)."""
     k = int(frac * W)

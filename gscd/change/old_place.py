@@ -23,16 +23,12 @@ from __future__ import annotations
 
 from typing import NamedTuple, Sequence
 
-import cv2
 import numpy as np
 
-from gscd.change.change2d import blur, match_exposure
+from gscd.change.change2d import blur, match_exposure, warp_to_render
 from gscd.change.project import ProjectParams, project_masks
 from gscd.change.prompts import changed_pixels
 from gscd.change.voxels import VoxelGrid
-
-_SHIFT = np.array([[1.0, 0.0, 0.5], [0.0, 1.0, 0.5], [0.0, 0.0, 1.0]])
-
 
 class OldPlace(NamedTuple):
     """One object's old place at one view: pixels of its visible surface, and how many changed."""
@@ -55,11 +51,7 @@ def changed_map(render: np.ndarray, capture: np.ndarray, homography: np.ndarray,
     """
     assert render.shape == capture.shape and render.ndim == 3, (render.shape, capture.shape)
     assert np.shape(homography) == (3, 3), np.shape(homography)
-    H, W = render.shape[:2]
-    Hcv = np.linalg.inv(_SHIFT) @ np.asarray(homography, np.float64) @ _SHIFT
-    warped = cv2.warpPerspective(capture, Hcv, (W, H), flags=cv2.INTER_LINEAR, borderValue=0)
-    valid = cv2.warpPerspective(np.ones((H, W), np.uint8), Hcv, (W, H), flags=cv2.INTER_NEAREST,
-                                borderValue=0).astype(bool)
+    warped, valid = warp_to_render(capture, homography)
     render_b, warped_b = blur(render, blur_frac), blur(warped, blur_frac)
     warped_b = match_exposure(warped_b, render_b, valid)
     return changed_pixels(render_b, warped_b, valid, min_change), valid
