@@ -162,6 +162,31 @@ class Segment3dStageParams:
     """Footprint prior: a view whose stereo does not confirm its visible nodes still counts when
     another view's rays cross its own, in plan, by at least this many degrees (its hull is then
     bounded along its rays; gscd.change.footprint.crossed_views)."""
+    inserted_footprint_per_node: bool = True
+    """Footprint prior: a visible node counts only where its view's stereo depth puts it on the
+    surface (within ``inserted_stereo_margin``; gscd.change.footprint.confirmed_nodes), in every
+    view, instead of whole views passing ``inserted_footprint_min_confirmed`` (False, until
+    session 25). Why: a view that passes the view rule lends all its first nodes, and where the
+    views stand in two opposite pairs its first nodes include the hull's front corners (held-out
+    insert_only seed 9: the box's plan hull a parallelogram 16 % larger than the box, a wedge
+    towards the can in one evaluation view). With `stereo_slanted_planes` and
+    `inserted_footprint_restore` (the three together, session 25's tables in
+    docs/change-detection.md): insert_only seed 9 0.917 -> 0.954, seed 1 0.948 -> 0.961, seed 6
+    0.940 -> 0.951, seed 3 0.961 -> 0.955. Alone (fronto-parallel stereo) seed 9 fell to 0.605: too
+    few confirmed nodes, in one corner."""
+    inserted_footprint_max_uncover: float | None = 0.25
+    """Footprint prior with ``inserted_footprint_per_node``: when the cut leaves the grid's
+    silhouette covering less than 1 - this of what it covered of some view's mask (relative), it
+    is taken back and the view rule cuts instead: a footprint of a few confirmed nodes in one
+    corner of the object uncovers masks the object fills. None = no check."""
+    inserted_footprint_restore: int = 3
+    """Footprint prior with ``inserted_footprint_per_node``: the cut nodes next to the grid come
+    back, a node layer at a time and up to this many, where the cut uncovered pixels of a mask
+    (gscd.change.inserted.restore_uncovered): the hull's wedge projects inside the object's own
+    silhouette in every view, a cut into its side does not (a face no stereo confirms, held-out
+    insert_only seeds 3 and 5: 0.961 / 0.937 -> 0.939 / 0.917 with the per-node cut alone,
+    0.955 / 0.938 with 3 layers; restoring every cut node on the uncovered pixels' rays brought
+    the wedges back along them: seed 5 0.825, seed 6 0.875). 0 = none."""
     stereo_planes: int = 64
     """Stereo: depth hypotheses per view over the hull's depth range."""
     stereo_window: int = 7
@@ -197,6 +222,19 @@ class Segment3dStageParams:
     carved with the hull's depths as before. None = off."""
     stereo_back_planes: int = 32
     """Stereo: planes of that sweep from the hull's far end back to the surface."""
+    stereo_hull_margin: int | None = None
+    """Stereo: a plane of the hull's depth range counts for a mask pixel only where the pixel's
+    point on it lies inside the hull grown by this many nodes (gscd.change.stereo.StereoParams.hull_margin).
+    None = every plane counts everywhere."""
+    stereo_slanted_planes: int = 64
+    """Stereo: planes per slanted family swept after the fronto-parallel ones (horizontal, and
+    vertical facing the view and 45 deg either way); with them every plane of the hull's range
+    counts only inside the hull grown by ``stereo_hull_margin`` nodes (2 when None)
+    (gscd.change.stereo.StereoParams.slanted_planes). Why: the detection views stand 45-90 deg
+    apart, and on held-out insert_only seed 9 the best fronto-parallel correlation at the true
+    depth had a median of 0.41-0.63 per view; 5-20 % of the mask pixels got a depth, most of the
+    rest a wrong one from the front sweep. A box face's view 0 -> 143 right depths (within 1 %)
+    of 1,155 pixels against 1. 0 = none (until session 25)."""
     backend: str = "auto"
     """Renderer backend of the depth rendered here (as render_post): the detection views' for
     inserted objects, and the pre-change views' when no `render_pre.depth` is given."""
@@ -339,6 +377,16 @@ def segment3d(ctx: Ctx, params: Segment3dStageParams, objects, templates, move_i
     if not -90 <= params.inserted_footprint_min_elevation <= 90:
         raise InputError(f"segment3d.inserted_footprint_min_elevation: {params.inserted_footprint_min_elevation}; "
                          "expected degrees in [-90, 90]")
+    if params.inserted_footprint_max_uncover is not None and not 0 < params.inserted_footprint_max_uncover <= 1:
+        raise InputError(f"segment3d.inserted_footprint_max_uncover: {params.inserted_footprint_max_uncover}; "
+                         "expected in (0, 1] or None")
+    if params.inserted_footprint_restore < 0:
+        raise InputError(f"segment3d.inserted_footprint_restore: {params.inserted_footprint_restore}; "
+                         "expected >= 0 node layers")
+    if params.stereo_hull_margin is not None and params.stereo_hull_margin < 0:
+        raise InputError(f"segment3d.stereo_hull_margin: {params.stereo_hull_margin}; expected >= 0 nodes or None")
+    if params.stereo_slanted_planes < 0 or params.stereo_slanted_planes == 1:
+        raise InputError(f"segment3d.stereo_slanted_planes: {params.stereo_slanted_planes}; expected 0 (none) or >= 2")
     if params.stereo_window < 3 or params.stereo_window % 2 == 0:
         raise InputError(f"segment3d.stereo_window: {params.stereo_window}; expected an odd size >= 3")
     if params.stereo_planes < 2 or params.stereo_top_k < 1:

@@ -103,6 +103,26 @@ def confirmed_views(points: np.ndarray, visible: np.ndarray, depths: Sequence[np
     return out
 
 
+def confirmed_nodes(points: np.ndarray, visible: np.ndarray, depths: Sequence[np.ndarray], Ks: np.ndarray,
+                    w2cs: np.ndarray, rel_tol: float) -> np.ndarray:
+    """(V, N) bool: the ``visible`` (V, N) ``points`` (N, 3) that lie within ``rel_tol`` of their
+    view's depth (V (H, W) z-depth maps, NaN where unknown) at their pixel: first nodes the
+    view's stereo puts on the object's surface rather than on the hull's front."""
+    from gscd.change.voxels import depth_at_points
+
+    P = np.asarray(points, np.float64).reshape(-1, 3)
+    assert visible.shape == (len(depths), len(P)), (visible.shape, len(depths), P.shape)
+    out = np.zeros_like(visible)
+    for v in range(len(depths)):
+        sel = np.flatnonzero(visible[v])
+        if not len(sel):
+            continue
+        z, d, ok = depth_at_points(P[sel], depths[v], Ks[v], w2cs[v])
+        with np.errstate(invalid="ignore"):
+            out[v, sel] = ok & np.isfinite(d) & (np.abs(z - d) <= rel_tol * d)
+    return out
+
+
 def crossed_views(center: np.ndarray, w2cs: np.ndarray, up: np.ndarray, min_angle_deg: float) -> np.ndarray:
     """(V,) bool: the views whose rays through ``center`` (3,) another view's rays cross, in plan
     (perpendicular to ``up``), at ``min_angle_deg`` or more (as lines: 0-90 deg). Where none
@@ -119,7 +139,8 @@ def crossed_views(center: np.ndarray, w2cs: np.ndarray, up: np.ndarray, min_angl
 def cut_to_footprint(grid: VoxelGrid, Ks: np.ndarray, w2cs: np.ndarray, masks: Sequence[np.ndarray],
                      up: np.ndarray, margin: float, erode_px: int = 1, depths: Sequence[np.ndarray] | None = None,
                      rel_tol: float = 0.005, min_confirmed: float | None = None,
-                     cross_angle_deg: float = 90.0, min_neighbours: int = 0) -> tuple[VoxelGrid, float]:
+                     cross_angle_deg: float = 90.0, min_neighbours: int = 0,
+                     per_node: bool = False) -> tuple[VoxelGrid, float]:
     """The grid without the occupied nodes outside the prism (along ``up``) over the 2-D convex
     hull of its visible nodes, grown by ``margin`` voxel spacings.
 
@@ -128,7 +149,9 @@ def cut_to_footprint(grid: VoxelGrid, Ks: np.ndarray, w2cs: np.ndarray, masks: S
     nodes only when `confirmed_views` passes it or another view crosses its rays by
     ``cross_angle_deg`` (`crossed_views`); all views do when none qualifies. With
     ``min_neighbours`` a visible node counts only when at least that many of its 26 grid
-    neighbours are visible too (see `surface_patch_nodes`).
+    neighbours are visible too (see `surface_patch_nodes`). With ``depths`` and ``per_node``, a
+    visible node counts only where its view's stereo depth confirms it (`confirmed_nodes`), in
+    every view, instead of the views' `confirmed_views` test.
     Returns: (grid, fraction of the occupied nodes kept). The grid is returned unchanged when
     fewer than three visible nodes span a plan area (nothing to bound it by).
     """
@@ -142,7 +165,9 @@ def cut_to_footprint(grid: VoxelGrid, Ks: np.ndarray, w2cs: np.ndarray, masks: S
     spacing = float(grid.spacing.max())
     pts = grid.node_points().reshape(-1, 3)[idx]
     per_view = visible_nodes_per_view(pts, Ks, w2cs, masks, 1.5 * spacing, erode_px)
-    if depths is not None and min_confirmed is not None:
+    if depths is not None and per_node:
+        per_view = confirmed_nodes(pts, per_view, depths, Ks, w2cs, rel_tol)
+    elif depths is not None and min_confirmed is not None:
         keep = confirmed_views(pts, per_view, depths, Ks, w2cs, rel_tol, min_confirmed)
         keep |= crossed_views(np.median(pts, 0), w2cs, up, cross_angle_deg)
         if keep.any():

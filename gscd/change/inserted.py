@@ -17,7 +17,8 @@ import numpy as np
 
 from gscd.cameras import camera_center
 from gscd.change.segment3d import Segment3DParams, Segment3DResult, _nondegenerate
-from gscd.change.voxels import VoxelGrid, behind_surface, expand_box, mask_votes, occluded_mask_votes, vote_grid
+from gscd.change.voxels import (VoxelGrid, behind_surface, expand_box, mask_votes, occluded_mask_votes, pixel_index,
+                                vote_grid)
 
 
 def segment_inserted(
@@ -121,7 +122,7 @@ def segment_inserted(
         # Swept on back to the surface that was there before (for the decision only): a grid the
         # views see that surface through almost everywhere is not an object (its masks are on it).
         carved, seen, stereo_depths = _carve(grid, images, masks, Ks, w2cs, params.inserted_stereo_margin,
-                                             params.stereo(), depths if decide else None)
+                                             params.stereo(), depths if decide else None, up)
         if decide and seen > params.stereo_surface_max_seen_through:
             return Segment3DResult(None, np.arange(V), masks, None,
                                    f"the views see the surface that was there before through {seen:.2f} of its grid")
@@ -136,14 +137,11 @@ def segment_inserted(
         weight = None if unhidden is None else unhidden & grid.occupancy
         grid = VoxelGrid(largest_component(grid.occupancy, weight), grid.bbox_min, grid.bbox_max)
     if params.inserted_footprint_margin is not None and up is not None and grid.occupancy.any():
-        from gscd.change.footprint import cut_to_footprint, max_elevation_deg
+        from gscd.change.footprint import max_elevation_deg
 
         centre = np.median(grid.occupied_points(), 0)
         if max_elevation_deg(centre, w2cs, up) >= params.inserted_footprint_min_elevation:
-            grid, _ = cut_to_footprint(grid, Ks, w2cs, masks, up, params.inserted_footprint_margin,
-                                       params.inserted_footprint_erode_px, stereo_depths,
-                                       params.inserted_stereo_margin or 0.0, params.inserted_footprint_min_confirmed,
-                                       params.inserted_footprint_cross_angle, params.inserted_footprint_min_neighbours)
+            grid = footprint_cut(grid, Ks, w2cs, masks, up, stereo_depths, params)
     if params.inserted_min_coverage is not None or params.inserted_median_coverage is not None:
         cover = mask_coverage(grid, masks, Ks, w2cs)  # V >= 1 here
         best, median = float(cover.max()), float(np.median(cover))
@@ -155,6 +153,79 @@ def segment_inserted(
                                    f"its masks are not of one object: the grid's silhouette covers "
                                    f"{', '.join(f'{c:.2f}' for c in cover)} of them (median {median:.2f})")
     return Segment3DResult(grid, np.arange(V), masks, None)
+
+
+def footprint_cut(grid: VoxelGrid, Ks: np.ndarray, w2cs: np.ndarray, masks: Sequence[np.ndarray], up: np.ndarray,
+                  stereo_depths: Sequence[np.ndarray] | None, params: Segment3DParams) -> VoxelGrid:
+    """The grid cut to its footprint (`gscd.change.footprint.cut_to_footprint` with the
+    ``inserted_footprint_*`` params; views as `segment_inserted`, ``stereo_depths`` V (H, W)
+    z-depth maps with NaN where unknown, or None). With ``inserted_footprint_per_node`` the
+    stereo-confirmed visible nodes bound it; when that cut leaves the grid's silhouette covering
+    less than ``1 - inserted_footprint_max_uncover`` of what it covered of some view's mask, the
+    view rule (``inserted_footprint_min_confirmed``) cuts instead: the prior may only take what
+    the silhouettes do not need, and a few confirmed nodes in one corner of the object would
+    uncover masks the object fills."""
+    from gscd.change.footprint import cut_to_footprint
+
+    def cut(per_node: bool) -> VoxelGrid:
+        return cut_to_footprint(grid, Ks, w2cs, masks, up, params.inserted_footprint_margin,
+                                params.inserted_footprint_erode_px, stereo_depths, params.inserted_stereo_margin or 0.0,
+                                params.inserted_footprint_min_confirmed, params.inserted_footprint_cross_angle,
+                                params.inserted_footprint_min_neighbours, per_node)[0]
+
+    per_node = params.inserted_footprint_per_node and stereo_depths is not None
+    out = cut(per_node)
+    if per_node and params.inserted_footprint_max_uncover is not None:
+        before, after = mask_coverage(grid, masks, Ks, w2cs), mask_coverage(out, masks, Ks, w2cs)
+        if np.any(after < (1.0 - params.inserted_footprint_max_uncover) * before):
+            return cut(False)
+    if per_node and params.inserted_footprint_restore > 0:
+        out = restore_uncovered(grid, out, masks, Ks, w2cs, params.inserted_footprint_restore)
+    return out
+
+
+def restore_uncovered(before: VoxelGrid, after: VoxelGrid, masks: Sequence[np.ndarray], Ks: np.ndarray,
+                      w2cs: np.ndarray, max_layers: int = 3) -> VoxelGrid:
+    """``after`` (a cut of ``before``, same lattice) grown back, a node layer at a time (at most
+    ``max_layers``), where the cut uncovered mask pixels: per view, the pixels of its (H, W)
+    mask that ``before``'s nodes reach and the current grid's no longer do (nodes projected to
+    their pixels, closed by a 3 x 3 square); a cut node next to the current grid (26-neighbours)
+    that projects into such a pixel in some view comes back. Why: the hull's wedge projects
+    inside the object's own silhouette in every view (which is why no mask cuts it), so cutting
+    it uncovers nothing, while a cut into the object's side uncovers its outline; layer by layer,
+    the side comes back without the wedge along the same rays."""
+    import cv2
+    from scipy.ndimage import binary_dilation
+
+    assert before.occupancy.shape == after.occupancy.shape
+    kernel = np.ones((3, 3), np.uint8)
+
+    def reach(points, K, w2c, H, W):
+        rows, cols, ok = pixel_index(points, K, w2c, W, H)
+        img = np.zeros((H, W), np.uint8)
+        img[rows[ok], cols[ok]] = 1
+        return cv2.morphologyEx(img, cv2.MORPH_CLOSE, kernel) > 0
+
+    views = [(np.asarray(m, bool), K, w2c) for m, K, w2c in zip(masks, Ks, w2cs)]
+    full = [m & reach(before.occupied_points(), K, w2c, *m.shape) for m, K, w2c in views]
+    occ = after.occupancy.copy()
+    for _ in range(max_layers):
+        ring = before.occupancy & ~occ & binary_dilation(occ, np.ones((3, 3, 3), bool))
+        if not ring.any():
+            break
+        idx = np.argwhere(ring)
+        pts = before.bbox_min + idx * before.spacing
+        current = VoxelGrid(occ, after.bbox_min, after.bbox_max).occupied_points()
+        back = np.zeros(len(idx), bool)
+        for (m, K, w2c), f in zip(views, full):
+            uncovered = f & ~reach(current, K, w2c, *m.shape)
+            if uncovered.any():
+                rows, cols, ok = pixel_index(pts, K, w2c, m.shape[1], m.shape[0])
+                back[ok] |= uncovered[rows[ok], cols[ok]]
+        if not back.any():
+            break
+        occ[tuple(idx[back].T)] = True
+    return VoxelGrid(occ, after.bbox_min, after.bbox_max)
 
 
 def largest_component(occupancy: np.ndarray, weight: np.ndarray | None = None) -> np.ndarray:
@@ -209,7 +280,7 @@ def carve_seen_through_both(grid: VoxelGrid, images: Sequence[np.ndarray], masks
     return _carve(grid, images, masks, Ks, w2cs, rel_margin, stereo, surface)[:2]
 
 
-def _carve(grid, images, masks, Ks, w2cs, rel_margin, stereo, surface):
+def _carve(grid, images, masks, Ks, w2cs, rel_margin, stereo, surface, up=None):
     """`carve_seen_through_both` and the V (H, W) depth maps it carved with (None for an empty grid)."""
     from gscd.change.stereo import hull_depth_maps_both, in_front_of_depth
 
@@ -217,7 +288,7 @@ def _carve(grid, images, masks, Ks, w2cs, rel_margin, stereo, surface):
     if not occ.any():
         return grid, 0.0, None
     nodes = grid.node_points().reshape(-1, 3)[occ]
-    to_surface, hull_only = hull_depth_maps_both(nodes, images, masks, Ks, w2cs, stereo, surface)
+    to_surface, hull_only = hull_depth_maps_both(nodes, images, masks, Ks, w2cs, stereo, surface, grid, up)
     seen = float(in_front_of_depth(nodes, to_surface, Ks, w2cs, rel_margin).mean()) if surface is not None else 0.0
     occ[occ] = ~in_front_of_depth(nodes, hull_only, Ks, w2cs, rel_margin)
     return VoxelGrid(occ.reshape(grid.resolution), grid.bbox_min, grid.bbox_max), seen, hull_only

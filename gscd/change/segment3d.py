@@ -177,6 +177,15 @@ class Segment3DParams:
     degrees (that view's silhouette then bounds the hull along its rays; a view 90 deg away
     whose capture shares no surface with it has no stereo partner, yet its first nodes are the
     object's)."""
+    inserted_footprint_per_node: bool = False
+    """Footprint prior: a visible node counts only where its view's stereo depth confirms it
+    (gscd.change.footprint.confirmed_nodes), instead of whole views by `inserted_footprint_min_confirmed`."""
+    inserted_footprint_max_uncover: float | None = None
+    """... and when that cut leaves the grid's silhouette covering less than 1 - this of what it
+    covered of some view's mask, the view rule cuts instead. None = no check."""
+    inserted_footprint_restore: int = 0
+    """... else the cut nodes come back, up to this many node layers, where the cut uncovered
+    mask pixels (gscd.change.inserted.restore_uncovered). 0 = none."""
     stereo_planes: int = 64
     """Stereo: depth hypotheses per view over the hull's depth range (uniform in inverse depth)."""
     stereo_window: int = 7
@@ -203,6 +212,12 @@ class Segment3DParams:
     before give a hull in front of it whose own depths match nothing. None = off."""
     stereo_back_planes: int = 32
     """Stereo: planes from the hull's far end back to that surface (gscd.change.stereo.hull_depth_maps_both)."""
+    stereo_hull_margin: int | None = None
+    """Stereo: a plane of the hull's depth range counts for a pixel only inside the hull grown by
+    this many nodes (gscd.change.stereo.StereoParams.hull_margin). None = everywhere."""
+    stereo_slanted_planes: int = 0
+    """Stereo: planes per slanted family (horizontal, and vertical facing the view and 45 deg
+    either way; gscd.change.stereo.StereoParams.slanted_planes). 0 = none."""
     seed: int = 0
     """Seed of the inserted-object point sampling."""
 
@@ -212,7 +227,8 @@ class Segment3DParams:
         return StereoParams(planes=self.stereo_planes, window=self.stereo_window, min_ncc=self.stereo_min_ncc,
                             top_k=self.stereo_top_k, consistency=self.stereo_consistency, fill=self.stereo_fill,
                             front_range=self.stereo_front_range, front_planes=self.stereo_front_planes,
-                            back_planes=self.stereo_back_planes)
+                            back_planes=self.stereo_back_planes, hull_margin=self.stereo_hull_margin,
+                            slanted_planes=self.stereo_slanted_planes)
 
 
 @dataclass

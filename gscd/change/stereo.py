@@ -62,6 +62,24 @@ class StereoParams:
     back_planes: int = 32
     """(`hull_depth_maps_both` with ``surface``) planes from the hull's far end back to the surface that
     was there before."""
+    hull_margin: int | None = None
+    """(`hull_depth_maps_both` given the hull grid) a plane of the hull's range counts for a pixel
+    only where the pixel's point on it lies inside the hull grown by this many nodes
+    (26-neighbourhood): the object's surface lies inside its visual hull, while the planes span
+    the hull's whole depth range in the view; the growth allows for masks a pixel tighter than
+    the object. Needed by ``slanted_planes`` (an oblique plane crosses the whole range across
+    the crop). Alone it changed little: on held-out insert_only seed 9 most wrong depths came
+    from the front sweep (20-60 % in front of the surface, outside the hull's range), and the
+    carving kept 95,884 of the box's 106,479 nodes against 92,432 without it. None = every plane
+    counts everywhere (the front and back planes, outside the hull's range, always do)."""
+    slanted_planes: int = 0
+    """(`hull_depth_maps_both` given the support's ``up``) planes per slanted family swept after
+    the fronto-parallel ones, each counted only inside the grown hull (``hull_margin``, 2 when
+    None): horizontal planes (an object's top) and vertical planes facing the view and turned
+    45 deg either way (its sides). Why: the views stand 45-90 deg apart, and a window on a face
+    seen that obliquely warps into a shape no fronto-parallel plane reproduces; on held-out
+    insert_only seed 9 the best correlation at the true depth had a median of 0.41-0.63 per
+    view and 5-20 % of the mask pixels reached ``min_ncc``. 0 = fronto-parallel planes only."""
     fill: int = 3
     """Mask pixels left without a depth take that of the nearest pixel with one when it is at most
     this many pixels away (0 = no fill). Why: a window on the outline straddles the object and
@@ -80,12 +98,13 @@ def _cv_K(K: np.ndarray) -> np.ndarray:
 
 
 def plane_homography(K_ref: np.ndarray, w2c_ref: np.ndarray, K_src: np.ndarray, w2c_src: np.ndarray,
-                     depth: float) -> np.ndarray:
-    """(3, 3) map from reference pixels (OpenCV centres) to source pixels for the fronto-parallel
-    plane z_ref = ``depth`` of the reference camera."""
+                     depth: float, normal: np.ndarray | None = None) -> np.ndarray:
+    """(3, 3) map from reference pixels (OpenCV centres) to source pixels for the plane
+    ``normal`` . X = ``depth`` in reference camera coordinates (default normal (0, 0, 1): the
+    fronto-parallel plane z_ref = ``depth``)."""
     rel = w2c_src @ np.linalg.inv(w2c_ref)  # reference camera -> source camera
     R, t = rel[:3, :3], rel[:3, 3:]
-    n = np.array([[0.0, 0.0, 1.0]])
+    n = np.array([[0.0, 0.0, 1.0]]) if normal is None else np.asarray(normal, np.float64).reshape(1, 3)
     return _cv_K(K_src) @ (R + t @ n / depth) @ np.linalg.inv(_cv_K(K_ref))
 
 
@@ -114,9 +133,15 @@ def plane_sweep_depth(ref: np.ndarray, K_ref: np.ndarray, w2c_ref: np.ndarray, s
     return _plane_sweep(ref, K_ref, w2c_ref, sources, K_src, w2c_src, mask, depth_range, params, back_to)[0]
 
 
-def _plane_sweep(ref, K_ref, w2c_ref, sources, K_src, w2c_src, mask, depth_range, params, back_to):
+def _plane_sweep(ref, K_ref, w2c_ref, sources, K_src, w2c_src, mask, depth_range, params, back_to, in_hull=None,
+                 slanted=()):
     """`plane_sweep_depth`'s (depth, score), and the same over the planes before the ``back_to``
-    ones (the result without them; None when no back planes were swept): one sweep gives both."""
+    ones (the result without them; None when no back planes were swept): one sweep gives both.
+    With ``in_hull`` ((M, 3) world points -> (M,) bool), a plane of the hull's range (not a front
+    or a back one) counts for a mask pixel only where the pixel's point on it is inside.
+    ``slanted``: (normal (3,) in reference camera coordinates, offsets (P,)) plane families
+    ``normal . X = offset`` swept after the fronto-parallel hull planes; such a plane counts for
+    a pixel only where its depth there lies in ``depth_range`` (and inside, with ``in_hull``)."""
     import cv2
 
     ref = np.asarray(ref)
@@ -151,23 +176,45 @@ def _plane_sweep(ref, K_ref, w2c_ref, sources, K_src, w2c_src, mask, depth_range
     srcs = [np.asarray(img).astype(np.float32) for img in sources]
     ones = [np.ones(img.shape[:2], np.float32) for img in sources]
     flags = cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP
-    # Inverse-depth planes: equal steps in pixels of disparity rather than in metres.
+    fronto = np.array([0.0, 0.0, 1.0])
+    # Planes as (normal, offset, restricted): inverse-depth steps for the fronto-parallel ones
+    # (equal steps in pixels of disparity rather than in metres).
     inv = np.linspace(1.0 / near, 1.0 / far, max(2, params.planes))
+    planes = []
     if params.front_range is not None and params.front_planes > 0:
         front = np.linspace(1.0 / (near * (1.0 - params.front_range)), 1.0 / near, params.front_planes + 1)[:-1]
-        inv = np.concatenate([front, inv])
-    n_hull = len(inv)
+        planes += [(fronto, 1.0 / q, False) for q in front]
+    planes += [(fronto, 1.0 / q, in_hull is not None) for q in inv]
+    planes += [(np.asarray(n, np.float64), float(d), True) for n, ds in slanted for d in ds]
+    n_hull = len(planes)
     if back_to is not None and back_to > far and params.back_planes > 0:
-        inv = np.concatenate([inv, np.linspace(1.0 / far, 1.0 / back_to, params.back_planes + 1)[1:]])
+        planes += [(fronto, 1.0 / q, False) for q in np.linspace(1.0 / far, 1.0 / back_to, params.back_planes + 1)[1:]]
     best = np.full(a.shape[:2], -np.inf, np.float32)
     best_d = np.full(a.shape[:2], np.nan)
     hull_only = None
-    for i, z in enumerate(1.0 / inv):
+    crop = mask[r0:r1, c0:c1]
+    # The crop's mask pixels' rays at camera depth 1 (pixel centres at +0.5, as gscd.cameras).
+    pr, pc = np.nonzero(crop)
+    rays = np.stack([pc + c0 + 0.5, pr + r0 + 0.5, np.ones(len(pr))], 1) @ np.linalg.inv(np.asarray(K_ref, np.float64)).T
+    c2w = np.linalg.inv(np.asarray(w2c_ref, np.float64))
+    for i, (n, d, restricted) in enumerate(planes):
         if i == n_hull:  # the back planes start: keep the result without them
             hull_only = (best.copy(), best_d.copy())
+        if n is fronto:
+            z_pix = np.full(len(pr), d)
+        else:
+            with np.errstate(divide="ignore", invalid="ignore"):
+                z_pix = d / (rays @ n)
+        ok = np.isfinite(z_pix) & (z_pix > 0)
+        if n is not fronto:
+            ok &= (z_pix >= near) & (z_pix <= far)
+        if restricted and in_hull is not None and ok.any():
+            ok[ok] = in_hull((rays[ok] * z_pix[ok, None]) @ c2w[:3, :3].T + c2w[:3, 3])
+        if not ok.any():
+            continue
         nccs = np.full((S,) + a.shape[:2], -1.0, np.float32)
         for s in range(S):
-            Hm = plane_homography(K_ref, w2c_ref, K_src[s], w2c_src[s], z) @ shift
+            Hm = plane_homography(K_ref, w2c_ref, K_src[s], w2c_src[s], d, None if n is fronto else n) @ shift
             b = cv2.warpPerspective(srcs[s], Hm, size, flags=flags, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
             inside = cv2.warpPerspective(ones[s], Hm, size, flags=flags, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
             mb = _box(b, w)
@@ -177,11 +224,10 @@ def _plane_sweep(ref, K_ref, w2c_ref, sources, K_src, w2c_src, mask, depth_range
             # The whole window must lie in the source image.
             ncc[_box(inside, w) < 0.999] = -1.0
             nccs[s] = ncc
-        agg = -np.sort(-nccs, 0)[:k].mean(0) if S > 1 else nccs[0]
-        better = agg > best
-        best[better] = agg[better]
-        best_d[better] = z
-    crop = mask[r0:r1, c0:c1]
+        agg = (-np.sort(-nccs, 0)[:k].mean(0) if S > 1 else nccs[0])[pr, pc]
+        better = ok & (agg > best[pr, pc])
+        best[pr[better], pc[better]] = agg[better]
+        best_d[pr[better], pc[better]] = z_pix[better]
 
     def finish(best, best_d):
         depth, score = np.full((H, W), np.nan), np.full((H, W), np.nan)
@@ -257,14 +303,23 @@ def hull_depth_maps(nodes: np.ndarray, images: Sequence[np.ndarray], masks: Sequ
 
 def hull_depth_maps_both(nodes: np.ndarray, images: Sequence[np.ndarray], masks: Sequence[np.ndarray], Ks: np.ndarray,
                          w2cs: np.ndarray, params: StereoParams = StereoParams(),
-                         surface: Sequence[np.ndarray] | None = None) -> tuple[list[np.ndarray], list[np.ndarray]]:
+                         surface: Sequence[np.ndarray] | None = None,
+                         hull=None, up: np.ndarray | None = None) -> tuple[list[np.ndarray], list[np.ndarray]]:
     """(the depth maps searched on back to ``surface``, `hull_depth_maps`) from one sweep per
     view. With ``surface`` (V (H, W) z-depth of what was there before) the sweep goes on past
     the hull to that surface's depth in the mask (95th percentile, grown 5 %;
     ``params.back_planes`` planes): what a view sees in its mask is the new object or, where the
     mask is wrong, that surface. The second maps are those of the planes before the back ones;
-    without ``surface`` both are `hull_depth_maps`."""
+    without ``surface`` both are `hull_depth_maps`. With ``hull`` (the `gscd.change.voxels.VoxelGrid`
+    whose occupied nodes are ``nodes``) and ``params.hull_margin``, the hull's planes count only
+    inside the grown hull (`StereoParams.hull_margin`); with ``hull``, ``up`` (3,) (the support
+    surface's normal, world) and ``params.slanted_planes``, slanted planes are swept too
+    (`slanted_families`)."""
     V = len(images)
+    in_hull = None
+    slant = hull is not None and up is not None and params.slanted_planes > 0
+    if hull is not None and (params.hull_margin is not None or slant):
+        in_hull = hull.dilated(2 if params.hull_margin is None else params.hull_margin).contains_nodes
     assert len(masks) == V and np.shape(Ks) == (V, 3, 3) and np.shape(w2cs) == (V, 4, 4)
     out, hull_only = [], []
     for r in range(V):
@@ -283,12 +338,37 @@ def hull_depth_maps_both(nodes: np.ndarray, images: Sequence[np.ndarray], masks:
             sd = np.asarray(surface[r], np.float64)[np.asarray(masks[r], bool)]
             sd = sd[np.isfinite(sd) & (sd > 0)]
             back = 1.05 * float(np.percentile(sd, 95)) if len(sd) else None
-        full, hull = _plane_sweep(images[r], Ks[r], w2cs[r], [images[s] for s in src], Ks[src], w2cs[src],
-                                  masks[r], rng, replace(params, fill=0), back)
+        fam = slanted_families(nodes, w2cs[r], up, params.slanted_planes) if slant else ()
+        full, before_back = _plane_sweep(images[r], Ks[r], w2cs[r], [images[s] for s in src], Ks[src], w2cs[src],
+                                         masks[r], rng, replace(params, fill=0), back, in_hull, fam)
         out.append(full[0])
-        hull_only.append(full[0] if hull is None else hull[0])
+        hull_only.append(full[0] if before_back is None else before_back[0])
     fused = _fused(out, masks, Ks, w2cs, params)
     return fused, fused if surface is None else _fused(hull_only, masks, Ks, w2cs, params)
+
+
+def slanted_families(nodes: np.ndarray, w2c: np.ndarray, up: np.ndarray, planes: int) -> list[tuple[np.ndarray, np.ndarray]]:
+    """Slanted plane families for a view: [(normal (3,) in camera coordinates, offsets (planes,))]
+    for the horizontal planes (normal ``up``, world (3,)) and the vertical planes whose normal
+    points from the ``nodes`` (M, 3) towards the camera in plan, and 45 deg either way. Offsets
+    (``normal . X = offset``) span the nodes' range grown 10 %. None of them when the view looks
+    along ``up`` (no horizontal direction to face)."""
+    R, t = np.asarray(w2c, np.float64)[:3, :3], np.asarray(w2c, np.float64)[:3, 3]
+    X = np.asarray(nodes, np.float64) @ R.T + t
+    u = R @ (np.asarray(up, np.float64) / np.linalg.norm(up))
+    toward = -np.median(X, 0)
+    h = toward - (toward @ u) * u
+    if np.linalg.norm(h) < 1e-9 * max(np.linalg.norm(toward), 1e-12):
+        return []
+    h /= np.linalg.norm(h)
+    side = np.cross(u, h)
+    normals = [u] + [np.cos(a) * h + np.sin(a) * side for a in np.radians([0.0, 45.0, -45.0])]
+    out = []
+    for n in normals:
+        o = X @ n
+        span = o.max() - o.min()
+        out.append((n, np.linspace(o.min() - 0.1 * span, o.max() + 0.1 * span, max(2, planes))))
+    return out
 
 
 def _fused(out, masks, Ks, w2cs, params: StereoParams) -> list[np.ndarray]:

@@ -60,6 +60,15 @@ class VoxelGrid:
         """A copy dilated ``iterations`` times with the 26-neighbourhood."""
         return VoxelGrid(dilate(self.occupancy, iterations), self.bbox_min.copy(), self.bbox_max.copy())
 
+    def contains_nodes(self, points: np.ndarray) -> np.ndarray:
+        """(N, 3) world points -> (N,) bool: the nearest node is occupied (False outside the box
+        grown by half a spacing)."""
+        ijk = np.rint((np.asarray(points, np.float64).reshape(-1, 3) - self.bbox_min) / self.spacing).astype(np.int64)
+        ok = np.all((ijk >= 0) & (ijk < np.asarray(self.resolution)), axis=1)
+        out = np.zeros(len(ijk), bool)
+        out[ok] = self.occupancy[ijk[ok, 0], ijk[ok, 1], ijk[ok, 2]]
+        return out
+
     def query(self, points: np.ndarray) -> np.ndarray:
         """(N, 3) world points -> (N,) bool: trilinear occupancy > 0.5 (False outside the box)."""
         return query_occupancy(self, points) > 0.5

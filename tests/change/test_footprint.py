@@ -4,9 +4,9 @@ import numpy as np
 import pytest
 
 from cd2_geometry import box_mask, look_at_w2c, orbit_cameras, raycast_boxes_depth
-from gscd.change.footprint import (confirmed_views, crossed_views, cut_to_footprint, max_elevation_deg, plan_basis,
-                                  surface_patch_nodes, visible_nodes, visible_nodes_per_view)
-from gscd.change.inserted import segment_inserted
+from gscd.change.footprint import (confirmed_nodes, confirmed_views, crossed_views, cut_to_footprint, max_elevation_deg,
+                                  plan_basis, surface_patch_nodes, visible_nodes, visible_nodes_per_view)
+from gscd.change.inserted import footprint_cut, mask_coverage, restore_uncovered, segment_inserted
 from gscd.change.segment3d import Segment3DParams
 from gscd.change.voxels import VoxelGrid
 
@@ -185,3 +185,106 @@ def test_surface_patch_nodes_drop_a_lone_visible_node():
     kept = surface_patch_nodes(res, flat, visible, 3)
     assert kept[:25].all() and not kept[25:].any()
     assert (surface_patch_nodes(res, flat, visible, 0) == visible).all()
+
+
+def test_confirmed_nodes_are_the_visible_ones_at_their_view_s_depth():
+    """The 9 x 9 patch at z-depth 3: its left half confirmed where the depth map says 3 there
+    and 3.1 on the right; nothing where the map has no depth; an invisible node never is."""
+    K = orbit_cameras(1, 3.0, heights=(0.0,), W=W, H=H, f=220.0)[0][0]
+    w2c = look_at_w2c((0.0, -3.0, 0.0), (0.0, 0.0, 0.0))
+    xs = np.linspace(-0.1, 0.1, 9)
+    pts = np.array([[x, 0.0, z] for x in xs for z in xs])
+    vis = np.ones((2, len(pts)), bool)
+    vis[0, 0] = False
+    half = np.full((H, W), 3.1)
+    half[:, : W // 2] = 3.0
+    got = confirmed_nodes(pts, vis, [half, np.full((H, W), np.nan)], np.stack([K, K]), np.stack([w2c, w2c]), 0.005)
+    left = pts[:, 0] < 0
+    assert (got[0] == (left & vis[0])).all() and not got[1].any()
+
+
+def _tail_scene():
+    """The thin box with a tail behind it, the four front views and a view from behind."""
+    tail = (np.array([-0.1, 0.08, 0.0]), np.array([0.1, 0.3, 0.2]))
+    Ks, w2cs = _front_views()
+    back = look_at_w2c((0.0, 3.0, 0.2 + 3.0 * np.sin(np.radians(10.0))), (0.0, 0.0, 0.2))
+    Ks, w2cs = np.concatenate([Ks, Ks[:1]]), np.concatenate([w2cs, back[None]])
+    res, lo, hi = 64, np.array([-0.4, -0.2, -0.05]), np.array([0.4, 0.45, 0.45])
+    p = VoxelGrid(np.zeros((res,) * 3, bool), lo, hi).node_points().reshape(-1, 3)
+    in_tail = np.all((p >= tail[0]) & (p <= tail[1]), 1)
+    g = VoxelGrid((_inside_box(p) | in_tail).reshape((res,) * 3), lo, hi)
+    masks = [box_mask(*BOX, K, T, W, H) | box_mask(*tail, K, T, W, H) for K, T in zip(Ks, w2cs)]
+    return g, tail, Ks, w2cs, masks
+
+
+def test_the_per_node_footprint_keeps_what_the_stereo_puts_on_the_surface():
+    """Every view's depth is the box alone: the back view's stereo confirms only the box's back
+    face behind the tail's end (none of its first nodes, which are the tail's), the front views
+    the box's front. Per node, the tail goes even though the back view passes the view rule at
+    a low ``min_confirmed`` (and there the tail stays)."""
+    g, tail, Ks, w2cs, masks = _tail_scene()
+    depths = [raycast_boxes_depth([BOX], K, T, W, H) for K, T in zip(Ks, w2cs)]
+    depths[4][masks[4] & ~box_mask(*BOX, Ks[4], w2cs[4], W, H)] = 2.0  # the tail's pixels: a mismatch
+    depths[4][box_mask(*BOX, Ks[4], w2cs[4], W, H)] *= 0.999  # ... the box's own pixels: its back face
+    q = lambda grid: grid.occupied_points()  # noqa: E731
+    n_tail = lambda grid: int((np.all((q(grid) >= tail[0]) & (q(grid) <= tail[1]), 1)  # noqa: E731
+                               & (q(grid)[:, 1] > BOX[1][1] + 0.05)).sum())
+    assert n_tail(g) > 100
+    view_rule, _ = cut_to_footprint(g, Ks, w2cs, masks, UP, 1.0, depths=depths, rel_tol=0.01, min_confirmed=0.0)
+    assert n_tail(view_rule) > 0.9 * n_tail(g)
+    per_node, _ = cut_to_footprint(g, Ks, w2cs, masks, UP, 1.0, depths=depths, rel_tol=0.01, min_confirmed=0.0,
+                                   per_node=True)
+    assert n_tail(per_node) == 0
+    box = _inside_box(g.occupied_points()).sum()
+    assert _inside_box(per_node.occupied_points()).sum() >= 0.97 * box
+
+
+def test_footprint_cut_takes_back_a_per_node_cut_that_uncovers_the_masks():
+    """Depths that confirm only the box's left end (x < -0.2) in every view: per node, the
+    footprint is that end and the grid no longer covers its masks, so the view rule cuts instead
+    (every view passes it at ``min_confirmed`` 0.01 and the whole box stays); without the check
+    the per-node cut stands."""
+    g, _, Ks, w2cs, masks = _tail_scene()
+    Ks, w2cs, masks = Ks[:4], w2cs[:4], masks[:4]
+    box_only = VoxelGrid(g.occupancy & _inside_box(g.node_points().reshape(-1, 3)).reshape(g.resolution),
+                         g.bbox_min, g.bbox_max)
+    left = (np.array([-0.3, -0.08, 0.0]), np.array([-0.2, 0.08, 0.4]))
+    depths = []
+    for K, T in zip(Ks, w2cs):
+        d = raycast_boxes_depth([BOX], K, T, W, H)
+        d[~box_mask(*left, K, T, W, H)] = np.nan
+        depths.append(d)
+    base = Segment3DParams(inserted_footprint_margin=1.0, inserted_footprint_min_confirmed=0.01, inserted_stereo_margin=0.01,
+                           inserted_footprint_min_neighbours=0, inserted_footprint_per_node=True)
+    n = box_only.occupancy.sum()
+    unchecked = footprint_cut(box_only, Ks, w2cs, masks, UP, depths, replace(base, inserted_footprint_max_uncover=None))
+    assert unchecked.occupancy.sum() < 0.4 * n
+    checked = footprint_cut(box_only, Ks, w2cs, masks, UP, depths, replace(base, inserted_footprint_max_uncover=0.25))
+    assert checked.occupancy.sum() > 0.97 * n
+    # Per node off: the view rule, the same grid as the check's fallback.
+    off = footprint_cut(box_only, Ks, w2cs, masks, UP, depths, replace(base, inserted_footprint_per_node=False))
+    assert (off.occupancy == checked.occupancy).all()
+
+
+def test_restore_uncovered_brings_back_a_cut_side_not_a_hidden_tail():
+    """Front views only: the tail behind the box projects inside the box's silhouette in all of
+    them, so cutting it uncovers no mask pixel and it stays cut; cutting the box's left end
+    uncovers the masks' left ends, and every node of it comes back."""
+    g, tail, Ks, w2cs, masks = _tail_scene()
+    Ks, w2cs, masks = Ks[:4], w2cs[:4], masks[:4]  # the box's and the tail's silhouettes
+    assert all((m == box_mask(*BOX, K, T, W, H)).all() for m, K, T in zip(masks, Ks, w2cs))  # the tail is hidden
+    p = g.node_points().reshape(-1, 3)
+    in_tail = (g.occupancy.reshape(-1) & ~_inside_box(p)).reshape(g.resolution)
+    left_end = (g.occupancy.reshape(-1) & _inside_box(p) & (p[:, 0] < -0.2)).reshape(g.resolution)
+    no_tail = VoxelGrid(g.occupancy & ~in_tail, g.bbox_min, g.bbox_max)
+    assert in_tail.sum() > 100 and (restore_uncovered(g, no_tail, masks, Ks, w2cs).occupancy == no_tail.occupancy).all()
+    no_end = VoxelGrid(g.occupancy & ~left_end, g.bbox_min, g.bbox_max)
+    back = restore_uncovered(g, no_end, masks, Ks, w2cs, max_layers=10)
+    assert not (back.occupancy & ~g.occupancy).any()
+    assert back.occupancy[left_end].mean() > 0.5  # what the silhouettes need of it (the rest hides behind)
+    cover = lambda grid: mask_coverage(grid, masks, Ks, w2cs)  # noqa: E731
+    assert (cover(no_end) < cover(g) - 0.05).all() and np.allclose(cover(back), cover(g), atol=0.01)
+    # A layer at a time: three layers next to the cut by default.
+    three = restore_uncovered(g, no_end, masks, Ks, w2cs).occupancy
+    x = g.node_points()[..., 0]
+    assert three[left_end].any() and not three[left_end & (x < -0.2 - 3.5 * g.spacing[0])].any()

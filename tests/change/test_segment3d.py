@@ -324,7 +324,11 @@ def test_inserted_phantom_covering_one_mask_only_gives_no_grid():
                                         ({"vote_max_hidden": 1.5}, "vote_max_hidden"),
                                         ({"stereo_front_range": 1.0}, "stereo_front_range"),
                                         ({"stereo_front_planes": -1}, "stereo_front_planes"),
-                                        ({"stereo_surface_max_seen_through": 0.0}, "stereo_surface_max_seen_through")])
+                                        ({"stereo_surface_max_seen_through": 0.0}, "stereo_surface_max_seen_through"),
+                                        ({"inserted_footprint_max_uncover": 0.0}, "inserted_footprint_max_uncover"),
+                                        ({"inserted_footprint_restore": -1}, "inserted_footprint_restore"),
+                                        ({"stereo_hull_margin": -1}, "stereo_hull_margin"),
+                                        ({"stereo_slanted_planes": 1}, "stereo_slanted_planes")])
 def test_segment3d_stage_names_a_bad_param(bad, match):
     # The params are checked before any input is read (the inputs here are placeholders).
     from gscd.engine import InputError

@@ -1,5 +1,7 @@
 """Plane-sweep stereo and free-space carving (gscd.change.stereo) on ray-cast textured planes."""
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 from scipy.ndimage import map_coordinates
@@ -11,9 +13,11 @@ from gscd.change.stereo import (
     StereoParams,
     consistent_depths,
     hull_depth_maps,
+    hull_depth_maps_both,
     in_front_of_depth,
     plane_homography,
     plane_sweep_depth,
+    slanted_families,
 )
 from gscd.change.voxels import VoxelGrid
 
@@ -260,3 +264,111 @@ def test_segment_inserted_drops_a_grid_the_views_see_the_old_surface_through(vie
     far = [np.full(m.shape, 2.5) for m in masks]
     kept = segment_inserted(masks, Ks, w2cs, lo, np.array([0.6, 0.6, 0.6]), swept, depths=far, images=imgs)
     assert kept.grid is not None and kept.grid.occupancy.any()
+
+
+# A vertical plate turned 45 deg about the vertical axis, seen by views 45-60 deg apart: no
+# fronto-parallel plane of the reference view fits it, one of the slanted families does.
+_UP = np.array([0.0, -1.0, 0.0])  # world up (the cameras' y axis points down)
+_TURN = np.radians(45.0)
+_N = np.array([np.sin(_TURN), 0.0, -np.cos(_TURN)])  # the plate's normal, towards the views
+_E1 = np.array([np.cos(_TURN), 0.0, np.sin(_TURN)])  # its horizontal axis
+
+
+def _render_turned(w2c, plate_tex, wall_tex):
+    """(image (H, W, 3) uint8, plate mask (H, W), true z-depth (H, W), NaN off the plate)."""
+    c2w = np.linalg.inv(w2c)
+    u, v = np.meshgrid(np.arange(W) + 0.5, np.arange(H) + 0.5)
+    d = np.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], np.ones_like(u)], -1) @ c2w[:3, :3].T
+    o = c2w[:3, 3]
+    t = -(o @ _N) / (d @ _N)  # rays have camera-z 1, so t is the z-depth
+    X = o + t[..., None] * d
+    x, y = X @ _E1, X[..., 1]
+    on = (np.abs(x) <= 0.3) & (np.abs(y) <= 0.3) & (t > 0)
+    t1 = (0.8 - o[2]) / d[..., 2]
+    img = _sample(wall_tex, o[0] + t1 * d[..., 0], o[1] + t1 * d[..., 1])
+    img[on] = _sample(plate_tex, x, y)[on]
+    return img.clip(0, 255).astype(np.uint8), on, np.where(on, t, np.nan)
+
+
+@pytest.fixture(scope="module")
+def turned_views():
+    plate, wall = _texture(0), _texture(1)
+    eyes = [(0.0, 0.0, -2.0), (-1.6, 0.1, -1.2), (1.2, 0.2, -1.6)]
+    w2cs = np.stack([look_at_w2c(e, (0, 0, 0), up=(0, -1, 0)) for e in eyes])
+    out = [_render_turned(w, plate, wall) for w in w2cs]
+    return [o[0] for o in out], [o[1] for o in out], [o[2] for o in out], np.repeat(K[None], 3, 0), w2cs
+
+
+def test_plane_homography_with_a_normal_maps_a_slanted_plane_point():
+    w_ref, w_src = look_at_w2c((0, 0, -2), (0, 0, 0)), look_at_w2c((-1.2, 0.1, -1.5), (0, 0, 0))
+    R = w_ref[:3, :3]
+    n_cam = R @ _N
+    offset = float(n_cam @ w_ref[:3, 3])  # the plate's plane (through the world origin) in the reference frame
+    X = 0.2 * _E1 + np.array([0.0, -0.1, 0.0])  # a point on it
+    Xr, Xs = R @ X + w_ref[:3, 3], w_src[:3, :3] @ X + w_src[:3, 3]
+    assert abs(n_cam @ Xr - offset) < 1e-12
+    ur, us = K @ Xr / Xr[2] - [0.5, 0.5, 0], K @ Xs / Xs[2] - [0.5, 0.5, 0]
+    h = plane_homography(K, w_ref, K, w_src, offset, n_cam) @ ur
+    np.testing.assert_allclose(h[:2] / h[2], us[:2], atol=1e-9)
+    h0 = plane_homography(K, w_ref, K, w_src, Xr[2]) @ ur  # fronto-parallel through Xr: the same point
+    np.testing.assert_allclose(h0[:2] / h0[2], us[:2], atol=1e-9)
+
+
+def test_slanted_families_face_the_view():
+    nodes = np.random.default_rng(0).uniform(-0.3, 0.3, (500, 3))
+    w2c = look_at_w2c((0.0, -1.0, -2.0), (0, 0, 0), up=(0, -1, 0))
+    fam = slanted_families(nodes, w2c, _UP, 16)
+    assert len(fam) == 4
+    u = w2c[:3, :3] @ _UP
+    normals = np.array([n for n, _ in fam])
+    np.testing.assert_allclose(np.linalg.norm(normals, axis=1), 1.0)
+    np.testing.assert_allclose(normals[0], u, atol=1e-12)  # the horizontal planes
+    np.testing.assert_allclose(normals[1:] @ u, 0.0, atol=1e-12)  # vertical planes
+    to_cam = -(nodes @ w2c[:3, :3].T + w2c[:3, 3]).mean(0)
+    assert normals[1] @ to_cam > 0 and abs(normals[1] @ normals[2] - np.cos(np.radians(45))) < 1e-9
+    X = nodes @ w2c[:3, :3].T + w2c[:3, 3]
+    for n, offsets in fam:
+        assert len(offsets) == 16 and offsets.min() < (X @ n).min() and offsets.max() > (X @ n).max()
+    # A view looking straight down has no horizontal direction to face.
+    assert slanted_families(np.zeros((2, 3)), look_at_w2c((0, -2.0, 0), (0, 0, 0), up=(0, 0, 1)), _UP, 16) == []
+
+
+def test_slanted_planes_recover_a_turned_face_fronto_planes_miss(turned_views):
+    imgs, masks, truth, Ks, w2cs = turned_views
+    grid = VoxelGrid(np.ones((30, 30, 30), bool), np.full(3, -0.35), np.full(3, 0.35))
+    nodes = grid.occupied_points()
+    raw = StereoParams(fill=0, median=1)
+    fronto = hull_depth_maps_both(nodes, imgs, masks, Ks, w2cs, raw, None, grid, _UP)[0][0]
+    slanted = hull_depth_maps_both(nodes, imgs, masks, Ks, w2cs, replace(raw, slanted_planes=64), None, grid, _UP)[0][0]
+    m = masks[0]
+    assert np.isfinite(fronto[m]).mean() < 0.1
+    got = m & np.isfinite(slanted)
+    assert got.sum() > 0.4 * m.sum() and not np.isfinite(slanted[~m]).any()
+    err = np.abs(slanted[got] - truth[0][got]) / truth[0][got]
+    assert np.mean(err < 0.01) > 0.95
+    # Without the support's up there are no slanted families: the fronto-parallel result.
+    same = hull_depth_maps_both(nodes, imgs, masks, Ks, w2cs, replace(raw, slanted_planes=64), None, grid, None)[0][0]
+    np.testing.assert_array_equal(np.isfinite(same), np.isfinite(fronto))
+
+
+def test_hull_margin_keeps_each_pixel_s_depth_inside_the_hull(views):
+    imgs, masks, Ks, w2cs = views
+    # Over the plate's left half the hull holds only a slab 0.1-0.2 in front of it; over its right
+    # half, the plate itself. Every plane of the range counts everywhere without the margin, so
+    # the left half finds the plate too; with it, a left pixel's depth lies in the slab or is none.
+    lo, hi = np.array([-PLATE, -PLATE, -0.3]), np.array([PLATE, PLATE, 0.2])
+    nodes = VoxelGrid(np.ones((20, 20, 20), bool), lo, hi).node_points()
+    x, z = nodes[..., 0], nodes[..., 2]
+    occ = np.where(x < -0.05, (z >= -0.2) & (z <= -0.1), np.abs(z) <= 0.05)
+    grid = VoxelGrid(occ, lo, hi)
+    pts = grid.occupied_points()
+    free = hull_depth_maps_both(pts, imgs, masks, Ks, w2cs, StereoParams(fill=0), None, grid)[0][1]
+    kept = hull_depth_maps_both(pts, imgs, masks, Ks, w2cs, StereoParams(fill=0, hull_margin=0), None, grid)[0][1]
+    # View 1 sits at z = -2 looking along +z: world x of a pixel at depth d, column c.
+    cols = np.arange(W)[None, :] + 0.5
+    left = masks[1] & ((cols - K[0, 2]) / K[0, 0] * 2.0 < -0.1)
+    on_plate = left & np.isfinite(free) & (np.abs(free - 2.0) < 0.02)
+    assert on_plate.sum() > 0.5 * left.sum()
+    got = left & np.isfinite(kept)
+    spacing = (hi - lo)[2] / 19
+    assert np.all((kept[got] >= 1.8 - 2 * spacing) & (kept[got] <= 1.9 + 2 * spacing))

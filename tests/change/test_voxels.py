@@ -200,3 +200,12 @@ def test_pixel_index_views_equals_pixel_index_view_by_view():
         np.testing.assert_array_equal(rows[v], r)
         np.testing.assert_array_equal(cols[v], c)
     assert 0 < ok.mean() < 1
+
+
+def test_contains_nodes_reads_the_nearest_node():
+    occ = np.zeros((3, 3, 3), bool)
+    occ[1, 1, 1] = occ[2, 0, 0] = True
+    g = VoxelGrid(occ, np.zeros(3), np.full(3, 2.0))  # spacing 1: node (i, j, k) at (i, j, k)
+    pts = np.array([[1.0, 1.0, 1.0], [1.4, 0.6, 1.49], [1.6, 1.0, 1.0], [2.4, -0.4, 0.2], [2.6, 0.0, 0.0],
+                    [-0.6, 1.0, 1.0]])
+    np.testing.assert_array_equal(g.contains_nodes(pts), [True, True, False, True, False, False])
