@@ -232,9 +232,9 @@ class Segment3dStageParams:
     counts only inside the hull grown by ``stereo_hull_margin`` nodes (2 when None)
     (gscd.change.stereo.StereoParams.slanted_planes). Why: the detection views stand 45-90 deg
     apart, and on held-out insert_only seed 9 the best fronto-parallel correlation at the true
-    depth had a median of 0.41-0.63 per view; 5-20 % of the mask pixels got a depth, most of the
-    rest a wrong one from the front sweep. A box face's view 0 -> 143 right depths (within 1 %)
-    of 1,155 pixels against 1. 0 = none (until session 25)."""
+    depth had a median of 0.41-0.63 per view; 4-24 % of the mask pixels got a depth, 20-96 % of
+    those from the front sweep, 20-60 % in front of the surface. One view of its box: 143 depths
+    within 1 % of the truth out of 1,155 mask pixels, against 1. 0 = none (until session 25)."""
     backend: str = "auto"
     """Renderer backend of the depth rendered here (as render_post): the detection views' for
     inserted objects, and the pre-change views' when no `render_pre.depth` is given."""

@@ -79,7 +79,7 @@ class StereoParams:
     45 deg either way (its sides). Why: the views stand 45-90 deg apart, and a window on a face
     seen that obliquely warps into a shape no fronto-parallel plane reproduces; on held-out
     insert_only seed 9 the best correlation at the true depth had a median of 0.41-0.63 per
-    view and 5-20 % of the mask pixels reached ``min_ncc``. 0 = fronto-parallel planes only."""
+    view and 4-24 % of the mask pixels reached ``min_ncc``. 0 = fronto-parallel planes only."""
     fill: int = 3
     """Mask pixels left without a depth take that of the nearest pixel with one when it is at most
     this many pixels away (0 = no fill). Why: a window on the outline straddles the object and
