@@ -183,7 +183,7 @@ class Segment3dStageParams:
     """Footprint prior with ``inserted_footprint_per_node``: the cut nodes next to the grid come
     back, a node layer at a time and up to this many, where the cut uncovered pixels of a mask
     (gscd.change.inserted.restore_uncovered): the hull's wedge projects inside the object's own
-    silhouette in every view, a cut into its side does not (a face no stereo confirms, held-out
+    silhouette in every view, a cut into its side does not (a face no stereo confirms,
     insert_only seeds 3 and 5: 0.961 / 0.937 -> 0.939 / 0.917 with the per-node cut alone,
     0.955 / 0.938 with 3 layers; restoring every cut node on the uncovered pixels' rays brought
     the wedges back along them: seed 5 0.825, seed 6 0.875). 0 = none."""
