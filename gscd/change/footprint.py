@@ -85,22 +85,11 @@ def confirmed_views(points: np.ndarray, visible: np.ndarray, depths: Sequence[np
                     w2cs: np.ndarray, rel_tol: float, min_fraction: float) -> np.ndarray:
     """(V,) bool: the views whose stereo depth confirms their visible surface, i.e. at least
     ``min_fraction`` of their visible ``points`` (``visible`` (V, N) bool) lie within ``rel_tol``
-    of the view's depth (V (H, W) z-depth maps, NaN where unknown) at their pixel. A view with no
-    visible point is not confirmed."""
-    from gscd.change.voxels import depth_at_points
-
-    P = np.asarray(points, np.float64).reshape(-1, 3)
-    assert visible.shape == (len(depths), len(P)), (visible.shape, len(depths), P.shape)
-    out = np.zeros(len(depths), bool)
-    for v in range(len(depths)):
-        sel = visible[v]
-        if not sel.any():
-            continue
-        z, d, ok = depth_at_points(P[sel], depths[v], Ks[v], w2cs[v])
-        with np.errstate(invalid="ignore"):
-            near = ok & np.isfinite(d) & (np.abs(z - d) <= rel_tol * d)
-        out[v] = near.mean() >= min_fraction
-    return out
+    of the view's depth (V (H, W) z-depth maps, NaN where unknown) at their pixel
+    (`confirmed_nodes`). A view with no visible point is not confirmed."""
+    conf = confirmed_nodes(points, visible, depths, Ks, w2cs, rel_tol)
+    n = visible.sum(1)
+    return (n > 0) & (conf.sum(1) / np.maximum(n, 1) >= min_fraction)
 
 
 def confirmed_nodes(points: np.ndarray, visible: np.ndarray, depths: Sequence[np.ndarray], Ks: np.ndarray,

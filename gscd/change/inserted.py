@@ -207,7 +207,8 @@ def restore_uncovered(before: VoxelGrid, after: VoxelGrid, masks: Sequence[np.nd
         return cv2.morphologyEx(img, cv2.MORPH_CLOSE, kernel) > 0
 
     views = [(np.asarray(m, bool), K, w2c) for m, K, w2c in zip(masks, Ks, w2cs)]
-    full = [m & reach(before.occupied_points(), K, w2c, *m.shape) for m, K, w2c in views]
+    all_pts = before.occupied_points()
+    full = [m & reach(all_pts, K, w2c, *m.shape) for m, K, w2c in views]
     occ = after.occupancy.copy()
     for _ in range(max_layers):
         ring = before.occupancy & ~occ & binary_dilation(occ, np.ones((3, 3, 3), bool))
