@@ -53,7 +53,9 @@ def segment_inserted(
             ``params.inserted_stereo_margin`` the grid's nodes that a view sees through (stereo
             depth of its mask pixels, `gscd.change.stereo`) are carved (step 4).
         up: optional (3,) support-surface normal; with ``params.inserted_footprint_margin`` the
-            grid is cut to the prism over its visible surface's plan (`gscd.change.footprint`).
+            grid is cut to the prism over its visible surface's plan (`footprint_cut`), and with
+            ``params.stereo_slanted_planes`` the stereo also sweeps planes level with it and
+            upright (`gscd.change.stereo.slanted_families`).
     4. Carve (optionally, in this order) the nodes behind the surface of ``depths``, those a
        capture sees through, erode, keep the largest piece, and cut to the footprint; a grid
        whose silhouettes do not cover its masks is dropped.
