@@ -121,28 +121,38 @@ def test_confirmed_views_ask_the_visible_nodes_to_lie_at_the_views_depth():
             assert got.tolist() == [expect], (fraction, need)
 
 
-def test_the_footprint_leaves_out_a_view_whose_stereo_misses_its_first_nodes():
-    """A hull with a tail behind the box (as two views from opposite sides leave): the front
-    views' first nodes are the box, a view from behind sees the tail's end first. Its stereo
-    depth, a mismatch in front of everything, confirms none of them, so with ``min_confirmed``
-    the footprint is the front views' (the box's plan) and the tail goes; without, it stays."""
+def _tail_scene():
+    """The thin box with a tail behind it, the four front views and a view from behind."""
     tail = (np.array([-0.1, 0.08, 0.0]), np.array([0.1, 0.3, 0.2]))
     Ks, w2cs = _front_views()
     back = look_at_w2c((0.0, 3.0, 0.2 + 3.0 * np.sin(np.radians(10.0))), (0.0, 0.0, 0.2))
     Ks, w2cs = np.concatenate([Ks, Ks[:1]]), np.concatenate([w2cs, back[None]])
     res, lo, hi = 64, np.array([-0.4, -0.2, -0.05]), np.array([0.4, 0.45, 0.45])
-    g = VoxelGrid(np.zeros((res,) * 3, bool), lo, hi)
-    p = g.node_points().reshape(-1, 3)
+    p = VoxelGrid(np.zeros((res,) * 3, bool), lo, hi).node_points().reshape(-1, 3)
     in_tail = np.all((p >= tail[0]) & (p <= tail[1]), 1)
     g = VoxelGrid((_inside_box(p) | in_tail).reshape((res,) * 3), lo, hi)
     masks = [box_mask(*BOX, K, T, W, H) | box_mask(*tail, K, T, W, H) for K, T in zip(Ks, w2cs)]
+    return g, tail, Ks, w2cs, masks
+
+
+def _n_tail(grid, tail):
+    """Occupied nodes of the tail clear of the box."""
+    q = grid.occupied_points()
+    return int((np.all((q >= tail[0]) & (q <= tail[1]), 1) & (q[:, 1] > BOX[1][1] + 0.05)).sum())
+
+
+def test_the_footprint_leaves_out_a_view_whose_stereo_misses_its_first_nodes():
+    """A hull with a tail behind the box (as two views from opposite sides leave): the front
+    views' first nodes are the box, a view from behind sees the tail's end first. Its stereo
+    depth, a mismatch in front of everything, confirms none of them, so with ``min_confirmed``
+    the footprint is the front views' (the box's plan) and the tail goes; without, it stays."""
+    g, tail, Ks, w2cs, masks = _tail_scene()
     depths = [raycast_boxes_depth([BOX], K, T, W, H) for K, T in zip(Ks[:4], w2cs[:4])]
     depths.append(0.8 * raycast_boxes_depth([BOX, tail], Ks[4], w2cs[4], W, H))
     pts = g.occupied_points()
 
-    def n_tail(grid):  # occupied nodes of the tail clear of the box
-        q = grid.occupied_points()
-        return int((np.all((q >= tail[0]) & (q <= tail[1]), 1) & (q[:, 1] > BOX[1][1] + 0.05)).sum())
+    def n_tail(grid):
+        return _n_tail(grid, tail)
 
     assert n_tail(g) > 100
     kept, _ = cut_to_footprint(g, Ks, w2cs, masks, UP, 1.0)
@@ -203,20 +213,6 @@ def test_confirmed_nodes_are_the_visible_ones_at_their_view_s_depth():
     assert (got[0] == (left & vis[0])).all() and not got[1].any()
 
 
-def _tail_scene():
-    """The thin box with a tail behind it, the four front views and a view from behind."""
-    tail = (np.array([-0.1, 0.08, 0.0]), np.array([0.1, 0.3, 0.2]))
-    Ks, w2cs = _front_views()
-    back = look_at_w2c((0.0, 3.0, 0.2 + 3.0 * np.sin(np.radians(10.0))), (0.0, 0.0, 0.2))
-    Ks, w2cs = np.concatenate([Ks, Ks[:1]]), np.concatenate([w2cs, back[None]])
-    res, lo, hi = 64, np.array([-0.4, -0.2, -0.05]), np.array([0.4, 0.45, 0.45])
-    p = VoxelGrid(np.zeros((res,) * 3, bool), lo, hi).node_points().reshape(-1, 3)
-    in_tail = np.all((p >= tail[0]) & (p <= tail[1]), 1)
-    g = VoxelGrid((_inside_box(p) | in_tail).reshape((res,) * 3), lo, hi)
-    masks = [box_mask(*BOX, K, T, W, H) | box_mask(*tail, K, T, W, H) for K, T in zip(Ks, w2cs)]
-    return g, tail, Ks, w2cs, masks
-
-
 def test_the_per_node_footprint_keeps_what_the_stereo_puts_on_the_surface():
     """Every view's depth is the box alone: the back view's stereo confirms only the box's back
     face behind the tail's end (none of its first nodes, which are the tail's), the front views
@@ -226,9 +222,9 @@ def test_the_per_node_footprint_keeps_what_the_stereo_puts_on_the_surface():
     depths = [raycast_boxes_depth([BOX], K, T, W, H) for K, T in zip(Ks, w2cs)]
     depths[4][masks[4] & ~box_mask(*BOX, Ks[4], w2cs[4], W, H)] = 2.0  # the tail's pixels: a mismatch
     depths[4][box_mask(*BOX, Ks[4], w2cs[4], W, H)] *= 0.999  # ... the box's own pixels: its back face
-    q = lambda grid: grid.occupied_points()  # noqa: E731
-    n_tail = lambda grid: int((np.all((q(grid) >= tail[0]) & (q(grid) <= tail[1]), 1)  # noqa: E731
-                               & (q(grid)[:, 1] > BOX[1][1] + 0.05)).sum())
+    def n_tail(grid):
+        return _n_tail(grid, tail)
+
     assert n_tail(g) > 100
     view_rule, _ = cut_to_footprint(g, Ks, w2cs, masks, UP, 1.0, depths=depths, rel_tol=0.01, min_confirmed=0.0)
     assert n_tail(view_rule) > 0.9 * n_tail(g)
