@@ -54,6 +54,16 @@ class PairStageParams:
     """Mask-pixel colour error with the moved object over the error without it (lower = better
     explained). Measured on mix seed 1: the right object at the right pose 0.46-0.53, another
     object or pose 0.78-0.93."""
+    max_flat_ratio: float | None = 0.9
+    """A pair must also explain the captures inside its masks better than a flat patch of
+    their colour: err(with the object, exposure-matched) / err(the captures' mean colour) at
+    most this (`gscd.change.pairing.AppearanceScore.flat_ratio`). Why: the appearance ratio
+    compares with the model without the object, i.e. the background behind, and any object of
+    like colours lowers it; only the right object's texture beats a flat patch. Held-out mix
+    seed 13: a removed can and an inserted can, two different cans, paired as one moved can at
+    silhouette IoU 0.57, appearance ratio 0.63 and flat ratio 1.15. Measured in 21 scenes (mix,
+    swap, multi_move): right pairs 0.30-0.79, wrong ones whose silhouettes fit (IoU >= 0.5)
+    0.98-1.49. None: not asked (before session 26)."""
     check_moved: bool = True
     """Also test each moved object's PnP pose change against a fresh search from its new centre
     and keep the search's pose when it explains the captures clearly better (multi_move seed 1:
@@ -173,7 +183,7 @@ class _PoseCheck(NamedTuple):
 
 @stage(
     name="pair",
-    version="23",
+    version="24",
     params=PairStageParams,
     inputs={
         "objects": "classify.objects", "grids": "segment3d.grids", "gaussians": "segment3d.gaussians",
@@ -206,6 +216,8 @@ def pair(ctx: Ctx, params: PairStageParams, objects, grids, gaussians, move_in_g
     if not 0 <= params.removed_pixel_change <= 255 or not 0 < params.removed_min_visible <= 1:
         raise InputError(f"pair.removed_pixel_change / removed_min_visible: {params.removed_pixel_change} / "
                          f"{params.removed_min_visible}; expected in [0, 255] / (0, 1]")
+    if params.max_flat_ratio is not None and not params.max_flat_ratio > 0:
+        raise InputError(f"pair.max_flat_ratio: {params.max_flat_ratio}; expected > 0 or None")
     if params.yaw_steps < 1 or params.max_points < 8:
         raise InputError(f"pair: yaw_steps {params.yaw_steps} must be >= 1 and max_points {params.max_points} >= 8")
     try:
@@ -221,7 +233,7 @@ def pair(ctx: Ctx, params: PairStageParams, objects, grids, gaussians, move_in_g
     gr = read_grids(grids, ids) if params.enabled else {}
     lib = pg.PairParams(params.min_silhouette_iou, params.max_appearance_ratio,
                         final_polish_below=params.final_polish_below,
-                        align=pg.AlignParams(yaw_steps=params.yaw_steps))
+                        align=pg.AlignParams(yaw_steps=params.yaw_steps), max_flat_ratio=params.max_flat_ratio)
     if params.enabled and (((removed or candidates) and inserted) or (params.check_moved and moved)):
         cams = CameraSet.from_table(post_cameras)
         det = [k for k, s in enumerate(cams.split) if s == "det"]
@@ -303,9 +315,10 @@ def pair(ctx: Ctx, params: PairStageParams, objects, grids, gaussians, move_in_g
                     dT, s, a = pg.best_pose_restarted(pts, center, other_centers, sil, app, up, lib)
                 else:
                     dT, s, a = pg.best_pose(pts, center, sil, app, up, lib)
-                results.append(pg.PairResult(kr, ki, dT, s, a))
+                flat = app.flat_ratio(dT) if params.max_flat_ratio is not None else None
+                results.append(pg.PairResult(kr, ki, dT, s, a, flat=flat))
                 ctx.log(f"{objs[kr].cls} {ids[kr]} + {objs[ki].cls} {ids[ki]}'s group: silhouette IoU {s:.3f}, "
-                        f"appearance ratio {a:.3f}")
+                        f"appearance ratio {a:.3f}" + ("" if flat is None else f", flat ratio {flat:.3f}"))
         pg.greedy_pairs(results, lib)
     out = list(objs)
     drop, demoted, extra = set(), set(), []
@@ -402,6 +415,7 @@ def pair(ctx: Ctx, params: PairStageParams, objects, grids, gaussians, move_in_g
         "inserted": pa.array([ids[r.inserted] for r in results], pa.int64()),
         "silhouette_iou": pa.array([r.silhouette for r in results], pa.float64()),
         "appearance_ratio": pa.array([r.appearance for r in results], pa.float64()),
+        "flat_ratio": pa.array([np.nan if r.flat is None else r.flat for r in results], pa.float64()),
         "accepted": pa.array([r.accepted for r in results], pa.bool_()),
         "dT": pa.FixedSizeListArray.from_arrays(
             pa.array(np.stack([r.dT for r in results]).reshape(-1) if results else np.zeros(0), pa.float64()), 16),

@@ -277,6 +277,33 @@ class AppearanceScore:
         err = np.abs(comp - self.captures[sel]).mean(-1)
         return float(err.mean() / max(self.err_base[sel].mean(), 1e-6))
 
+    def flat_ratio(self, dT: np.ndarray) -> float:
+        """How much better the object placed by dT explains the captures inside its move-in
+        masks than a flat patch of their colour does: err(with) / err(flat), mean absolute RGB
+        error over the mask pixels it covers (alpha > 0.5), pooled over the views, where each
+        view's flat patch is the captures' mean colour over those pixels and the object over the
+        model is first scaled, per view and channel, to that mean (a global exposure change is
+        not a texture mismatch). Below 1 where the object's texture explains the captures (the
+        right object: 0.35-0.69 on the synthetic scenes); 1-1.5 for another object of like
+        colours, whose ratio to the model without it (`__call__`) can still be low: the model
+        without it is the background behind, far from any object's colours. inf where the
+        object covers no mask pixel."""
+        rgb, alpha = self.render_fn(dT)
+        sel = self.masks & (alpha > 0.5)
+        if not sel.any():
+            return float("inf")
+        err_with = err_flat = 0.0
+        for v in np.flatnonzero(sel.reshape(len(sel), -1).any(1)):
+            s = sel[v]
+            a = alpha[v][s][:, None]
+            comp = rgb[v][s] + (1 - a) * self.base[v][s]
+            cap = self.captures[v][s]
+            mean = cap.mean(0)
+            gain = mean / np.maximum(comp.mean(0), 1e-6)
+            err_with += float(np.abs(comp * gain - cap).mean(-1).sum())
+            err_flat += float(np.abs(cap - mean).mean(-1).sum())
+        return err_with / max(err_flat, 1e-6)
+
 
 @dataclass
 class PairParams:
@@ -307,6 +334,9 @@ class PairParams:
     costs ~100 renders. 0: no final polish."""
     align: AlignParams = field(default_factory=AlignParams)
     """Parameters of the silhouette search."""
+    max_flat_ratio: float | None = None
+    """... and explain them better than a flat patch of their colour, err(with) / err(flat)
+    at most this (`AppearanceScore.flat_ratio`; None: not asked)."""
 
 
 @dataclass
@@ -319,6 +349,8 @@ class PairResult:
     silhouette: float
     appearance: float
     accepted: bool = False
+    flat: float | None = None
+    """`AppearanceScore.flat_ratio` at dT (None: not measured)."""
 
 
 def best_pose(points, target_center, silhouette_score: SilhouetteScore, appearance_score, up,
@@ -414,10 +446,13 @@ def polish(appearance_score, dT: np.ndarray, value: float, points: np.ndarray, u
 
 
 def greedy_pairs(results: list[PairResult], params: PairParams) -> list[PairResult]:
-    """Accept pairs that pass both tests, best appearance first, each object at most once."""
+    """Accept pairs that pass the tests (silhouette, appearance and, when
+    ``params.max_flat_ratio`` is set, the flat-patch test, which a pair whose ``flat`` was not
+    measured fails), best appearance first, each object at most once."""
     used_r, used_i = set(), set()
     for r in sorted(results, key=lambda r: r.appearance):
-        if (r.silhouette >= params.min_silhouette_iou and r.appearance <= params.max_appearance_ratio
+        flat_ok = params.max_flat_ratio is None or (r.flat is not None and r.flat <= params.max_flat_ratio)
+        if (r.silhouette >= params.min_silhouette_iou and r.appearance <= params.max_appearance_ratio and flat_ok
                 and r.removed not in used_r and r.inserted not in used_i):
             r.accepted = True
             used_r.add(r.removed)

@@ -137,9 +137,10 @@ def test_pair_stage_joins_a_removed_and_an_inserted_object_only_when_it_is_the_s
     if not same_object:
         # Same shape, other colours: the silhouettes fit, the appearance does not.
         assert pairs["silhouette_iou"][0] > 0.5 and pairs["appearance_ratio"][0] > 0.65
+        assert pairs["flat_ratio"][0] > 0.9  # and no better than a flat patch of the captures' colour
         assert t["class"] == ["removed", "inserted"] and t["id"] == [0, 1]
         return
-    assert pairs["accepted"] == [True] and pairs["appearance_ratio"][0] < 0.5
+    assert pairs["accepted"] == [True] and pairs["appearance_ratio"][0] < 0.5 and pairs["flat_ratio"][0] < 0.5
     assert t["id"] == [0] and t["class"] == ["moved"] and t["move_in_group"] == [0]
     e = _error(t["dT"][0], dT_true)
     assert e.rotation_deg < 4.0 and e.center_displacement < 0.02, e
@@ -233,6 +234,7 @@ def test_pair_stage_with_a_single_detection_view():
 
 @pytest.mark.parametrize("bad, match", [({"min_silhouette_iou": 0.0}, "min_silhouette_iou"),
                                         ({"max_appearance_ratio": -1.0}, "max_appearance_ratio"),
+                                        ({"max_flat_ratio": 0.0}, "max_flat_ratio"),
                                         ({"yaw_steps": 0}, "yaw_steps"),
                                         ({"removed_min_changed": 0.0}, "removed_min_changed"),
                                         ({"removed_min_visible": 2.0}, "removed_min_visible")])

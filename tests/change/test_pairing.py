@@ -127,6 +127,45 @@ def test_appearance_ratio_is_low_only_for_the_right_object_at_the_right_place():
     assert other(_dT(0, [20, 0, 0])) == pytest.approx((80 * 50) / (160 * 50 + 60 * 50))
 
 
+def test_flat_ratio_tells_the_object_s_texture_from_like_colours():
+    render_fn, base, cap, masks = _toy_appearance(_dT(0, [20, 0, 0]))
+    at = _dT(0, [20, 0, 0])
+    # The captures' mean over the square is 150, 50 from every pixel: err(flat) = 50.
+    assert pg.AppearanceScore(render_fn, base, cap, masks).flat_ratio(at) == pytest.approx(0.0)
+
+    def darker(dT):  # the right object under a global exposure change
+        rgb, alpha = render_fn(dT)
+        return 0.8 * rgb, alpha
+
+    assert pg.AppearanceScore(darker, base, cap, masks).flat_ratio(at) == pytest.approx(0.0, abs=1e-5)
+
+    def flat(dT):  # an object of one colour, the captures' mean
+        rgb, alpha = render_fn(dT)
+        return np.where(alpha[..., None] > 0, 150.0, 0.0).astype(np.float32), alpha
+
+    score = pg.AppearanceScore(flat, base, cap, masks)
+    # It halves the error of the background behind (50 against 160 / 60) but is the flat patch.
+    assert score(at) == pytest.approx(50 / 110)
+    assert score.flat_ratio(at) == pytest.approx(1.0)
+    # Another texture (left half 120): scaled by 150 / 110 to the captures' mean, 400 / 11 off.
+    other = pg.AppearanceScore(lambda dT: render_fn(dT, c=120.0), base, cap, masks)
+    assert other.flat_ratio(at) == pytest.approx(8 / 11, rel=1e-5)
+    assert score.flat_ratio(_dT(0, [0, 0, 0])) == float("inf")
+
+
+def test_greedy_pairs_asks_the_flat_test_only_when_set():
+    eye = np.eye(4)
+    res = [pg.PairResult(0, 5, eye, 0.8, 0.50, flat=1.2), pg.PairResult(1, 6, eye, 0.8, 0.55, flat=0.6),
+           pg.PairResult(2, 7, eye, 0.8, 0.40)]
+    P = pg.PairParams(min_silhouette_iou=0.5, max_appearance_ratio=0.65, max_flat_ratio=0.8)
+    # Pair (2, 7) was not measured: it fails a test that is asked.
+    assert [(r.removed, r.inserted) for r in pg.greedy_pairs(res, P) if r.accepted] == [(1, 6)]
+    for r in res:
+        r.accepted = False
+    P = pg.PairParams(min_silhouette_iou=0.5, max_appearance_ratio=0.65)
+    assert [(r.removed, r.inserted) for r in pg.greedy_pairs(res, P) if r.accepted] == [(0, 5), (1, 6), (2, 7)]
+
+
 def test_greedy_pairs_uses_each_object_once_and_needs_both_tests():
     P = pg.PairParams(min_silhouette_iou=0.5, max_appearance_ratio=0.65)
     eye = np.eye(4)
