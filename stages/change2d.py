@@ -78,6 +78,9 @@ class Change2dStageParams:
     """Drop a mask whose surroundings (a ring outside it, less the other masks) differ between the
     blurred render and capture by a median above this (0-255): masks where the pre-change model
     is poorly reconstructed, not changed (`gscd.change.change2d.Change2dParams`). None = keep all."""
+    surround_halo_others: bool = True
+    """... and the ring leaves out the blur's halo around the other masks too, not only their
+    pixels (`gscd.change.change2d.Change2dParams`; False: before session 26)."""
     reprompt_rounds: int = 1
     """Rounds of re-prompting the changed pixels no kept mask covers (a contour spanning several
     objects gives one mask per box); 0 = the authors' single pass."""

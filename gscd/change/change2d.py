@@ -102,6 +102,14 @@ class Change2dParams:
     object's own edge. Measured over the 235 detection-view masks of the demo and 16
     synthetic scenes: masks on a true change (>= 50 % inside it) 0.3-2.3, masks on no change
     1.3-9.3, 12 of those 20 above 3.0. None: keep all (authors)."""
+    surround_halo_others: bool = True
+    """The ring also leaves out the blur's halo (half the kernel) around the view's other kept
+    masks, as it does around the mask's own edge. Why: the pair is compared blurred, so another
+    mask's change spreads half a kernel past its outline; a mask standing in or beside another
+    object's old place read that halo as changed surroundings (held-out swap seed 8: box_2's
+    move-in masks, inside box_1's old place, 3.3-4.0 against 1.3-2.0 without the halo, dropped
+    in three of four views, and box_2 was reported removed). False: the other masks' pixels only
+    (before session 26)."""
     reprompt_rounds: int = 1
     """Rounds of re-prompting: the changed pixels no kept mask covers (the masks grown by the
     blur kernel, the rest opened by it) are split into parts >= min_area_frac H W whose boxes
@@ -455,7 +463,8 @@ def detect_changes(render_rgb: np.ndarray, capture_rgb: np.ndarray, segmenter, m
         # Exposures matched first: a photo under other light differs from the render everywhere.
         sref = replace(ref, warped_b=match_exposure(ref.warped_b, ref.render_b, ref.valid_r),
                        render_in_cap_b=match_exposure(ref.render_in_cap_b, ref.capture_b, ref.valid_c))
-        n_surround = parts.drop_unsteady_surrounds(sref, Hcv, kb // 2, kb // 2 + kb - 1, p.max_surround_change)
+        n_surround = parts.drop_unsteady_surrounds(sref, Hcv, kb // 2, kb // 2 + kb - 1, p.max_surround_change,
+                                                   p.surround_halo_others)
     mo, so, bo, mi, si, bi = parts.out_m, parts.out_s, parts.out_b, parts.in_m, parts.in_s, parts.in_b
     n_dropped = parts.dropped
     stats = {"dropped_color_out": n_dropped[0], "dropped_color_in": n_dropped[1],

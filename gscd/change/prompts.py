@@ -194,24 +194,30 @@ class MaskParts:
                 setattr(self, f"{kind}_{f}", getattr(self, f"{kind}_{f}")[keep])
 
     def drop_unsteady_surrounds(self, ref: "ColorRef", Hcv: np.ndarray, inner: int, outer: int,
-                                max_change: float) -> tuple[int, int]:
+                                max_change: float, halo_others: bool = False) -> tuple[int, int]:
         """Drop masks whose surroundings (`surround_change` over the ring from ``inner`` to
-        ``outer`` pixels, less every kept mask of the view) differ between the blurred render and
-        capture by more than ``max_change``: move-out masks on the render against the warped
-        capture, move-in masks on the capture against the render brought there. ``Hcv``:
-        capture -> render homography (OpenCV convention). Returns the (move-out, move-in) counts
-        dropped."""
+        ``outer`` pixels, less every kept mask of the view, each grown by ``inner`` pixels with
+        ``halo_others``) differ between the blurred render and capture by more than
+        ``max_change``: move-out masks on the render against the warped capture, move-in masks
+        on the capture against the render brought there. ``Hcv``: capture -> render homography
+        (OpenCV convention). Returns the (move-out, move-in) counts dropped."""
         H, W = self.seen_out.shape
 
         def warp(m, Hx):
             return cv2.warpPerspective(m.astype(np.uint8), Hx, (W, H), flags=cv2.INTER_NEAREST, borderValue=0) > 0
+
+        def halo(m):
+            if not halo_others or inner == 0:
+                return m
+            k = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * inner + 1, 2 * inner + 1))
+            return cv2.dilate(m.astype(np.uint8), k) > 0
 
         excl_r = self.seen_out | warp(self.seen_in, Hcv)
         excl_c = self.seen_in | warp(self.seen_out, np.linalg.inv(Hcv))
         dropped = []
         for kind, a, b, excl, valid in (("out", ref.render_b, ref.warped_b, excl_r, ref.valid_r),
                                         ("in", ref.capture_b, ref.render_in_cap_b, excl_c, ref.valid_c)):
-            keep = np.array([surround_change(a, b, x, excl, valid, inner, outer) <= max_change
+            keep = np.array([surround_change(a, b, x, excl | halo(excl & ~x), valid, inner, outer) <= max_change
                              for x in getattr(self, f"{kind}_m")], bool)
             for f in ("m", "s", "b"):
                 setattr(self, f"{kind}_{f}", getattr(self, f"{kind}_{f}")[keep])

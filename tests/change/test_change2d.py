@@ -393,3 +393,28 @@ def test_unsteady_surrounds_drop_only_the_mask_on_a_badly_rendered_patch():
     assert parts.drop_unsteady_surrounds(ref, np.eye(3), 4, 12, 3.0) == (1, 1)
     assert len(parts.out_m) == 1 and (parts.out_m[0] == gone).all() and list(parts.out_b) == [0]
     assert len(parts.in_m) == 0 and not parts.seen_in.any() and (parts.seen_out == gone).all()
+
+
+def test_unsteady_surrounds_leave_out_the_other_masks_blur_halo():
+    """A move-in mask inside another object's old place, 3 px from its corner: compared blurred,
+    the old place's change spreads past its outline into the new mask's ring."""
+    from gscd.change.change2d import blur, blur_kernel_size
+    from gscd.change.prompts import ColorRef, MaskParts
+
+    H, W = 120, 160
+    capture = np.full((H, W, 3), 90, np.uint8)
+    render = capture.copy()
+    render[60:100, 20:60] = (200, 30, 30)  # the box that moved away
+    capture[63:73, 23:33] = (30, 200, 30)  # the box that moved in, inside its old place
+    gone, new = np.zeros((H, W), bool), np.zeros((H, W), bool)
+    gone[60:100, 20:60], new[63:73, 23:33] = True, True
+    k = blur_kernel_size(W, 0.03)
+    assert k == 5
+    rb, cb = blur(render, 0.03), blur(capture, 0.03)
+    every = np.ones((H, W), bool)
+    ref = ColorRef(rb, cb, every, cb, rb, every)
+    for halo, dropped in ((False, (0, 1)), (True, (0, 0))):
+        parts = MaskParts(gone[None], np.array([0.99], np.float32), np.array([0]), new[None],
+                          np.array([0.97], np.float32), np.array([1]), gone, new, np.zeros(2, np.float32),
+                          np.zeros(2, np.float32), [0, 0])
+        assert parts.drop_unsteady_surrounds(ref, np.eye(3), k // 2, k // 2 + k - 1, 3.0, halo) == dropped
