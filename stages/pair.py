@@ -137,6 +137,14 @@ class PairStageParams:
     to project or export; every one in seeds 1-4 was a phantom or a duplicate (swap seed 4: a
     phantom and can_2's own group, counted as two false objects). `stats` lists them. False:
     they stay, as classify (and the give-up) made them."""
+    given_up_covered: float | None = 0.5
+    """With `drop_maskless_inserted`, also leave out a group a moved object gave up when the grid
+    of another moved object, at its pose, covers a median of at least this fraction of the
+    group's masks: the same object's new place, seen again in views that association kept
+    apart (held-out swap seed 8: box_2's new place formed a group of views 0 and 1, which
+    box_2 took, and one of view 3, where PnP had put box_1; box_1 took its own place's group and
+    gave that one up, a maskless phantom). None: such groups stay inserted objects (before
+    session 26)."""
     removed_min_changed: float | None = 0.9
     """A removed object stays in the table only when at least this fraction of its old place's
     visible pixels at the detection views (pooled; its grid projected with the occlusion check
@@ -163,6 +171,31 @@ class PairStageParams:
     """Surface nodes of a grid projected per silhouette."""
     backend: str = "auto"
     """Renderer backend (gscd.splat.render.rasterize)."""
+
+
+def _covered_by_moved(group_obj, objects, grids, cams, det, per_view, move_in_groups, min_cover, ctx) -> bool:
+    """Whether some moved object of ``objects`` ((id, ChangedObject) pairs), its grid (``grids``
+    by id) placed by its dT, covers a median of at least ``min_cover`` of the masks of the group
+    ``group_obj`` holds (`gscd.change.inserted.mask_coverage` at each of the group's detection
+    views)."""
+    from gscd.change.inserted import mask_coverage
+
+    g = group_obj.move_in_group
+    views = np.asarray(move_in_groups[f"g{g}.views"]).astype(int)
+    midx = np.asarray(move_in_groups[f"g{g}.mask_index"]).astype(int)
+    ms = [per_view[v][j] > 0 for v, j in zip(views, midx)]
+    Ks, w2cs = cams.K[[det[v] for v in views]], cams.w2c[[det[v] for v in views]]
+    for oid, o in objects:
+        grid = grids.get(oid)
+        if o.cls != "moved" or grid is None or not grid.occupancy.any():
+            continue
+        # The grid is in the pre-change frame: moving it by dT is viewing it through w2c @ dT.
+        cover = mask_coverage(grid, ms, Ks, w2cs @ np.asarray(o.dT, np.float64))
+        if np.median(cover) >= min_cover:
+            ctx.log(f"group {g}, given up, is moved object {oid} seen again (covers {np.median(cover):.2f} of its "
+                    "masks): no inserted row for it")
+            return True
+    return False
 
 
 class _PoseCheck(NamedTuple):
@@ -216,6 +249,8 @@ def pair(ctx: Ctx, params: PairStageParams, objects, grids, gaussians, move_in_g
     if not 0 <= params.removed_pixel_change <= 255 or not 0 < params.removed_min_visible <= 1:
         raise InputError(f"pair.removed_pixel_change / removed_min_visible: {params.removed_pixel_change} / "
                          f"{params.removed_min_visible}; expected in [0, 255] / (0, 1]")
+    if params.given_up_covered is not None and not 0 < params.given_up_covered <= 1:
+        raise InputError(f"pair.given_up_covered: {params.given_up_covered}; expected in (0, 1] or None")
     if params.max_flat_ratio is not None and not params.max_flat_ratio > 0:
         raise InputError(f"pair.max_flat_ratio: {params.max_flat_ratio}; expected > 0 or None")
     if params.yaw_steps < 1 or params.max_points < 8:
@@ -390,6 +425,10 @@ def pair(ctx: Ctx, params: PairStageParams, objects, grids, gaussians, move_in_g
             if e.move_in_group in held:
                 ctx.log(f"group {e.move_in_group}, given up, is held by another object: no inserted row for it")
         extra = [e for e in extra if e.move_in_group not in held]
+        if params.given_up_covered is not None and extra:
+            kept = [(ids[k], out[k]) for k in range(len(out)) if k not in drop]
+            extra = [e for e in extra if not _covered_by_moved(e, kept, gr, cams, det, per_view, move_in_groups,
+                                                               params.given_up_covered, ctx)]
     places = {}
     if params.removed_min_changed is not None:
         from gscd.change.old_place import still_there

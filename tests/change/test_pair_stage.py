@@ -146,6 +146,31 @@ def test_pair_stage_joins_a_removed_and_an_inserted_object_only_when_it_is_the_s
     assert e.rotation_deg < 4.0 and e.center_displacement < 0.02, e
 
 
+def test_a_given_up_group_is_a_moved_object_seen_again_where_its_grid_covers_it():
+    from stages.associate import masks_per_view
+    from stages.pair import _covered_by_moved
+    from stages.segment3d import read_grids
+
+    inputs, dT_true = _inputs()
+    cams = CameraSet.from_table(inputs["post_cameras"])
+    det = [k for k, s in enumerate(cams.split) if s == "det"]
+    per_view = masks_per_view(inputs["move_in"], inputs["masks"], "move_in", len(det))
+    grids = read_grids(inputs["grids"], [0, 1])
+    group = ChangedObject("inserted", np.eye(4), 0, [0, 1, 2], -1, 0, -1)  # the moved box's masks
+
+    def covered(dT, cls="moved", min_cover=0.5):
+        moved = ChangedObject(cls, dT, 0, [0, 1, 2], 0, -1, -1)
+        return _covered_by_moved(group, [(0, moved)], grids, cams, det, per_view, inputs["move_in_groups"],
+                                 min_cover, _Ctx())
+
+    assert covered(dT_true)
+    assert not covered(np.eye(4))  # at its old place it covers none of them
+    assert not covered(dT_true, cls="removed")
+    off = dT_true.copy()
+    off[:3, 3] += [0.2, 0.0, 0.0]  # two thirds of its length off
+    assert covered(off, min_cover=0.1) and not covered(off, min_cover=0.9)
+
+
 def test_pair_stage_leaves_out_a_removed_object_its_captures_still_show():
     # The removed box is still in its old place in the captures (another box was inserted
     # elsewhere, and the template matched nothing): its old place did not change, so it is
@@ -235,6 +260,7 @@ def test_pair_stage_with_a_single_detection_view():
 @pytest.mark.parametrize("bad, match", [({"min_silhouette_iou": 0.0}, "min_silhouette_iou"),
                                         ({"max_appearance_ratio": -1.0}, "max_appearance_ratio"),
                                         ({"max_flat_ratio": 0.0}, "max_flat_ratio"),
+                                        ({"given_up_covered": 1.5}, "given_up_covered"),
                                         ({"yaw_steps": 0}, "yaw_steps"),
                                         ({"removed_min_changed": 0.0}, "removed_min_changed"),
                                         ({"removed_min_visible": 2.0}, "removed_min_visible")])
