@@ -284,7 +284,7 @@ class AppearanceScore:
         view's flat patch is the captures' mean colour over those pixels and the object over the
         model is first scaled, per view and channel, to that mean (a global exposure change is
         not a texture mismatch). Below 1 where the object's texture explains the captures (the
-        right object: 0.35-0.69 on the synthetic scenes); 1-1.5 for another object of like
+        right object: 0.30-0.79 on the synthetic scenes); 1-1.5 for another object of like
         colours, whose ratio to the model without it (`__call__`) can still be low: the model
         without it is the background behind, far from any object's colours. inf where the
         object covers no mask pixel."""
