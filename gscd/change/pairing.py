@@ -266,15 +266,24 @@ class AppearanceScore:
             self._seen[key] = self._score(dT)
         return self._seen[key]
 
-    def _score(self, dT: np.ndarray) -> float:
-        self.renders += 1
+    def _covered(self, dT: np.ndarray):
+        """(sel (V, H, W) bool: the mask pixels the object placed by dT covers (alpha > 0.5),
+        composite (n, 3): the object over the model without it there, captures (n, 3) there),
+        the pixels in ``sel``'s row-major order; None where it covers none."""
         rgb, alpha = self.render_fn(dT)
         sel = self.masks & (alpha > 0.5)
         if not sel.any():
-            return float("inf")
+            return None
         a = alpha[sel][:, None]
-        comp = rgb[sel] + (1 - a) * self.base[sel]  # the object over the model without it
-        err = np.abs(comp - self.captures[sel]).mean(-1)
+        return sel, rgb[sel] + (1 - a) * self.base[sel], self.captures[sel]
+
+    def _score(self, dT: np.ndarray) -> float:
+        self.renders += 1
+        covered = self._covered(dT)
+        if covered is None:
+            return float("inf")
+        sel, comp, cap = covered
+        err = np.abs(comp - cap).mean(-1)
         return float(err.mean() / max(self.err_base[sel].mean(), 1e-6))
 
     def flat_ratio(self, dT: np.ndarray) -> float:
@@ -288,16 +297,14 @@ class AppearanceScore:
         colours, whose ratio to the model without it (`__call__`) can still be low: the model
         without it is the background behind, far from any object's colours. inf where the
         object covers no mask pixel."""
-        rgb, alpha = self.render_fn(dT)
-        sel = self.masks & (alpha > 0.5)
-        if not sel.any():
+        covered = self._covered(dT)
+        if covered is None:
             return float("inf")
+        sel, comp_all, cap_all = covered
+        view_of = np.nonzero(sel)[0]
         err_with = err_flat = 0.0
-        for v in np.flatnonzero(sel.reshape(len(sel), -1).any(1)):
-            s = sel[v]
-            a = alpha[v][s][:, None]
-            comp = rgb[v][s] + (1 - a) * self.base[v][s]
-            cap = self.captures[v][s]
+        for v in np.unique(view_of):
+            comp, cap = comp_all[view_of == v], cap_all[view_of == v]
             mean = cap.mean(0)
             gain = mean / np.maximum(comp.mean(0), 1e-6)
             err_with += float(np.abs(comp * gain - cap).mean(-1).sum())
