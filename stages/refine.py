@@ -65,17 +65,29 @@ class RefineStageParams:
     """Renderer backend (gscd.splat.render.rasterize)."""
     seed: int = 0
     """Seed of the per-epoch view order."""
-    turn_scan_deg: float = 0.0
+    turn_scan_deg: float = 3.0
     """After the joint descent, try turns of each moved object about the support's normal (the
     dominant plane of the SfM points, as in `pair`) within +- this many degrees, cameras fixed,
-    and keep the lowest loss (0: off). Why one might: a can turned about its own axis is fixed
-    only by its texture; the loss changes there by under 0.1 % over a degree and the descent's
-    decaying steps move it ~0.2 deg in all. Measured at 2 (session 18) and left off: the loss's
-    lowest turn is not the true one at 320x240. Of thirteen scenes' worst moved objects, four got
-    closer (held-out mix seed 7 1.41 -> 0.92 deg, mix seed 4 0.61 -> 0.10) and nine farther
-    (swap seed 4 0.58 -> 1.55, swap seed 3 0.36 -> 0.74; summed 6.17 -> 6.99 deg)."""
+    and keep the lowest `turn_scan_loss` (0: off, the authors'). Why: a can turned about its own
+    axis is fixed only by its texture; the loss changes there by under 0.1 % over a degree and
+    the descent's decaying steps move it ~0.2 deg in all. On refine's own loss (session 18) the
+    lowest turn was not the true one (swap seed 4 0.58 -> 1.55 deg); on the texture loss
+    (session 27), over the 25 synthetic scenes with moved objects, the worst object per scene
+    summed 15.9 -> 11.4 deg, the largest 2.23 -> 1.48 deg (mix seed 11), and the scenes above
+    1 deg were 5 -> 1 (mix seeds 7, 10, 13, 14: 1.41, 1.76, 1.01, 1.61 -> 0.92, 0.17, 0.41,
+    0.70); multi_move seed 4 0.24 -> 0.72, swap seed 6 0.56 -> 0.76: the texture loss's lowest
+    turn is within about half a degree of the true one. 3: the errors it corrects reach 2.3."""
     turn_scan_step_deg: float = 0.25
     """Step of that scan (a parabola through the best step and its neighbours refines it)."""
+    turn_scan_loss: str = "texture"
+    """The loss the scan minimises: ``photometric`` (the descent's) or ``texture``: the L1 of
+    high-passed render and capture over the object's own pixels (`gscd.change.turns`). Why
+    texture: the model bakes the scene's shading into the object's colours, the shading turns with
+    the object while the light stays put, and the photometric loss also asks to undo that."""
+    turn_scan_sigma_px: float = 1.5
+    """``texture``: the blur the high pass subtracts, in pixels."""
+    turn_scan_grow_px: int = 4
+    """``texture``: the object's pixels are its own render's alpha > 0.5 grown by this many."""
 
 
 def moved_model(model, objects_cls: dict, dTs: dict, gaussians):
@@ -199,6 +211,11 @@ def refine(ctx: Ctx, params: RefineStageParams, model, grids, gaussians, objects
     if params.turn_scan_deg < 0 or not params.turn_scan_step_deg > 0:
         raise InputError(f"refine: turn_scan_deg {params.turn_scan_deg} must be >= 0 and turn_scan_step_deg "
                          f"{params.turn_scan_step_deg} > 0")
+    if params.turn_scan_loss not in ("photometric", "texture"):
+        raise InputError(f"refine.turn_scan_loss: expected 'photometric' or 'texture', got {params.turn_scan_loss!r}")
+    if not params.turn_scan_sigma_px > 0 or params.turn_scan_grow_px < 0:
+        raise InputError(f"refine: turn_scan_sigma_px {params.turn_scan_sigma_px} must be > 0 and turn_scan_grow_px "
+                         f"{params.turn_scan_grow_px} >= 0")
     if params.lr_final is not None and not params.lr_final > 0:
         raise InputError(f"refine.lr_final: expected > 0 or None, got {params.lr_final}")
     try:

@@ -30,6 +30,7 @@ from typing import Sequence
 import numpy as np
 import torch
 
+from gscd.change.turns import texture_loss, texture_windows, turn_about, turn_scan, window_gaussians
 from gscd.splat.losses import photometric_loss
 from gscd.splat.model import Gaussians, render
 from gscd.splat.transforms import apply_rigid, se3_exp
@@ -66,6 +67,14 @@ class RefineParams:
     +- this many degrees (0: off), cameras fixed, and keep the lowest loss (`turn_scan`)."""
     turn_scan_step_deg: float = 0.25
     """Step of that scan; a parabola through the best step and its neighbours refines it."""
+    turn_scan_loss: str = "photometric"
+    """The loss the scan minimises: ``photometric`` (the descent's) or ``texture`` (high-passed
+    images over the object's pixels, blind to shading baked into the model; `gscd.change.turns`)."""
+    turn_scan_sigma_px: float = 1.5
+    """``texture``: the blur the high pass subtracts, in pixels."""
+    turn_scan_grow_px: int = 4
+    """``texture``: the object's region is its own render's alpha > 0.5 at the scan's start,
+    grown by this many pixels."""
 
 
 @dataclass
@@ -82,47 +91,6 @@ class RefineResult:
     """Loss of the returned parameters, evaluated after optimisation."""
     turns_deg: np.ndarray | None = None
     """(K,) turn about ``up`` each object's scan added (None: no scan ran)."""
-
-
-def turn_about(dT: np.ndarray, axis: np.ndarray, pivot: np.ndarray, deg: float) -> np.ndarray:
-    """(4, 4) ``dT`` followed by a turn of ``deg`` degrees about the unit ``axis`` (3,) through
-    ``pivot`` (3,), the moved object's centre."""
-    a = np.asarray(axis, np.float64) / np.linalg.norm(axis)
-    th = np.radians(deg)
-    Kx = np.array([[0, -a[2], a[1]], [a[2], 0, -a[0]], [-a[1], a[0], 0]])
-    R = np.eye(3) + np.sin(th) * Kx + (1 - np.cos(th)) * Kx @ Kx
-    T = np.eye(4)
-    T[:3, :3] = R
-    T[:3, 3] = pivot - R @ pivot
-    return T @ dT
-
-
-def turn_scan(loss_fn, span_deg: float, step_deg: float) -> tuple[float, float]:
-    """Minimise ``loss_fn(deg) -> float`` over turns in [-span, span] at ``step_deg``, then at the
-    vertex of the parabola through the best step and its two neighbours (when they bracket a
-    minimum). Returns (best turn in degrees, its loss); turn 0 wins ties, so a flat or rising
-    landscape leaves the pose as it was.
-
-    Why a scan: an object standing on a support turns about its normal where only its texture
-    fixes the pose (a can about its axis); the photometric loss there changes by under 0.1 % over
-    a degree, and Adam's steps of ~lr per epoch move it ~0.2 deg in the whole descent."""
-    assert span_deg > 0 and step_deg > 0
-    n = int(np.floor(span_deg / step_deg + 1e-9))
-    offs = step_deg * np.arange(-n, n + 1)
-    vals = np.array([loss_fn(float(o)) for o in offs])
-    i = int(np.argmin(vals))
-    best = (float(offs[i]), float(vals[i]))
-    if vals[n] <= best[1]:
-        best = (0.0, float(vals[n]))
-    if 0 < i < len(offs) - 1:
-        y0, y1, y2 = vals[i - 1], vals[i], vals[i + 1]
-        curv = y0 - 2 * y1 + y2
-        if curv > 0:
-            x = float(offs[i] + 0.5 * step_deg * (y0 - y2) / curv)
-            v = loss_fn(x)
-            if v < best[1]:
-                best = (x, float(v))
-    return best
 
 
 class Adam:
@@ -202,6 +170,8 @@ def refine_poses(
         progress: optional wrapper ``progress(iterable, total=..., desc=...)`` (e.g. ``ctx.progress``).
         up: (3,) the support's normal, the axis of `RefineParams.turn_scan_deg` (None: no scan).
     """
+    if params.turn_scan_loss not in ("photometric", "texture"):
+        raise ValueError(f"turn_scan_loss: expected 'photometric' or 'texture', got {params.turn_scan_loss!r}")
     N = len(g)
     K_obj = len(object_masks)
     dT0 = torch.as_tensor(np.asarray(dTs, np.float64).reshape(K_obj, 4, 4))
@@ -300,7 +270,12 @@ def refine_poses(
         final = best[0] if train and params.batch else float(view_loss(dT, w2c, list(range(C))))
         turns = None
         if params.turn_scan_deg > 0 and up is not None and K_obj and params.refine_objects:
-            dT, final, turns = _scan_turns(g, masks_t, dT, w2c, view_loss, C, up, params, final)
+            if params.turn_scan_loss == "texture":
+                dT, turns = _scan_texture_turns(g, masks_t, dT, w2c, Ks_t, imgs, lm, up, params)
+                if turns.any():
+                    final = float(view_loss(dT, w2c, list(range(C))))
+            else:
+                dT, final, turns = _scan_turns(g, masks_t, dT, w2c, view_loss, C, up, params, final)
     return RefineResult(dT.numpy().copy(), w2c.numpy().copy(), np.asarray(curve), int(best[1]), final, turns)
 
 
@@ -326,6 +301,42 @@ def _scan_turns(g, masks_t, dT, w2c, view_loss, C, up, params, final):
             dT[k] = torch.from_numpy(turn_about(base, up, pivot, deg))
             turns[k], final = deg, val
     return dT, final, turns
+
+
+def _scan_texture_turns(g, masks_t, dT, w2c, Ks, imgs, lm, up, params):
+    """`turn_scan` of each moved object in turn on `texture_loss` (the others at their current
+    pose), each over its own pixels at its pose before the scan, each window rendering only the
+    Gaussians that reach it (`window_gaussians`) and the object's."""
+    dT = dT.clone()
+    turns = np.zeros(len(masks_t))
+    for k, m in enumerate(masks_t):
+        if not m.any():
+            continue
+        with torch.no_grad():
+            start = move_gaussians(g, masks_t, dT.float())
+            _, alpha, _ = render(start.subset(m), w2c.float(), Ks, imgs.shape[2], imgs.shape[1],
+                                 sh_degree=params.sh_degree, backend=params.backend)
+        windows = texture_windows(alpha[..., 0], lm, imgs, params.turn_scan_grow_px, params.turn_scan_sigma_px)
+        if not windows:
+            continue
+        subs = []
+        for w in windows:
+            idx = window_gaussians(start, w, w2c[w.view], Ks[w.view])
+            idx = torch.unique(torch.cat([idx, torch.nonzero(m, as_tuple=True)[0]]))
+            subs.append((start.subset(idx), m[idx]))
+        c = g.means[m].double().mean(0)
+        pivot = (dT[k, :3, :3] @ c + dT[k, :3, 3]).numpy()
+
+        def loss_of(deg, subs=subs, pivot=pivot):
+            turn = torch.from_numpy(turn_about(np.eye(4), up, pivot, deg)).float()[None]
+            return texture_loss([move_gaussians(sub, [own], turn) for sub, own in subs], windows, w2c, Ks,
+                                params.turn_scan_sigma_px, params.sh_degree, params.backend)
+
+        deg, _ = turn_scan(loss_of, params.turn_scan_deg, params.turn_scan_step_deg)
+        if deg != 0.0:
+            dT[k] = torch.from_numpy(turn_about(dT[k].numpy(), up, pivot, deg))
+            turns[k] = deg
+    return dT, turns
 
 
 def refine_cameras(
