@@ -98,6 +98,9 @@ class Change2dStageParams:
     """Point prompts: smallest kept mask, as a fraction of H W."""
     point_refinements: int = 2
     """Point prompts: background points added where a candidate merged unchanged pixels."""
+    point_refine_spilled: bool = True
+    """Point prompts: also correct a confident candidate that spilled outside the change, and on a
+    repeated correction try the next candidate's (`gscd.change.change2d.Change2dParams`)."""
     min_pre_seen: float | None = 0.9
     """Drop a mask unless at least this fraction of its pixels, placed on the pre-change model's
     surface (rendered depth), lies in the view of some pre-change capture: a place the pre-change

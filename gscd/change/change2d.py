@@ -144,6 +144,13 @@ class Change2dParams:
     point_refinements: int = 2
     """Times a point-prompted mask that merged pixels of unchanged colour is asked again with a
     background point added on them (SAM's interactive correction)."""
+    point_refine_spilled: bool = False
+    """Also correct a candidate that spilled outside the change mask (not only one that passed it
+    and failed the colour test), and when a correction would repeat a point, take the next
+    failing candidate's. Why: a point on a moved object whose neighbour stayed returns the object
+    as a low-scoring part and the object with its neighbour as the confident whole (held-out
+    multi_move seed 8, view 3: 0.59-0.72 for the object, 0.99 for both), the whole spills out of
+    the change, and without a correction the object had no mask in that view."""
 
 
 @dataclass

@@ -321,32 +321,38 @@ def interior_point(mask: np.ndarray) -> tuple[int, int] | None:
 
 
 def _pick_candidate(masks, scores, change, changed, seen, p):
-    """(index of the best-scoring candidate that passes every test or None, index of the
-    best-scoring one that fails only because part of it kept its colour or None).
+    """(index of the best-scoring candidate that passes every test or None, indices of the
+    candidates a background point may correct, best-scoring first).
 
     Tests: score > p.point_score_threshold, area >= p.point_min_area_frac H W, at least
     p.point_inside_change of it inside ``change``, at least p.min_changed_fraction of it
     ``changed`` (the colour test of `prompt_boxes`), and at most p.max_duplicate_overlap of it
-    inside a mask found before (``seen``)."""
+    inside a mask found before (``seen``). Correctable: failing only because part of it kept its
+    colour, or with ``p.point_refine_spilled`` also because it spilled outside ``change``."""
     H, W = change.shape
-    partly = None
+    partly = []
     for m in np.argsort(-scores, kind="stable"):
         mk, a = masks[m], int(masks[m].sum())
         if scores[m] <= p.point_score_threshold or a < p.point_min_area_frac * H * W:
             continue
-        if (mk & change).sum() < p.point_inside_change * a or (mk & seen).sum() > p.max_duplicate_overlap * a:
+        if (mk & seen).sum() > p.max_duplicate_overlap * a:
+            continue
+        if (mk & change).sum() < p.point_inside_change * a:
+            if p.point_refine_spilled:
+                partly.append(int(m))
             continue
         if p.min_color_change is None or (mk & changed).sum() >= p.min_changed_fraction * a:
             return int(m), partly
-        if partly is None:
-            partly = int(m)
+        partly.append(int(m))
     return None, partly
 
 
 def _segment_one(segmenter, image, emb, seed, change, changed, seen, p, width):
     """Mask of the object at ``seed`` (x, y), or None: a foreground point, and while the best
     candidate covers pixels that kept their colour (an unchanged neighbour merged in), a
-    background point at the most interior of those, up to p.point_refinements times."""
+    background point at the most interior of those, up to p.point_refinements times. With
+    ``p.point_refine_spilled`` a correction that would repeat a point falls to the next
+    correctable candidate (else the search stops there)."""
     pts, labels = [seed], [1.0]
     for _ in range(1 + p.point_refinements):
         masks, scores = segmenter.segment_points(image, np.asarray(pts, np.float32)[None],
@@ -354,14 +360,17 @@ def _segment_one(segmenter, image, emb, seed, change, changed, seen, p, width):
         ok, partly = _pick_candidate(masks[0], scores[0], change, changed, seen, p)
         if ok is not None:
             return masks[0, ok], float(scores[0, ok])
-        if partly is None:
+        new = None
+        for m in partly if p.point_refine_spilled else partly[:1]:
+            kept = cv2.morphologyEx((masks[0, m] & ~changed).astype(np.uint8), cv2.MORPH_OPEN,
+                                    np.ones((width, width), np.uint8)) > 0
+            yx = interior_point(kept)
+            if yx is not None and (yx[1] + 0.5, yx[0] + 0.5) not in pts:  # else: the same correction again
+                new = (yx[1] + 0.5, yx[0] + 0.5)
+                break
+        if new is None:
             return None
-        kept = cv2.morphologyEx((masks[0, partly] & ~changed).astype(np.uint8), cv2.MORPH_OPEN,
-                                np.ones((width, width), np.uint8)) > 0
-        yx = interior_point(kept)
-        if yx is None or (yx[1] + 0.5, yx[0] + 0.5) in pts:  # the same correction again: no progress
-            return None
-        pts.append((yx[1] + 0.5, yx[0] + 0.5)), labels.append(0.0)
+        pts.append(new), labels.append(0.0)
     return None
 
 

@@ -205,3 +205,24 @@ def test_surround_test_matches_exposures_first(monkeypatch):
     mask = r.move_in_masks[0]
     none, every = np.zeros((H, W), bool), np.ones((H, W), bool)
     assert surround_change(c2.blur(capture), c2.blur(render), mask, none, every, 4, 12) > 20  # raw: dropped
+
+
+def test_point_prompts_correct_a_candidate_that_spilled_outside_the_change(monkeypatch):
+    render = np.full((H, W, 3), GRAY, np.uint8)
+    render[40:70, 40:70] = (40, 40, 220)      # a blue object that stays
+    capture = render.copy()
+    capture[40:70, 70:100] = (220, 40, 40)    # a red one arrives, touching it
+    blob = np.zeros((H, W), bool)
+    blob[37:73, 67:103] = True                # the coarse change covers the red one only
+    monkeypatch.setattr(c2, "otsu_change_mask", lambda sim, valid, ceiling: (blob & valid, 0.5))
+    seg = _TouchingSegmenter()
+    red = np.zeros((H, W), bool)
+    red[40:70, 70:100] = True
+    # The point's confident candidate is blue + red: half of it outside the change, so it is
+    # neither kept nor corrected, and the red object has no mask.
+    r = c2.detect_changes(render, capture, seg, None, c2.Change2dParams(prealign=False))
+    assert len(r.move_in_masks) == 0 and len(r.points) >= 1
+    # Corrected with a background point on the part that kept its colour (blue): red alone.
+    r = c2.detect_changes(render, capture, seg, None, c2.Change2dParams(prealign=False, point_refine_spilled=True))
+    assert len(r.move_in_masks) == 1 and (r.move_in_masks[0] == red).all()
+    assert len(r.move_out_masks) == 0
