@@ -99,3 +99,15 @@ def test_texture_scan_finds_a_turn_under_shading_the_photometric_scan_misreads()
         refine_poses(g, [mask], np.eye(4)[None], w2cs, Ks, images, None,
                      RefineParams(**base, turn_scan_loss="ssim"), up=up)
 
+
+
+@pytest.mark.parametrize("bad, match", [({"turn_scan_loss": "ssim"}, "turn_scan_loss"),
+                                        ({"turn_scan_sigma_px": 0.0}, "turn_scan_sigma_px"),
+                                        ({"turn_scan_grow_px": -1}, "turn_scan_grow_px")])
+def test_refine_stage_names_a_bad_turn_scan_param(bad, match):
+    from gscd.engine import InputError
+    from stages.refine import RefineStageParams, refine
+
+    # The params are checked before any input is read.
+    with pytest.raises(InputError, match=match):
+        refine(None, RefineStageParams(**bad), *([None] * 8))
