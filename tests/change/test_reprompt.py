@@ -138,13 +138,13 @@ class _TouchingSegmenter(_ColourSegmenter):
         return masks, np.tile(np.array([0.85, 0.97, 0.5], np.float32), (len(pts), 1))
 
 
-def _arrival_beside_unchanged(monkeypatch):
+def _arrival_beside_unchanged(monkeypatch, blob_x0=37):
     render = np.full((H, W, 3), GRAY, np.uint8)
     render[40:70, 40:70] = (40, 40, 220)      # a blue object that stays
     capture = render.copy()
     capture[40:70, 70:100] = (220, 40, 40)    # a red one arrives, touching it
     blob = np.zeros((H, W), bool)
-    blob[37:73, 37:103] = True                # the coarse change spans both
+    blob[37:73, blob_x0:103] = True           # the coarse change (from x 37: it spans both)
     monkeypatch.setattr(c2, "otsu_change_mask", lambda sim, valid, ceiling: (blob & valid, 0.5))
     return render, capture
 
@@ -208,13 +208,7 @@ def test_surround_test_matches_exposures_first(monkeypatch):
 
 
 def test_point_prompts_correct_a_candidate_that_spilled_outside_the_change(monkeypatch):
-    render = np.full((H, W, 3), GRAY, np.uint8)
-    render[40:70, 40:70] = (40, 40, 220)      # a blue object that stays
-    capture = render.copy()
-    capture[40:70, 70:100] = (220, 40, 40)    # a red one arrives, touching it
-    blob = np.zeros((H, W), bool)
-    blob[37:73, 67:103] = True                # the coarse change covers the red one only
-    monkeypatch.setattr(c2, "otsu_change_mask", lambda sim, valid, ceiling: (blob & valid, 0.5))
+    render, capture = _arrival_beside_unchanged(monkeypatch, blob_x0=67)  # the change: the red one only
     seg = _TouchingSegmenter()
     red = np.zeros((H, W), bool)
     red[40:70, 70:100] = True
