@@ -274,3 +274,13 @@ class CameraSet:
             split=list(d["split"]),
             distortion=dist,
         )
+
+
+def crop_intrinsics(K, x0, y0):
+    """A copy of the (..., 3, 3) intrinsics ``K`` (numpy or torch) for the crop whose top-left
+    pixel is (x0, y0): the principal point moves by (-x0, -y0); rendering the crop with it gives
+    the full image's pixels there."""
+    K = K.clone() if hasattr(K, "clone") else np.array(K, copy=True)
+    K[..., 0, 2] -= x0
+    K[..., 1, 2] -= y0
+    return K

@@ -8,6 +8,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from gscd.cameras import crop_intrinsics
+
 
 class PairScene:
     """Renders for the appearance test, cached per object: the object's Gaussians alone and the
@@ -70,10 +72,8 @@ class PairScene:
         h = max(b[1] - b[0] for b in boxes)
         w = max(b[3] - b[2] for b in boxes)
         corners = [(min(b[0], self.H - h), min(b[2], self.W - w)) for b in boxes]
-        Ks = self.cams.K[[self.det[v] for v in views]].astype(np.float64).copy()
-        for K, (y0, x0) in zip(Ks, corners):
-            K[0, 2] -= x0
-            K[1, 2] -= y0
+        Ks = np.stack([crop_intrinsics(self.cams.K[self.det[v]].astype(np.float64), x0, y0)
+                       for v, (y0, x0) in zip(views, corners)])
 
         def window(a):
             return np.stack([x[y0:y0 + h, x0:x0 + w] for x, (y0, x0) in zip(a, corners)])

@@ -199,10 +199,7 @@ def refine_poses(
 
     g = g.detach()
     # Object centroids at their initial moved place: the pivot of each object's rotation update.
-    pivots = []
-    for m, T in zip(masks_t, dT0):
-        c = g.means[m].double().mean(0) if m.any() else torch.zeros(3, dtype=torch.float64)
-        pivots.append(T[:3, :3] @ c + T[:3, 3])
+    pivots = [_moved_centre(g, m, T) for m, T in zip(masks_t, dT0)]
     pivots = torch.stack(pivots) if pivots else torch.zeros(0, 3, dtype=torch.float64)
 
     xi_obj = torch.zeros(K_obj, 6, dtype=torch.float64, requires_grad=True)
@@ -279,6 +276,13 @@ def refine_poses(
     return RefineResult(dT.numpy().copy(), w2c.numpy().copy(), np.asarray(curve), int(best[1]), final, turns)
 
 
+def _moved_centre(g: Gaussians, mask: torch.Tensor, T: torch.Tensor) -> torch.Tensor:
+    """(3,) float64 centroid of the Gaussians ``mask`` (N,) bool selects, moved by ``T`` (4, 4):
+    the pivot an object turns about (the origin moved by T when the mask is empty)."""
+    c = g.means[mask].double().mean(0) if mask.any() else torch.zeros(3, dtype=torch.float64)
+    return T[:3, :3] @ c + T[:3, 3]
+
+
 def _scan_turns(g, masks_t, dT, w2c, view_loss, C, up, params, final):
     """`turn_scan` of each moved object in turn (the others at their current pose)."""
     dT = dT.clone()
@@ -287,8 +291,7 @@ def _scan_turns(g, masks_t, dT, w2c, view_loss, C, up, params, final):
     for k, m in enumerate(masks_t):
         if not m.any():
             continue
-        c = g.means[m].double().mean(0)
-        pivot = (dT[k, :3, :3] @ c + dT[k, :3, 3]).numpy()
+        pivot = _moved_centre(g, m, dT[k]).numpy()
         base = dT[k].numpy().copy()
 
         def loss_of(deg, k=k, base=base, pivot=pivot):
@@ -324,8 +327,7 @@ def _scan_texture_turns(g, masks_t, dT, w2c, Ks, imgs, lm, up, params):
             idx = window_gaussians(start, w, w2c[w.view], Ks[w.view])
             idx = torch.unique(torch.cat([idx, torch.nonzero(m, as_tuple=True)[0]]))
             subs.append((start.subset(idx), m[idx]))
-        c = g.means[m].double().mean(0)
-        pivot = (dT[k, :3, :3] @ c + dT[k, :3, 3]).numpy()
+        pivot = _moved_centre(g, m, dT[k]).numpy()
 
         def loss_of(deg, subs=subs, pivot=pivot):
             turn = torch.from_numpy(turn_about(np.eye(4), up, pivot, deg)).float()[None]

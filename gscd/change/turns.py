@@ -23,6 +23,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
+from gscd.cameras import crop_intrinsics
 from gscd.splat.model import Gaussians, render
 
 
@@ -134,9 +135,7 @@ def window_gaussians(g: Gaussians, window: TextureWindow, w2c: torch.Tensor, K: 
     the model. w2c (4, 4), K (3, 3): the window's view."""
     from gscd.splat.projection import project_gaussians
 
-    Kc = K.clone().float()
-    Kc[0, 2] -= window.x0 - margin_px
-    Kc[1, 2] -= window.y0 - margin_px
+    Kc = crop_intrinsics(K.float(), window.x0 - margin_px, window.y0 - margin_px)
     proj = project_gaussians(g.means, g.unit_quats(), g.scales(), g.opacities(), w2c[None].float(), Kc[None],
                              window.x1 - window.x0 + 2 * margin_px, window.y1 - window.y0 + 2 * margin_px)
     return torch.nonzero((proj.radii[0] > 0).any(-1), as_tuple=True)[0]
@@ -154,9 +153,7 @@ def texture_loss(models: list[Gaussians], windows: list[TextureWindow], w2cs: to
     assert len(models) == len(windows), (len(models), len(windows))
     total, n = 0.0, 0
     for g, w in zip(models, windows):
-        K = Ks[w.view].clone()
-        K[0, 2] -= w.x0  # a crop shifts the principal point
-        K[1, 2] -= w.y0
+        K = crop_intrinsics(Ks[w.view], w.x0, w.y0)
         out, _, _ = render(g, w2cs[w.view][None].float(), K[None].float(), w.x1 - w.x0, w.y1 - w.y0,
                            sh_degree=sh_degree, backend=backend)
         d = (high_pass(out[0, ..., :3].clamp(0, 1), sigma_px) - w.target).abs()[w.region]
