@@ -22,6 +22,9 @@ removed (``demote_unsupported``), unless its group with one view left out fits i
 (``leave_one_view_out``). Inserted objects segment3d gave no 3D mask that pair with
 nothing leave the table (``drop_maskless_inserted``), and so do removed objects whose old place
 still shows them at the detection views (``removed_min_changed``, `gscd.change.old_place`).
+Last, each moved object's turn about the support's normal is scanned on refine's texture loss
+(``turn_scan_deg``, `stages.refine.texture_turns`): the appearance ratio leaves a can's turn
+about its own axis a degree or two off.
 Classify's candidate rows (templates seen in too few views, `associate.candidates`) are tried on
 the inserted objects' groups as removed objects are; one that pairs becomes a moved object, the
 others leave the table (they are not objects, and with ``enabled = false`` none is kept).
@@ -169,6 +172,16 @@ class PairStageParams:
     """Turns about the support-plane normal tried from scratch."""
     max_points: int = 4000
     """Surface nodes of a grid projected per silhouette."""
+    turn_scan_deg: float = 3.0
+    """Last, try turns of each moved object about the support's normal within +- this many
+    degrees on refine's texture loss (`stages.refine.texture_turns`, at the localised detection
+    cameras) and keep the lowest (0: off). Why: the appearance ratio fixes a can's turn about its
+    own axis only to a degree or two (mix seed 11's can 2.33 deg, seed 10's 1.90), and the scan
+    is what refine runs after its descent (session 27). Over the 29 synthetic scenes with moved
+    objects (session 28), the worst object per scene before refine: largest 2.33 -> 1.59 deg (mix
+    seed 11 2.33 -> 1.34, seed 10 1.90 -> 0.43, seed 14 1.79 -> 0.86; mix seed 2's small can 0.84
+    -> 1.59, the demo's box 0.06 -> 0.30); after refine, summed 13.5 -> 12.1 deg, largest 1.48 ->
+    1.20 (mix seed 11), the demo 0.22 -> 0.55; F1 within 0.001."""
     backend: str = "auto"
     """Renderer backend (gscd.splat.render.rasterize)."""
 
@@ -253,6 +266,8 @@ def pair(ctx: Ctx, params: PairStageParams, objects, grids, gaussians, move_in_g
         raise InputError(f"pair.given_up_covered: {params.given_up_covered}; expected in (0, 1] or None")
     if params.max_flat_ratio is not None and not params.max_flat_ratio > 0:
         raise InputError(f"pair.max_flat_ratio: {params.max_flat_ratio}; expected > 0 or None")
+    if params.turn_scan_deg < 0:
+        raise InputError(f"pair.turn_scan_deg: expected >= 0, got {params.turn_scan_deg}")
     if params.yaw_steps < 1 or params.max_points < 8:
         raise InputError(f"pair: yaw_steps {params.yaw_steps} must be >= 1 and max_points {params.max_points} >= 8")
     try:
@@ -446,6 +461,10 @@ def pair(ctx: Ctx, params: PairStageParams, objects, grids, gaussians, move_in_g
                         f"(below {params.removed_min_changed}): still there, left out")
     still = [ids[k] for k in places if k in drop]
     keep = [k for k in range(len(out)) if k not in drop]
+    turns = {}
+    if params.enabled and params.turn_scan_deg > 0:
+        turns = _scan_turns(out, keep, ids, model, gaussians, gr, post_cameras, post_images, pre_cameras, points,
+                            params, ctx)
     table = objects_table([out[k] for k in keep] + extra)
     new_ids = list(range(max(ids, default=-1) + 1, max(ids, default=-1) + 1 + len(extra)))
     table = table.set_column(0, "id", pa.array([ids[k] for k in keep] + new_ids, pa.int64()))
@@ -478,7 +497,31 @@ def pair(ctx: Ctx, params: PairStageParams, objects, grids, gaussians, move_in_g
                       "poses_replaced": int(sum(c.replaced for c in checks)), "demoted": len(demoted),
                       "groups_given_up": len(extra), "unsupported_moved": lost, "kept_by_views_left_out": kept_by_views,
                       "inserted_without_mask": maskless, "candidates_left_out": unpaired,
-                      "removed_still_there": still}}
+                      "removed_still_there": still, "turn_scan_deg": {str(i): t for i, t in turns.items()}}}
+
+
+def _scan_turns(out, keep, ids, model, gaussians, grids, post_cameras, post_images, pre_cameras, points,
+                params: PairStageParams, ctx) -> dict:
+    """`PairStageParams.turn_scan_deg`: the moved rows ``keep`` selects of ``out`` get their
+    scanned pose changes (in place); returns {id: turn in degrees}."""
+    from dataclasses import replace
+
+    from gscd.cameras import CameraSet
+    from stages.refine import RefineStageParams, texture_turns
+
+    rows = [k for k in keep if out[k].cls == "moved"]
+    if not rows:
+        return {}
+    cams = CameraSet.from_table(post_cameras)
+    det = [k for k, s in enumerate(cams.split) if s == "det"]
+    images = np.stack([np.asarray(post_images[k]) for k in det])
+    dTs, turns = texture_turns(model, {ids[k]: out[k].cls for k in keep}, {ids[k]: out[k].dT for k in rows},
+                               gaussians, grids, cams.subset(det), images, support_up(pre_cameras, points),
+                               RefineStageParams(backend=params.backend), params.turn_scan_deg)
+    for k in rows:
+        out[k] = replace(out[k], dT=dTs[ids[k]])
+    ctx.log(f"turn scan about the support normal: {({i: round(t, 3) for i, t in turns.items()})} deg")
+    return turns
 
 
 def _old_places(rows, ids, grids: dict, post_cameras, post_images, render_rgb, render_depth, change_stats,

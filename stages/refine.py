@@ -180,6 +180,39 @@ def moved_footprints(g, masks: list, dTs: np.ndarray, cams, erosion_px: int,
     return out
 
 
+def texture_turns(model, objects_cls: dict, dTs: dict, gaussians, grids: dict, cams, images: np.ndarray,
+                  up: np.ndarray, params: RefineStageParams, deg: float) -> tuple[dict, dict]:
+    """Texture turn scans (`gscd.change.refine.scan_texture_turns`) of the moved objects at pose
+    changes ``dTs`` ({id: (4, 4)}), within +- ``deg``, at fixed cameras ``cams`` (a
+    `gscd.cameras.CameraSet`) against ``images`` (C, H, W, 3) uint8, over the pixels refine's
+    loss counts there (`ignore_masks`, with `moved_footprints` when ``keep_moved_footprints``).
+    ``params`` gives the scan's step, blur, region growth and the renderer. Returns ({id: (4, 4)
+    pose change after the scan}, {id: turn in degrees})."""
+    import torch
+
+    from gscd.change.refine import RefineParams, scan_texture_turns
+
+    g, _, masks = moved_model(model, objects_cls, {}, gaussians)
+    ids = [i for i in dTs if objects_cls.get(i) == "moved" and i in masks and masks[i].any()]
+    if not ids:
+        return dict(dTs), {}
+    start = np.stack([dTs[i] for i in ids])
+    shown = None
+    if params.keep_moved_footprints:
+        shown = moved_footprints(g, [masks[i] for i in ids], start, cams, params.ignore_dilation_px, params.backend)
+    keep_px = ~ignore_masks(grids, objects_cls, cams, params.ignore_dilation_px, shown)
+    scan = RefineParams(backend=params.backend, turn_scan_deg=deg, turn_scan_step_deg=params.turn_scan_step_deg,
+                        turn_scan_loss="texture", turn_scan_sigma_px=params.turn_scan_sigma_px,
+                        turn_scan_grow_px=params.turn_scan_grow_px)
+    out, turns = scan_texture_turns(
+        g, [torch.from_numpy(masks[i]) for i in ids], torch.as_tensor(start, dtype=torch.float64),
+        torch.as_tensor(cams.w2c, dtype=torch.float32), torch.as_tensor(cams.K, dtype=torch.float32),
+        torch.from_numpy(np.asarray(images)).float() / 255.0, torch.from_numpy(keep_px), up, scan)
+    result = dict(dTs)
+    result.update({i: out[j].numpy().copy() for j, i in enumerate(ids)})
+    return result, {i: float(t) for i, t in zip(ids, turns)}
+
+
 @stage(
     name="refine",
     version="5",

@@ -268,7 +268,7 @@ def refine_poses(
         turns = None
         if params.turn_scan_deg > 0 and up is not None and K_obj and params.refine_objects:
             if params.turn_scan_loss == "texture":
-                dT, turns = _scan_texture_turns(g, masks_t, dT, w2c, Ks_t, imgs, lm, up, params)
+                dT, turns = scan_texture_turns(g, masks_t, dT, w2c, Ks_t, imgs, lm, up, params)
                 if turns.any():
                     final = float(view_loss(dT, w2c, list(range(C))))
             else:
@@ -306,10 +306,22 @@ def _scan_turns(g, masks_t, dT, w2c, view_loss, C, up, params, final):
     return dT, final, turns
 
 
-def _scan_texture_turns(g, masks_t, dT, w2c, Ks, imgs, lm, up, params):
+def scan_texture_turns(g: Gaussians, masks_t: Sequence[torch.Tensor], dT: torch.Tensor, w2c: torch.Tensor,
+                       Ks: torch.Tensor, imgs: torch.Tensor, lm: torch.Tensor | None, up: np.ndarray,
+                       params: RefineParams) -> tuple[torch.Tensor, np.ndarray]:
     """`turn_scan` of each moved object in turn on `texture_loss` (the others at their current
     pose), each over its own pixels at its pose before the scan, each window rendering only the
-    Gaussians that reach it (`window_gaussians`) and the object's."""
+    Gaussians that reach it (`window_gaussians`) and the object's. Cameras stay fixed.
+
+    Args: g: the model, objects not yet moved; masks_t: per object an (N,) bool selection of
+        ``g``; dT: (K, 4, 4) float64 their pose changes; w2c (C, 4, 4), Ks (C, 3, 3) float32 the
+        views; imgs: (C, H, W, 3) float captures in [0, 1]; lm: (C, H, W) bool pixels that may
+        count (None: all); up: (3,) the turn axis; params: ``turn_scan_deg`` / ``_step_deg`` /
+        ``_sigma_px`` / ``_grow_px``, ``sh_degree``, ``backend``.
+    Returns: ((K, 4, 4) float64 pose changes, (K,) turns applied in degrees).
+    """
+    assert dT.shape == (len(masks_t), 4, 4), (tuple(dT.shape), len(masks_t))
+    assert imgs.shape[0] == len(w2c) == len(Ks), (tuple(imgs.shape), len(w2c), len(Ks))
     dT = dT.clone()
     turns = np.zeros(len(masks_t))
     for k, m in enumerate(masks_t):

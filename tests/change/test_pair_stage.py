@@ -231,7 +231,7 @@ def test_pair_stage_replaces_a_wrong_pnp_pose_only(pnp_is_wrong):
         off[:3, 3] = [0.05, 0.0, 0.0]
     dT_pnp = dT_true @ off
     inputs["objects"] = objects_table([ChangedObject("moved", dT_pnp, 12, [0, 1, 2], 0, 0, 1)])
-    out = pair(_Ctx(), PairStageParams(), **inputs)
+    out = pair(_Ctx(), PairStageParams(turn_scan_deg=0.0), **inputs)  # the check alone
     checks = out["pose_checks"].to_pydict()
     assert checks["id"] == [0] and checks["replaced"] == [pnp_is_wrong]
     dT = np.asarray(out["objects"].to_pydict()["dT"][0]).reshape(4, 4)
@@ -240,6 +240,26 @@ def test_pair_stage_replaces_a_wrong_pnp_pose_only(pnp_is_wrong):
         return
     e = _error(dT, dT_true)
     assert e.rotation_deg < 4.0 and e.center_displacement < 0.02, e
+
+
+def test_pair_stage_scans_a_moved_objects_turn_about_the_support_normal():
+    """A pose change 2 deg off about the support's normal (the floor's z), where the appearance
+    ratio does not tell the turns apart: the texture scan brings it back; with the scan off it stays."""
+    from gscd.change.turns import turn_about
+    from stages.pair import PairStageParams, pair
+
+    inputs, dT_true = _inputs()
+    centre = dT_true[:3, :3] @ ((LO + HI) / 2) + dT_true[:3, 3]
+    dT_start = turn_about(dT_true, np.array([0.0, 0.0, 1.0]), centre, 2.0)
+    inputs["objects"] = objects_table([ChangedObject("moved", dT_start, 12, [0, 1, 2], 0, 0, 1)])
+    errors = {}
+    for deg in (3.0, 0.0):
+        out = pair(_Ctx(), PairStageParams(turn_scan_deg=deg), **inputs)
+        assert out["pose_checks"].to_pydict()["replaced"] == [False]
+        errors[deg] = _error(out["objects"].to_pydict()["dT"][0], dT_true).rotation_deg
+        turns = out["stats"]["turn_scan_deg"]
+        assert list(turns) == ([] if deg == 0 else ["0"]), turns
+    assert errors[3.0] < 0.5 and errors[0.0] == pytest.approx(2.0, abs=1e-6), errors
 
 
 def test_pair_stage_with_a_single_detection_view():
@@ -262,6 +282,7 @@ def test_pair_stage_with_a_single_detection_view():
                                         ({"max_flat_ratio": 0.0}, "max_flat_ratio"),
                                         ({"given_up_covered": 1.5}, "given_up_covered"),
                                         ({"yaw_steps": 0}, "yaw_steps"),
+                                        ({"turn_scan_deg": -1.0}, "turn_scan_deg"),
                                         ({"removed_min_changed": 0.0}, "removed_min_changed"),
                                         ({"removed_min_visible": 2.0}, "removed_min_visible")])
 def test_pair_stage_names_a_bad_param(bad, match):
