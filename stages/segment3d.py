@@ -49,6 +49,14 @@ class Segment3dStageParams:
     """Voxel nodes per axis (authors: 300 on a GPU; 96 keeps node spacing ~1 px at 320x240)."""
     vote_threshold: float = 0.95
     """A node is occupied when inside the mask in at least this fraction of the views seeing it."""
+    template_base_height: float | None = 0.15
+    """Moved and removed objects: leave out of the template the points on the support beside
+    the object (`gscd.change.support.beside_the_base`: within this fraction of the cloud's height
+    above its base, with none of the cloud above them, and only where they widen its plan by 10 %
+    or more) before the box prompts and the grid's box. None: the whole cloud (authors). Why: a move-out mask that merged a flat pattern printed on
+    the table next to the object put the pattern's points in its template (held-out multi_move
+    seed 10's box_2: 491 of 7,934 points, all beyond the box), the prompts merged the pattern in
+    the pre views again and the 3D mask held a volume over it, which then moved with the box."""
     min_views: int = 1
     """A node must be seen by at least this many fused views to be occupied."""
     vote_hidden_margin: float | None = 0.05
@@ -314,7 +322,7 @@ def pre_view_depths(pre_depth, n_cameras: int, hw, posed) -> RowsAsFloat32:
 
 @stage(
     name="segment3d",
-    version="16",
+    version="17",
     params=Segment3dStageParams,
     inputs={
         "objects": "classify.objects", "templates": "associate.templates",
@@ -409,6 +417,8 @@ def segment3d(ctx: Ctx, params: Segment3dStageParams, objects, templates, move_i
         raise InputError(f"segment3d.vote_hidden_margin: {params.vote_hidden_margin}; expected >= 0 or None")
     if not 0 <= params.vote_max_hidden <= 1:
         raise InputError(f"segment3d.vote_max_hidden: {params.vote_max_hidden}; expected in [0, 1]")
+    if params.template_base_height is not None and not 0 < params.template_base_height < 1:
+        raise InputError(f"segment3d.template_base_height: {params.template_base_height}; expected in (0, 1) or None")
     if not 0 < params.vote_threshold <= 1:
         raise InputError(f"segment3d.vote_threshold: {params.vote_threshold}; expected in (0, 1]")
     try:
@@ -429,13 +439,24 @@ def segment3d(ctx: Ctx, params: Segment3dStageParams, objects, templates, move_i
     old = [k for k, o in enumerate(objs) if o.cls in ("moved", "removed")]
     candidates = [k for k, o in enumerate(objs) if o.cls == "candidate"]
 
+    up = support_up(pre_cameras, points) if params.template_base_height is not None else None
+
     def clouds_of(rows):
+        from gscd.change.support import beside_the_base
+
         out = []
         for k in rows:
             key = f"t{objs[k].template}.cloud"
             if key not in templates:
                 raise InputError(f"associate.templates: no {key} for {objs[k].cls} object {ids[k]}")
-            out.append(np.asarray(templates[key], np.float64))
+            cloud = np.asarray(templates[key], np.float64)
+            if up is not None:
+                beside = beside_the_base(cloud, up, params.template_base_height)
+                if beside.any():
+                    ctx.log(f"object {ids[k]}: {int(beside.sum())} of its template's {len(cloud)} points lie on the "
+                            "support beside it: left out")
+                    cloud = cloud[~beside]
+            out.append(cloud)
         return out
 
     clouds = clouds_of(old)

@@ -50,3 +50,49 @@ def support_normal(points: np.ndarray, up_hint: np.ndarray, max_angle_deg: float
         if count > best_count:
             best_n, best_count = n, count
     return hint if best_n is None else best_n
+
+
+def beside_the_base(points: np.ndarray, up: np.ndarray, height_frac: float = 0.15, cell_frac: float = 0.05,
+                    min_count: int = 3, max_frac: float = 0.5, min_widening: float = 0.1) -> np.ndarray:
+    """(M,) bool: the points of an object's (M, 3) cloud that lie on its support beside it.
+
+    A move-out mask can merge a flat pattern printed on the support next to the object (a
+    segmenter returns "object and the decal at its foot" as one confident whole), and its depth
+    points then join the object's template: they widen the template's box, the pre-view box
+    prompts merge the pattern again, and the 3D mask holds it. Such points lie at the cloud's base
+    height and under none of the object: a point is flagged when it lies within ``height_frac``
+    of the cloud's height above its base (1st and 99th percentiles along ``up``), and in a plan
+    cell (side ``cell_frac`` of that height) whose 8-neighbourhood holds fewer than ``min_count``
+    points above that band. A box's or can's own foot lies under its walls and stays. When more
+    than ``max_frac`` of the cloud would go, nothing is flagged: that cloud is mostly support.
+    Nothing is flagged either when the flagged points widen the cloud's plan extent (along the
+    plan axes of `gscd.change.footprint.plan_basis`) by under ``min_widening`` of it: the points
+    matter only through the box they span, and a template's box prompts grow by 5 % anyway.
+    """
+    P = np.asarray(points, np.float64).reshape(-1, 3)
+    u = np.asarray(up, np.float64)
+    assert u.shape == (3,) and np.linalg.norm(u) > 0, u
+    assert height_frac > 0 and cell_frac > 0 and min_count >= 1, (height_frac, cell_frac, min_count)
+    out = np.zeros(len(P), bool)
+    if len(P) < 20:
+        return out
+    from scipy.ndimage import binary_dilation
+
+    from gscd.change.footprint import plan_basis
+
+    h = P @ (u / np.linalg.norm(u))
+    base, top = np.percentile(h, [1, 99])
+    if not top > base:
+        return out
+    low = h < base + height_frac * (top - base)
+    q = P @ plan_basis(u).T
+    ij = np.floor((q - q.min(0)) / (cell_frac * (top - base))).astype(np.int64)
+    counts = np.zeros(ij.max(0) + 1, np.int64)
+    np.add.at(counts, tuple(ij[~low].T), 1)
+    covered = binary_dilation(counts >= min_count, structure=np.ones((3, 3), bool))
+    out = low & ~covered[tuple(ij.T)]
+    if not out.any() or out.sum() > max_frac * len(P):
+        return np.zeros(len(P), bool)
+    kept = q[~out]
+    widening = ((q.max(0) - kept.max(0)) + (kept.min(0) - q.min(0))) / np.maximum(q.max(0) - q.min(0), 1e-12)
+    return out if widening.max() >= min_widening else np.zeros(len(P), bool)

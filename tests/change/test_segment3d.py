@@ -328,7 +328,8 @@ def test_inserted_phantom_covering_one_mask_only_gives_no_grid():
                                         ({"inserted_footprint_max_uncover": 0.0}, "inserted_footprint_max_uncover"),
                                         ({"inserted_footprint_restore": -1}, "inserted_footprint_restore"),
                                         ({"stereo_hull_margin": -1}, "stereo_hull_margin"),
-                                        ({"stereo_slanted_planes": 1}, "stereo_slanted_planes")])
+                                        ({"stereo_slanted_planes": 1}, "stereo_slanted_planes"),
+                                        ({"template_base_height": 1.0}, "template_base_height")])
 def test_segment3d_stage_names_a_bad_param(bad, match):
     # The params are checked before any input is read (the inputs here are placeholders).
     from gscd.engine import InputError
