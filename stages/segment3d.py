@@ -53,10 +53,13 @@ class Segment3dStageParams:
     """Moved and removed objects: leave out of the template the points on the support beside
     the object (`gscd.change.support.beside_the_base`: within this fraction of the cloud's height
     above its base, with none of the cloud above them, and only where they widen its plan by 10 %
-    or more) before the box prompts and the grid's box. None: the whole cloud (authors). Why: a move-out mask that merged a flat pattern printed on
-    the table next to the object put the pattern's points in its template (held-out multi_move
-    seed 10's box_2: 491 of 7,934 points, all beyond the box), the prompts merged the pattern in
-    the pre views again and the 3D mask held a volume over it, which then moved with the box."""
+    or more) before the box prompts and the grid's box. None: the whole cloud (authors). Why: a
+    move-out mask that merged a flat pattern printed on the table next to the object put the
+    pattern's points in its template (held-out multi_move seed 10's box_2: 478 of 7,934 points,
+    none on the box), the prompts merged the pattern in the pre views again and the 3D mask held
+    a volume over it, which then moved with the box (F1 0.944; 0.974 without those points). The
+    10 % rule: without it a few points went from 31 templates of 23 scenes, and swap seed 2's
+    look-alike boxes then swapped poses (0.975 -> 0.920)."""
     min_views: int = 1
     """A node must be seen by at least this many fused views to be occupied."""
     vote_hidden_margin: float | None = 0.05
