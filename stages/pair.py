@@ -280,6 +280,7 @@ def pair(ctx: Ctx, params: PairStageParams, objects, grids, gaussians, move_in_g
     inserted = [k for k, o in enumerate(objs) if o.cls == "inserted"]
     moved = [k for k, o in enumerate(objs) if o.cls == "moved" and f"o{ids[k]}" in gaussians and o.move_in_group >= 0]
     results, checks = [], []
+    up = None  # the support's normal, once needed
     gr = read_grids(grids, ids) if params.enabled else {}
     lib = pg.PairParams(params.min_silhouette_iou, params.max_appearance_ratio,
                         final_polish_below=params.final_polish_below,
@@ -463,8 +464,9 @@ def pair(ctx: Ctx, params: PairStageParams, objects, grids, gaussians, move_in_g
     keep = [k for k in range(len(out)) if k not in drop]
     turns = {}
     if params.enabled and params.turn_scan_deg > 0:
-        turns = _scan_turns(out, keep, ids, model, gaussians, gr, post_cameras, post_images, pre_cameras, points,
-                            params, ctx)
+        if up is None:
+            up = support_up(pre_cameras, points)
+        turns = _scan_turns(out, keep, ids, model, gaussians, gr, post_cameras, post_images, up, params, ctx)
     table = objects_table([out[k] for k in keep] + extra)
     new_ids = list(range(max(ids, default=-1) + 1, max(ids, default=-1) + 1 + len(extra)))
     table = table.set_column(0, "id", pa.array([ids[k] for k in keep] + new_ids, pa.int64()))
@@ -500,10 +502,10 @@ def pair(ctx: Ctx, params: PairStageParams, objects, grids, gaussians, move_in_g
                       "removed_still_there": still, "turn_scan_deg": {str(i): t for i, t in turns.items()}}}
 
 
-def _scan_turns(out, keep, ids, model, gaussians, grids, post_cameras, post_images, pre_cameras, points,
+def _scan_turns(out, keep, ids, model, gaussians, grids, post_cameras, post_images, up: np.ndarray,
                 params: PairStageParams, ctx) -> dict:
     """`PairStageParams.turn_scan_deg`: the moved rows ``keep`` selects of ``out`` get their
-    scanned pose changes (in place); returns {id: turn in degrees}."""
+    scanned pose changes (in place), turned about ``up`` (3,); returns {id: turn in degrees}."""
     from dataclasses import replace
 
     from gscd.cameras import CameraSet
@@ -516,7 +518,7 @@ def _scan_turns(out, keep, ids, model, gaussians, grids, post_cameras, post_imag
     det = [k for k, s in enumerate(cams.split) if s == "det"]
     images = np.stack([np.asarray(post_images[k]) for k in det])
     dTs, turns = texture_turns(model, {ids[k]: out[k].cls for k in keep}, {ids[k]: out[k].dT for k in rows},
-                               gaussians, grids, cams.subset(det), images, support_up(pre_cameras, points),
+                               gaussians, grids, cams.subset(det), images, up,
                                RefineStageParams(backend=params.backend), params.turn_scan_deg)
     for k in rows:
         out[k] = replace(out[k], dT=dTs[ids[k]])

@@ -180,6 +180,18 @@ def moved_footprints(g, masks: list, dTs: np.ndarray, cams, erosion_px: int,
     return out
 
 
+def loss_pixels(g, masks: dict, moved: list, dTs: dict, grids: dict, objects_cls: dict, cams,
+                params: RefineStageParams) -> np.ndarray:
+    """(C, H, W) bool pixels refine's loss counts at ``cams``: outside `ignore_masks`, with the
+    old-location pixels the ``moved`` objects (Gaussians ``masks`` {id: (N,) bool} of ``g``, at
+    pose changes ``dTs``) cover kept when ``params.keep_moved_footprints`` (`moved_footprints`)."""
+    shown = None
+    if params.keep_moved_footprints and moved:
+        shown = moved_footprints(g, [masks[i] for i in moved], np.stack([dTs[i] for i in moved]), cams,
+                                 params.ignore_dilation_px, params.backend)
+    return ~ignore_masks(grids, objects_cls, cams, params.ignore_dilation_px, shown)
+
+
 def texture_turns(model, objects_cls: dict, dTs: dict, gaussians, grids: dict, cams, images: np.ndarray,
                   up: np.ndarray, params: RefineStageParams, deg: float) -> tuple[dict, dict]:
     """Texture turn scans (`gscd.change.refine.scan_texture_turns`) of the moved objects at pose
@@ -197,10 +209,7 @@ def texture_turns(model, objects_cls: dict, dTs: dict, gaussians, grids: dict, c
     if not ids:
         return dict(dTs), {}
     start = np.stack([dTs[i] for i in ids])
-    shown = None
-    if params.keep_moved_footprints:
-        shown = moved_footprints(g, [masks[i] for i in ids], start, cams, params.ignore_dilation_px, params.backend)
-    keep_px = ~ignore_masks(grids, objects_cls, cams, params.ignore_dilation_px, shown)
+    keep_px = loss_pixels(g, masks, ids, dTs, grids, objects_cls, cams, params)
     scan = RefineParams(backend=params.backend, turn_scan_deg=deg, turn_scan_step_deg=params.turn_scan_step_deg,
                         turn_scan_loss="texture", turn_scan_sigma_px=params.turn_scan_sigma_px,
                         turn_scan_grow_px=params.turn_scan_grow_px)
@@ -276,11 +285,7 @@ def refine(ctx: Ctx, params: RefineStageParams, model, grids, gaussians, objects
     moved = [i for i in ids if cls[i] == "moved" and i in masks and masks[i].any()]
     dcams = cams.subset(det)
     images = np.stack([np.asarray(post_images[k]) for k in det])
-    shown = None
-    if params.keep_moved_footprints and moved:
-        shown = moved_footprints(g, [masks[i] for i in moved], np.stack([dT0[i] for i in moved]), dcams,
-                                 params.ignore_dilation_px, params.backend)
-    keep_px = ~ignore_masks(gr, cls, dcams, params.ignore_dilation_px, shown)
+    keep_px = loss_pixels(g, masks, moved, dT0, gr, cls, dcams, params)
     used = keep_px.reshape(len(det), -1).mean(1)
     ctx.log(f"detection views: fraction of pixels in the loss {np.round(used, 3).tolist()}")
     if (used < 0.05).any():
@@ -309,12 +314,8 @@ def refine(ctx: Ctx, params: RefineStageParams, model, grids, gaussians, objects
         images = np.stack([np.asarray(post_images[k]) for k in ev])
         pe = RefineParams(**{**lib.__dict__, "epochs": params.eval_epochs})
         # Old locations (revealed background) and inserted objects are unknown to the moved model.
-        shown = None
-        if params.keep_moved_footprints and moved:
-            shown = moved_footprints(g, [masks[i] for i in moved], np.stack([dT[i] for i in moved]), ecams,
-                                     params.ignore_dilation_px, params.backend)
-        ign = ignore_masks(gr, cls, ecams, params.ignore_dilation_px, shown)
-        er = refine_cameras(gm, ecams.w2c, ecams.K, images, ~ign, pe, progress=ctx.progress)
+        keep_px = loss_pixels(g, masks, moved, dT, gr, cls, ecams, params)
+        er = refine_cameras(gm, ecams.w2c, ecams.K, images, keep_px, pe, progress=ctx.progress)
         w2c[ev] = er.w2cs
         ev_final = er.final_loss
         curve += [("eval", e, float(v)) for e, v in enumerate(er.loss_curve)]
