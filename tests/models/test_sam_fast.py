@@ -68,7 +68,8 @@ def test_accelerated_mask_decoder_matches_reference():
     sam = _random_mobile_sam()
     ref = sam.mask_decoder
     fast = copy.deepcopy(ref)
-    assert accelerate_mask_decoder(fast) == {"attention": 7}  # 2 two-way blocks x 3 + the final one
+    # 2 two-way blocks x 3 + the final one; predict_masks swapped
+    assert accelerate_mask_decoder(fast) == {"attention": 7, "predict_masks": 1}
     emb = torch.randn(1, 256, 64, 64)
     pe = sam.prompt_encoder.get_dense_pe()
     sparse, dense = sam.prompt_encoder(points=None, boxes=torch.tensor([[100.0, 200, 500, 700], [0, 0, 64, 64]]),
@@ -76,6 +77,29 @@ def test_accelerated_mask_decoder_matches_reference():
     (ma, ia), (mb, ib) = ref(emb, pe, sparse, dense, True), fast(emb, pe, sparse, dense, True)
     assert ma.shape == mb.shape == (2, 3, 256, 256)
     assert ((ma - mb).abs().max() / ma.abs().max()) < 1e-4 and torch.allclose(ia, ib, atol=1e-5)
+
+
+@torch.no_grad()
+def test_shared_prompt_work_is_bit_for_bit_per_prompt_work():
+    """predict_masks without per-prompt copies gives kornia's predict_masks (on the same fused
+    attention) exactly, for boxes and points, a channels-last embedding as the encoder gives,
+    and falls back to kornia's path where prompts bring their own dense embeddings."""
+    sam = _random_mobile_sam()
+    dec = sam.mask_decoder
+    assert accelerate_mask_decoder(dec)["predict_masks"] == 1
+    emb = torch.randn(1, 256, 64, 64).contiguous(memory_format=torch.channels_last)
+    pe = sam.prompt_encoder.get_dense_pe()
+    boxes = torch.tensor([[100.0, 200, 500, 700], [0, 0, 64, 64], [300, 20, 900, 400]])
+    points = (torch.tensor([[[200.0, 300]], [[800, 100]]]), torch.tensor([[1], [1]]))
+    for prompt in (dict(points=None, boxes=boxes), dict(points=points, boxes=None)):
+        sparse, dense = sam.prompt_encoder(**prompt, masks=None)
+        ma, ia = dec._kornia_predict_masks(emb, pe, sparse, dense)
+        mb, ib = dec.predict_masks(emb, pe, sparse, dense)
+        assert ma.shape == mb.shape and torch.equal(ma, mb) and torch.equal(ia, ib)
+    dense = torch.randn(len(boxes), 256, 64, 64)  # a mask prompt per box: nothing shared
+    sparse, _ = sam.prompt_encoder(points=None, boxes=boxes, masks=None)
+    ma, _ = dec._kornia_predict_masks(emb, pe, sparse, dense)
+    assert torch.equal(dec.predict_masks(emb, pe, sparse, dense)[0], ma)
 
 
 def test_accelerate_refuses_training_mode():
