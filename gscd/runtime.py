@@ -1,4 +1,4 @@
-"""Runtime settings shared by stages: torch thread count and device choice.
+"""Runtime settings shared by stages: torch thread count, worker processes and device choice.
 
 torch is never imported here unless a caller asks for a device; ``gscd --help`` stays fast.
 """
@@ -33,6 +33,93 @@ def torch_threads() -> int:
     if n < 1:
         raise ValueError(f"GSCD_TORCH_THREADS: expected a positive int or 'auto', got {n}")
     return n
+
+
+def worker_count() -> int:
+    """Processes `parallel_map` may use: env ``GSCD_WORKERS``, a positive int or ``auto`` (the
+    default: every available core, at most 8). 1 runs everything in the calling process."""
+    raw = os.environ.get("GSCD_WORKERS", "auto").strip()
+    if raw == "auto":
+        return min(8, available_cores())
+    try:
+        n = int(raw)
+    except ValueError:
+        raise ValueError(f"GSCD_WORKERS: expected a positive int or 'auto', got {raw!r}") from None
+    if n < 1:
+        raise ValueError(f"GSCD_WORKERS: expected a positive int or 'auto', got {n}")
+    return n
+
+
+_TASKS: dict[int, tuple] = {}  # token -> (fn, items); forked workers inherit it
+_IN_WORKER = False  # a pool's worker may not fork workers of its own (they are daemons)
+
+
+def _worker_init() -> None:
+    import signal
+
+    global _IN_WORKER
+    _IN_WORKER = True
+
+    # pycolmap's glog prints a stack trace on SIGTERM; a worker told to stop just stops.
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)
+    if "torch" in sys.modules:
+        import torch
+
+        torch.set_num_threads(1)
+
+
+def _worker_run(job: tuple[int, int]):
+    fn, items = _TASKS[job[0]]
+    return fn(items[job[1]])
+
+
+def _can_fork() -> bool:
+    import multiprocessing
+
+    if "fork" not in multiprocessing.get_all_start_methods():
+        return False
+    if "torch" in sys.modules:  # a forked child cannot use a CUDA context its parent made
+        import torch
+
+        if torch.cuda.is_initialized():
+            return False
+    return True
+
+
+def parallel_map(fn, items, workers: int | None = None):
+    """Yield ``fn(item)`` for each of ``items``, in order, from forked worker processes.
+
+    For per-view and per-object work of the 2-core machines: two processes at one torch thread
+    each do 1.9x the MobileSAM embeddings of one process, two threads in one process 1.5x.
+    Each worker runs torch at one thread, the default of `torch_threads`, and an item is
+    computed alone, in the order of its operations, so the results are those of a plain loop
+    at one thread, bit for bit. The workers are forked, so ``fn`` may close over loaded models
+    and arrays; whatever it changes stays in the worker, and its results travel back pickled.
+    An exception in ``fn`` is raised here. Runs a plain loop when ``workers`` (default
+    `worker_count`) or the item count is 1, inside another call's worker, where fork is not
+    available, or where CUDA is in use.
+    """
+    items = list(items)
+    n = min(worker_count() if workers is None else workers, len(items))
+    if n <= 1 or _IN_WORKER or not _can_fork():
+        for item in items:
+            yield fn(item)
+        return
+    import multiprocessing
+
+    token = id(items)
+    _TASKS[token] = (fn, items)
+    pool = multiprocessing.get_context("fork").Pool(n, initializer=_worker_init)
+    try:
+        yield from pool.imap(_worker_run, [(token, i) for i in range(len(items))])
+    except BaseException:  # an error, or the caller left the loop: stop the workers
+        pool.terminate()
+        raise
+    else:
+        pool.close()  # all done: the workers exit on their own
+    finally:
+        pool.join()
+        del _TASKS[token]
 
 
 _M_TRIM_THRESHOLD, _M_MMAP_THRESHOLD = -1, -3  # glibc's mallopt parameter numbers

@@ -191,6 +191,7 @@ def change2d(ctx: Ctx, params: Change2dStageParams, rgb, depth, post_images, cam
     from gscd.change.change2d import Change2dParams, detect_changes
     from gscd.change.prompts import mask_box
     from gscd.models.features import get_matcher
+    from gscd.runtime import parallel_map
     from stages.embed_pre import load_segmenter
 
     _check(params)
@@ -214,14 +215,22 @@ def change2d(ctx: Ctx, params: Change2dStageParams, rgb, depth, post_images, cam
     brows = {k: [] for k in ("view", "frame", "name", "box_index", "prompt", "x1", "y1", "x2", "y2", "score_render",
                              "score_capture")}
     stats = []
-    for v in ctx.progress(range(len(det)), total=len(det), desc="change2d"):
-        f = det[v]
-        render, capture = np.asarray(rgb[v]), np.asarray(post_images[f])
-        if render.shape != capture.shape:
-            raise InputError(f"view {cams.names[f]}: render {render.shape} and capture {capture.shape} differ in size")
-        r = detect_changes(render, capture, seg, matcher, lp)
+    renders, captures = np.asarray(rgb), [np.asarray(post_images[f]) for f in det]
+    for v, f in enumerate(det):
+        if renders[v].shape != captures[v].shape:
+            raise InputError(f"view {cams.names[f]}: render {renders[v].shape} and capture {captures[v].shape} "
+                             "differ in size")
+    depths = np.asarray(depth)
+
+    def detect(v: int):
+        r = detect_changes(renders[v], captures[v], seg, matcher, lp)
         if pre_check is not None:
-            r = pre_check.filter(r, render, capture, np.asarray(depth[v]), cams.K[f], cams.w2c[f])
+            r = pre_check.filter(r, renders[v], captures[v], depths[v], cams.K[det[v]], cams.w2c[det[v]])
+        return r
+
+    # Views are independent: each is detected in a worker process (gscd.runtime.parallel_map).
+    for v, r in enumerate(ctx.progress(parallel_map(detect, range(len(det))), total=len(det), desc="change2d")):
+        f = det[v]
         sims.append(r.similarity)
         emb_r.append(r.render_embedding.astype(np.float16))
         emb_c.append(r.capture_embedding.astype(np.float16))

@@ -43,8 +43,16 @@ def load_segmenter(p):
 def embed_pre(ctx: Ctx, params: EmbedPreParams, images) -> dict:
     if len(images.shape) != 4 or images.shape[3] != 3:
         raise InputError(f"ingest.pre_images: expected (N, H, W, 3) uint8, got shape {tuple(images.shape)}")
+    from gscd.runtime import parallel_map
+
     seg = load_segmenter(params)
     out = np.zeros((images.shape[0], 256, 64, 64), np.float16)
-    for i in ctx.progress(range(images.shape[0]), total=images.shape[0], desc="embed_pre"):
-        out[i] = seg.embed(np.asarray(images[i])).numpy().astype(np.float16)
+
+    def embed(i: int) -> np.ndarray:
+        return seg.embed(np.asarray(images[i])).numpy().astype(np.float16)
+
+    # Images are independent: each is embedded in a worker process (gscd.runtime.parallel_map).
+    for i, e in enumerate(ctx.progress(parallel_map(embed, range(images.shape[0])), total=images.shape[0],
+                                       desc="embed_pre")):
+        out[i] = e
     return {"embeddings": out}

@@ -249,7 +249,7 @@ def pair(ctx: Ctx, params: PairStageParams, objects, grids, gaussians, move_in_g
     from gscd.change import pairing as pg
     from gscd.change.classify import ChangedObject, objects_table, read_objects
     from gscd.change.pair_scene import PairScene
-    from gscd.runtime import configure_threads
+    from gscd.runtime import configure_threads, parallel_map
     from stages.associate import masks_per_view
     from stages.segment3d import read_grids
 
@@ -323,10 +323,11 @@ def pair(ctx: Ctx, params: PairStageParams, objects, grids, gaussians, move_in_g
             return (pts, pg.SilhouetteScore(pts, Ks, w2cs, ms, radii), app, center,
                     lambda: pg.leave_one_out_centers(ms, Ks, w2cs))
 
-        for km in (moved if params.check_moved else []):
+        def check(km):
+            """(_PoseCheck or None, log lines) of moved object row km."""
             sc = scores(km, objs[km].move_in_group)
             if sc is None:
-                continue
+                return None, []
             pts, sil, app, mask_center, other_centers = sc
             dT0 = objs[km].dT
             a0 = app(dT0)
@@ -335,16 +336,24 @@ def pair(ctx: Ctx, params: PairStageParams, objects, grids, gaussians, move_in_g
             dT, s, a = pg.best_pose(pts, center, sil, app, up, lib)
             # A search's pose counts only where its silhouettes fit (see `check_moved`).
             a_fit = a if s >= params.min_silhouette_iou else np.inf
+            lines = []
             if params.check_moved_from_masks and a_fit > params.max_appearance_ratio:
                 # PnP may have put the object elsewhere: search from the masks' centre too.
                 dT2, s2, a2 = pg.best_pose_restarted(pts, mask_center, other_centers, sil, app, up, lib)
-                ctx.log(f"moved {ids[km]}: search from the masks' centre {a2:.3f} (from the PnP pose {a:.3f})")
+                lines.append(f"moved {ids[km]}: search from the masks' centre {a2:.3f} (from the PnP pose {a:.3f})")
                 if s2 >= params.min_silhouette_iou and a2 < a_fit:
                     dT, s, a, a_fit = dT2, s2, a2, a2
             better = a_fit <= params.max_appearance_ratio and a_fit < a0 - params.min_improvement
-            checks.append(_PoseCheck(km, a0, a, s, better, dT, a_fit, sil(dT0)))
-            ctx.log(f"moved {ids[km]}: PnP pose appearance ratio {a0:.3f}, search {a:.3f} (silhouette IoU {s:.3f})"
-                    + (" -> the search's pose" if better else ""))
+            lines.append(f"moved {ids[km]}: PnP pose appearance ratio {a0:.3f}, search {a:.3f} (silhouette IoU "
+                         f"{s:.3f})" + (" -> the search's pose" if better else ""))
+            return _PoseCheck(km, a0, a, s, better, dT, a_fit, sil(dT0)), lines
+
+        # Objects and pairs are independent searches: each runs in a worker process.
+        for c, lines in parallel_map(check, moved if params.check_moved else []):
+            for line in lines:
+                ctx.log(line)
+            if c is not None:
+                checks.append(c)
 
         # Moved objects explained badly at both poses: their groups are offered like inserted ones.
         bad = [c.row for c in checks if min(c.appearance_pnp, c.appearance_fit) > params.max_appearance_ratio]
@@ -356,20 +365,27 @@ def pair(ctx: Ctx, params: PairStageParams, objects, grids, gaussians, move_in_g
         sources = [(kr, targets) for kr in removed + candidates]
         sources += [(km, inserted + ([b for b in bad if b != km] if params.unexplained_trade else [])) for km in takers]
         sources = [(k, tried) for k, tried in sources if tried]
-        for kr, tried in ctx.progress(sources, total=len(sources), desc="pair"):
-            for ki in tried:
-                sc = scores(kr, objs[ki].move_in_group)
-                if sc is None:
-                    continue
-                pts, sil, app, center, other_centers = sc
-                if params.restart_fitting_silhouettes:
-                    dT, s, a = pg.best_pose_restarted(pts, center, other_centers, sil, app, up, lib)
-                else:
-                    dT, s, a = pg.best_pose(pts, center, sil, app, up, lib)
-                flat = app.flat_ratio(dT) if params.max_flat_ratio is not None else None
-                results.append(pg.PairResult(kr, ki, dT, s, a, flat=flat))
-                ctx.log(f"{objs[kr].cls} {ids[kr]} + {objs[ki].cls} {ids[ki]}'s group: silhouette IoU {s:.3f}, "
-                        f"appearance ratio {a:.3f}" + ("" if flat is None else f", flat ratio {flat:.3f}"))
+        def try_pair(job):
+            kr, ki = job
+            sc = scores(kr, objs[ki].move_in_group)
+            if sc is None:
+                return None
+            pts, sil, app, center, other_centers = sc
+            if params.restart_fitting_silhouettes:
+                dT, s, a = pg.best_pose_restarted(pts, center, other_centers, sil, app, up, lib)
+            else:
+                dT, s, a = pg.best_pose(pts, center, sil, app, up, lib)
+            flat = app.flat_ratio(dT) if params.max_flat_ratio is not None else None
+            return pg.PairResult(kr, ki, dT, s, a, flat=flat)
+
+        jobs = [(kr, ki) for kr, tried in sources for ki in tried]
+        for r in ctx.progress(parallel_map(try_pair, jobs), total=len(jobs), desc="pair"):
+            if r is None:
+                continue
+            results.append(r)
+            kr, ki, flat = r.removed, r.inserted, r.flat
+            ctx.log(f"{objs[kr].cls} {ids[kr]} + {objs[ki].cls} {ids[ki]}'s group: silhouette IoU {r.silhouette:.3f}, "
+                    f"appearance ratio {r.appearance:.3f}" + ("" if flat is None else f", flat ratio {flat:.3f}"))
         pg.greedy_pairs(results, lib)
     out = list(objs)
     drop, demoted, extra = set(), set(), []

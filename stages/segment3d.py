@@ -348,6 +348,7 @@ def segment3d(ctx: Ctx, params: Segment3dStageParams, objects, templates, move_i
     from gscd.change.classify import read_objects
     from gscd.change.inserted import segment_inserted
     from gscd.change.segment3d import Segment3DParams, gaussians_inside, segment_objects
+    from gscd.runtime import parallel_map
     from gscd.splat.ply import write_ply
     from stages.associate import detection_cameras, masks_per_view
     from stages.embed_pre import load_segmenter
@@ -480,10 +481,11 @@ def segment3d(ctx: Ctx, params: Segment3dStageParams, objects, templates, move_i
                 depths = depth_without(model, np.zeros(0, np.int64), pre.subset(posed), params.backend,
                                        params.depth_max_scale, model_scene_scale(pre_cameras))
         if old:
-            res = segment_objects(clouds, pre.K[posed], pre.w2c[posed], sizes, segment_fn, lib, depths)
+            res = segment_objects(clouds, pre.K[posed], pre.w2c[posed], sizes, segment_fn, lib, depths, parallel_map)
             results.update(zip(old, res))
         if candidates:  # their own calls: the other objects' masks do not depend on them
-            res = segment_objects(clouds_of(candidates), pre.K[posed], pre.w2c[posed], sizes, segment_fn, lib, depths)
+            res = segment_objects(clouds_of(candidates), pre.K[posed], pre.w2c[posed], sizes, segment_fn, lib, depths,
+                                  parallel_map)
             results.update(zip(candidates, res))
     # The Gaussians inside each moved / removed / candidate object's grid (an inserted object's
     # grid is in the post-change frame, where the model has no Gaussians of it).
@@ -508,6 +510,7 @@ def segment3d(ctx: Ctx, params: Segment3dStageParams, objects, templates, move_i
         up = None
         if params.inserted_footprint_margin is not None:
             up = support_up(pre_cameras, points)
+        jobs = []
         for k in new:
             g = objs[k].move_in_group
             if f"g{g}.views" not in move_in_groups:
@@ -523,7 +526,14 @@ def segment3d(ctx: Ctx, params: Segment3dStageParams, objects, templates, move_i
                     if im.shape[:2] != m.shape or im.ndim != 3:
                         raise InputError(f"ingest.post_images frame {det_rows[v]}: shape {im.shape}, but its move-in "
                                          f"masks are {m.shape}; expected an (H, W, 3) image of the mask's size")
-            results[k] = segment_inserted(ms, det.K[views], det.w2c[views], lo, hi, lib, depths, imgs, up)
+            jobs.append((ms, views, depths, imgs))
+
+        def carve(job):
+            ms, views, depths, imgs = job
+            return segment_inserted(ms, det.K[views], det.w2c[views], lo, hi, lib, depths, imgs, up)
+
+        # Inserted objects are independent: each is carved in a worker process.
+        results.update(zip(new, parallel_map(carve, jobs)))
 
     grids, gauss, rows = {}, {}, []
     vrows = {k: [] for k in ("object", "view", "name", "in_image", "in_mask", "score", "kept")}

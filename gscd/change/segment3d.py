@@ -295,6 +295,7 @@ def segment_objects(
     segment_fn: SegmentFn,
     params: Segment3DParams = Segment3DParams(),
     depths: Sequence[np.ndarray] | None = None,
+    map_fn=map,
 ) -> list[Segment3DResult]:
     """3D segmentation of moved/removed objects from pre-change views.
 
@@ -304,6 +305,8 @@ def segment_objects(
         segment_fn: box-prompted segmenter, called once per view with all objects' boxes there.
         depths: optional V (H_v, W_v) z-depth maps of the pre-change model at the views, used
             by the vote when ``params.vote_hidden_margin`` is set (required then).
+        map_fn: ``map_fn(fn, items)`` -> ``fn(item)`` for each item, in order: how the segmenter
+            calls of the views run (`gscd.runtime.parallel_map` spreads them over processes).
     Returns:
         K results, in the order of ``templates``.
     """
@@ -319,6 +322,7 @@ def segment_objects(
     in_mask = np.zeros((nK, V))
     scores = np.full((nK, V), np.nan)
     candidates: list[list[tuple[int, np.ndarray]]] = [[] for _ in range(nK)]  # score + in-image passed
+    projs, prompts = {}, {}
     for v in range(V):
         W, H = (int(x) for x in sizes[v])
         proj = [project_template(t, Ks[v], w2cs[v], W, H) for t in templates]
@@ -328,9 +332,13 @@ def segment_objects(
             boxes[k, v] = grow_box(proj[k][3], params.box_grow, W, H)
         # Views where no object is visible enough are not worth a segmenter call.
         prompt = [k for k in prompt if in_image[k, v] > params.min_in_image]
-        if not prompt:
-            continue
-        masks, sc = segment_fn(v, boxes[prompt, v])
+        if prompt:
+            projs[v], prompts[v] = proj, prompt
+    calls = sorted(prompts)
+    answers = map_fn(lambda v: segment_fn(v, boxes[prompts[v], v]), calls)
+    for v, (masks, sc) in zip(calls, answers):
+        W, H = (int(x) for x in sizes[v])
+        proj, prompt = projs[v], prompts[v]
         masks, sc = np.asarray(masks).astype(bool), np.asarray(sc, np.float64).reshape(-1)
         if masks.shape != (len(prompt), H, W) or sc.shape != (len(prompt),):
             raise ValueError(

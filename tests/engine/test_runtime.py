@@ -36,3 +36,82 @@ def test_tune_allocator_runs_once_and_can_be_switched_off(monkeypatch):
         assert tuned is (platform.libc_ver()[0] == "glibc")
     monkeypatch.setenv("GSCD_MALLOC_TUNE", "0")
     assert runtime.tune_allocator() is tuned  # decided once per process
+
+
+def test_worker_count_reads_the_environment(monkeypatch):
+    from gscd.runtime import worker_count
+
+    monkeypatch.setenv("GSCD_WORKERS", "3")
+    assert worker_count() == 3
+    monkeypatch.delenv("GSCD_WORKERS")
+    assert worker_count() == min(8, available_cores())  # the default: every core
+    for raw in ("0", "x"):
+        monkeypatch.setenv("GSCD_WORKERS", raw)
+        with pytest.raises(ValueError, match="GSCD_WORKERS"):
+            worker_count()
+
+
+def _pid_and_square(x):
+    import os
+
+    return os.getpid(), x * x
+
+
+def test_parallel_map_keeps_order_and_runs_in_other_processes():
+    import os
+
+    from gscd.runtime import parallel_map
+
+    scale = 3  # a closure over local state reaches the forked workers
+    got = list(parallel_map(lambda x: (*_pid_and_square(x), scale * x), range(7), workers=2))
+    assert [g[1:] for g in got] == [(x * x, 3 * x) for x in range(7)]
+    assert os.getpid() not in {g[0] for g in got}
+    # One worker (or one item): a plain loop in this process.
+    assert {p for p, _ in parallel_map(_pid_and_square, range(3), workers=1)} == {os.getpid()}
+    assert list(parallel_map(_pid_and_square, [], workers=2)) == []
+
+
+def test_parallel_map_results_equal_a_loop_bit_for_bit():
+    """Workers run torch at one thread, as a loop does by default: the same floats come back."""
+    import torch
+
+    from gscd.runtime import parallel_map
+
+    def work(seed):
+        g = torch.Generator().manual_seed(seed)
+        a = torch.randn(300, 300, generator=g)
+        return (a @ a).softmax(-1).sum(0)
+
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        want = [work(s) for s in range(4)]
+    finally:
+        torch.set_num_threads(before)
+    got = list(parallel_map(work, range(4), workers=2))
+    assert all(torch.equal(a, b) for a, b in zip(want, got))
+
+
+def test_parallel_map_raises_the_workers_error():
+    from gscd.engine import InputError
+    from gscd.runtime import parallel_map
+
+    def fail_on_two(x):
+        if x == 2:
+            raise InputError(f"item {x}: bad")
+        return x
+
+    with pytest.raises(InputError, match="item 2: bad"):
+        list(parallel_map(fail_on_two, range(5), workers=2))
+
+
+def test_parallel_map_inside_a_worker_runs_a_loop():
+    import os
+
+    from gscd.runtime import parallel_map
+
+    def inner(x):  # the pids the nested call's items ran in, and this worker's own
+        return list(parallel_map(lambda y: os.getpid(), range(3), workers=2)), os.getpid()
+
+    for pids, me in parallel_map(inner, range(2), workers=2):
+        assert me != os.getpid() and set(pids) == {me}  # no nested pool
