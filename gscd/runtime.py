@@ -5,8 +5,10 @@ torch is never imported here unless a caller asks for a device; ``gscd --help`` 
 
 from __future__ import annotations
 
+import contextlib
 import os
 import sys
+import threading
 
 
 def available_cores() -> int:
@@ -51,14 +53,26 @@ def worker_count() -> int:
 
 
 _TASKS: dict[int, tuple] = {}  # token -> (fn, items); forked workers inherit it
-_IN_WORKER = False  # a pool's worker may not fork workers of its own (they are daemons)
+_running_stages = 0
+_running_lock = threading.Lock()
+
+
+@contextlib.contextmanager
+def stage_running():
+    """Counts the stages running in this process (the engine wraps each build in it): with two
+    at once (``--jobs``), a fork could copy a lock the other holds, so `parallel_map` loops."""
+    global _running_stages
+    with _running_lock:
+        _running_stages += 1
+    try:
+        yield
+    finally:
+        with _running_lock:
+            _running_stages -= 1
 
 
 def _worker_init() -> None:
     import signal
-
-    global _IN_WORKER
-    _IN_WORKER = True
 
     # pycolmap's glog prints a stack trace on SIGTERM; a worker told to stop just stops.
     signal.signal(signal.SIGTERM, signal.SIG_DFL)
@@ -66,6 +80,10 @@ def _worker_init() -> None:
         import torch
 
         torch.set_num_threads(1)
+    if "cv2" in sys.modules:  # each worker is one core's worth (OpenCV's results do not depend on it)
+        import cv2
+
+        cv2.setNumThreads(1)
 
 
 def _worker_run(job: tuple[int, int]):
@@ -76,7 +94,8 @@ def _worker_run(job: tuple[int, int]):
 def _can_fork() -> bool:
     import multiprocessing
 
-    if "fork" not in multiprocessing.get_all_start_methods():
+    # A daemon process (a pool's worker, a Dask worker) may not have children.
+    if "fork" not in multiprocessing.get_all_start_methods() or multiprocessing.current_process().daemon:
         return False
     if "torch" in sys.modules:  # a forked child cannot use a CUDA context its parent made
         import torch
@@ -96,12 +115,13 @@ def parallel_map(fn, items, workers: int | None = None):
     at one thread, bit for bit. The workers are forked, so ``fn`` may close over loaded models
     and arrays; whatever it changes stays in the worker, and its results travel back pickled.
     An exception in ``fn`` is raised here. Runs a plain loop when ``workers`` (default
-    `worker_count`) or the item count is 1, inside another call's worker, where fork is not
-    available, or where CUDA is in use.
+    `worker_count`) or the item count is 1, in a daemon process (another call's worker, a Dask
+    worker), while another stage runs in this process, where fork is not available, or where
+    CUDA is in use.
     """
     items = list(items)
     n = min(worker_count() if workers is None else workers, len(items))
-    if n <= 1 or _IN_WORKER or not _can_fork():
+    if n <= 1 or _running_stages > 1 or not _can_fork():
         for item in items:
             yield fn(item)
         return

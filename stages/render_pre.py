@@ -42,6 +42,7 @@ class RenderPreParams(RenderPostParams):
 def render_pre(ctx: Ctx, params: RenderPreParams, model, pre_cameras) -> dict:
     """depth: (N, H, W) float32 per row of sfm.cameras; 0 where a camera has no pose."""
     from gscd.cameras import CameraSet
+    from gscd.runtime import parallel_map
 
     check_depth_max_scale(params.depth_max_scale, "render_pre")
     if not 0 < params.depth_cover_alpha < 1:
@@ -62,11 +63,16 @@ def render_pre(ctx: Ctx, params: RenderPreParams, model, pre_cameras) -> dict:
     # views a step; 300 captures at 1920x1080 hold 2.5 GB.
     out = np.zeros((len(cams), H, W), np.float32)
     chunks = [posed[i:i + CHUNK] for i in range(0, len(posed), CHUNK)]
-    for chunk in ctx.progress(chunks, total=len(chunks), desc=f"render_pre ({CHUNK} views a step)"):
+
+    def render(chunk):
         try:
-            _, depth, _ = render_views(model, cams.subset(chunk), params, scene_scale=scale, depth_only=True)
+            return render_views(model, cams.subset(chunk), params, scene_scale=scale, depth_only=True)[1]
         except ValueError as e:
             raise InputError(f"train.model: {e}") from None
+
+    # The steps are independent: each renders in a worker process (gscd.runtime.parallel_map).
+    for chunk, depth in zip(chunks, ctx.progress(parallel_map(render, chunks), total=len(chunks),
+                                                 desc=f"render_pre ({CHUNK} views a step)")):
         out[chunk] = depth
     ctx.log(f"rendered the depth of {len(posed)} pre-change views at {W}x{H}")
     return {"depth": out}

@@ -202,7 +202,7 @@ class Engine:
         return sc.ref()
 
     def _build(self, name: str, key: str, doc: dict, up: dict[str, str]) -> None:
-        from gscd.runtime import configure_threads
+        from gscd.runtime import configure_threads, stage_running
 
         node = self.pl.nodes[name]
         spec = node.spec
@@ -214,7 +214,8 @@ class Engine:
             configure_threads()
             started = time.time()
             t0 = time.perf_counter()
-            result = spec.fn(ctx, node.params, **values)
+            with stage_running():  # (parallel_map forks only while no other stage runs)
+                result = spec.fn(ctx, node.params, **values)
             seconds = time.perf_counter() - t0
             if result is None and dir_outs == set(spec.outputs):
                 result = {}

@@ -115,3 +115,14 @@ def test_parallel_map_inside_a_worker_runs_a_loop():
 
     for pids, me in parallel_map(inner, range(2), workers=2):
         assert me != os.getpid() and set(pids) == {me}  # no nested pool
+
+
+def test_parallel_map_loops_while_two_stages_run():
+    import os
+
+    from gscd.runtime import parallel_map, stage_running
+
+    with stage_running():
+        assert os.getpid() not in set(parallel_map(lambda x: os.getpid(), range(2), workers=2))
+        with stage_running():  # a second stage in another thread (--jobs 2)
+            assert set(parallel_map(lambda x: os.getpid(), range(2), workers=2)) == {os.getpid()}
