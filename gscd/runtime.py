@@ -71,6 +71,23 @@ def stage_running():
             _running_stages -= 1
 
 
+_no_fork_depth = 0
+
+
+@contextlib.contextmanager
+def no_fork():
+    """`parallel_map` loops in the calling process inside this block (process-wide): for callers
+    with threads of their own that a fork would copy mid-work (the Dask executor)."""
+    global _no_fork_depth
+    with _running_lock:
+        _no_fork_depth += 1
+    try:
+        yield
+    finally:
+        with _running_lock:
+            _no_fork_depth -= 1
+
+
 def _worker_init() -> None:
     import signal
 
@@ -80,10 +97,8 @@ def _worker_init() -> None:
         import torch
 
         torch.set_num_threads(1)
-    if "cv2" in sys.modules:  # each worker is one core's worth (OpenCV's results do not depend on it)
-        import cv2
-
-        cv2.setNumThreads(1)
+    # (OpenCV keeps its own thread count: cv2.setNumThreads in a forked child waits forever on
+    # the parent's thread pool, which the child does not have.)
 
 
 def _worker_run(job: tuple[int, int]):
@@ -115,13 +130,13 @@ def parallel_map(fn, items, workers: int | None = None):
     at one thread, bit for bit. The workers are forked, so ``fn`` may close over loaded models
     and arrays; whatever it changes stays in the worker, and its results travel back pickled.
     An exception in ``fn`` is raised here. Runs a plain loop when ``workers`` (default
-    `worker_count`) or the item count is 1, in a daemon process (another call's worker, a Dask
-    worker), while another stage runs in this process, where fork is not available, or where
-    CUDA is in use.
+    `worker_count`) or the item count is 1, in a daemon process (another call's worker), while
+    another stage runs in this process (``--jobs``) or inside `no_fork` (a Dask task), where fork
+    is not available, or where CUDA is in use.
     """
     items = list(items)
     n = min(worker_count() if workers is None else workers, len(items))
-    if n <= 1 or _running_stages > 1 or not _can_fork():
+    if n <= 1 or _running_stages > 1 or _no_fork_depth or not _can_fork():
         for item in items:
             yield fn(item)
         return

@@ -38,9 +38,13 @@ def stage_task(config: dict, name: str, mode: str, *upstream: dict) -> dict:
     bad = [u["stage"] for u in upstream if u["status"] not in ("hit", "ran")]
     if bad:
         return Result(name, "skipped", 0.0, None, f"upstream {', '.join(bad)} not available").as_dict()
+    from gscd.runtime import no_fork
+
     engine = _engine_for(config)
     up = {u["stage"]: u["key"] for u in upstream}
-    return engine.process(name, up, lookup_only=(mode == "lookup")).as_dict()
+    # A Dask worker's event loop and comm threads run beside the task: no fork under them.
+    with no_fork():
+        return engine.process(name, up, lookup_only=(mode == "lookup")).as_dict()
 
 
 def run_dask(engine: Engine, config: dict, run: set[str], lookup: set[str], scheduler: str | None = None,

@@ -126,3 +126,32 @@ def test_parallel_map_loops_while_two_stages_run():
         assert os.getpid() not in set(parallel_map(lambda x: os.getpid(), range(2), workers=2))
         with stage_running():  # a second stage in another thread (--jobs 2)
             assert set(parallel_map(lambda x: os.getpid(), range(2), workers=2)) == {os.getpid()}
+
+
+def test_parallel_map_after_multithreaded_torch():
+    """The benchmark's case: the parent has run torch at two threads (its OpenMP pool exists)
+    before forking; the workers must not wait on that pool."""
+    import torch
+
+    from gscd.runtime import parallel_map
+
+    before = torch.get_num_threads()
+    torch.set_num_threads(2)
+    try:
+        a = torch.randn(500, 500)
+        (a @ a).sum()
+        got = list(parallel_map(lambda s: float((torch.full((200, 200), float(s)) @ a[:200, :200]).sum()), range(3),
+                                workers=2))
+    finally:
+        torch.set_num_threads(before)
+    assert len(got) == 3
+
+
+def test_parallel_map_loops_inside_no_fork():
+    import os
+
+    from gscd.runtime import no_fork, parallel_map
+
+    with no_fork():
+        assert set(parallel_map(lambda x: os.getpid(), range(2), workers=2)) == {os.getpid()}
+    assert os.getpid() not in set(parallel_map(lambda x: os.getpid(), range(2), workers=2))
