@@ -365,6 +365,7 @@ def pair(ctx: Ctx, params: PairStageParams, objects, grids, gaussians, move_in_g
         sources = [(kr, targets) for kr in removed + candidates]
         sources += [(km, inserted + ([b for b in bad if b != km] if params.unexplained_trade else [])) for km in takers]
         sources = [(k, tried) for k, tried in sources if tried]
+
         def try_pair(job):
             kr, ki = job
             sc = scores(kr, objs[ki].move_in_group)

@@ -322,7 +322,7 @@ def segment_objects(
     in_mask = np.zeros((nK, V))
     scores = np.full((nK, V), np.nan)
     candidates: list[list[tuple[int, np.ndarray]]] = [[] for _ in range(nK)]  # score + in-image passed
-    projs, prompts = {}, {}
+    prompts = {}
     for v in range(V):
         W, H = (int(x) for x in sizes[v])
         proj = [project_template(t, Ks[v], w2cs[v], W, H) for t in templates]
@@ -333,12 +333,14 @@ def segment_objects(
         # Views where no object is visible enough are not worth a segmenter call.
         prompt = [k for k in prompt if in_image[k, v] > params.min_in_image]
         if prompt:
-            projs[v], prompts[v] = proj, prompt
+            prompts[v] = prompt
     calls = sorted(prompts)
     answers = map_fn(lambda v: segment_fn(v, boxes[prompts[v], v]), calls)
     for v, (masks, sc) in zip(calls, answers):
         W, H = (int(x) for x in sizes[v])
-        proj, prompt = projs[v], prompts[v]
+        prompt = prompts[v]
+        # Projected again rather than held for every view (templates x views of pixel indices).
+        proj = {k: project_template(templates[k], Ks[v], w2cs[v], W, H) for k in prompt}
         masks, sc = np.asarray(masks).astype(bool), np.asarray(sc, np.float64).reshape(-1)
         if masks.shape != (len(prompt), H, W) or sc.shape != (len(prompt),):
             raise ValueError(
