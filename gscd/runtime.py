@@ -88,8 +88,14 @@ def no_fork():
             _no_fork_depth -= 1
 
 
+_in_worker = False  # set in a worker: a map inside it loops (no workers of workers)
+
+
 def _worker_init() -> None:
     import signal
+
+    global _in_worker
+    _in_worker = True
 
     # pycolmap's glog prints a stack trace on SIGTERM; a worker told to stop just stops.
     signal.signal(signal.SIGTERM, signal.SIG_DFL)
@@ -109,7 +115,7 @@ def _worker_run(job: tuple[int, int]):
 def _can_fork() -> bool:
     import multiprocessing
 
-    # A daemon process (a pool's worker, a Dask worker) may not have children.
+    # A daemon process (e.g. a multiprocessing Pool's worker) may not have children.
     if "fork" not in multiprocessing.get_all_start_methods() or multiprocessing.current_process().daemon:
         return False
     if "torch" in sys.modules:  # a forked child cannot use a CUDA context its parent made
@@ -129,31 +135,41 @@ def parallel_map(fn, items, workers: int | None = None):
     computed alone, in the order of its operations, so the results are those of a plain loop
     at one thread, bit for bit. The workers are forked, so ``fn`` may close over loaded models
     and arrays; whatever it changes stays in the worker, and its results travel back pickled.
-    An exception in ``fn`` is raised here. Runs a plain loop when ``workers`` (default
-    `worker_count`) or the item count is 1, in a daemon process (another call's worker), while
+    An exception in ``fn`` is raised here, a worker's death as a RuntimeError. Runs a plain loop
+    when ``workers`` (default `worker_count`) or the item count is 1, in another call's worker or
+    a daemon process, while
     another stage runs in this process (``--jobs``) or inside `no_fork` (a Dask task), where fork
     is not available, or where CUDA is in use.
     """
     items = list(items)
     n = min(worker_count() if workers is None else workers, len(items))
-    if n <= 1 or _running_stages > 1 or _no_fork_depth or not _can_fork():
+    if n <= 1 or _in_worker or _running_stages > 1 or _no_fork_depth or not _can_fork():
         for item in items:
             yield fn(item)
         return
     import multiprocessing
+    from concurrent.futures import ProcessPoolExecutor
+    from concurrent.futures.process import BrokenProcessPool
 
     token = id(items)
     _TASKS[token] = (fn, items)
-    pool = multiprocessing.get_context("fork").Pool(n, initializer=_worker_init)
+    # (An executor, not a multiprocessing Pool: a Pool waits forever for an item whose worker
+    # was killed, e.g. by the kernel out of memory.)
+    ex = ProcessPoolExecutor(n, mp_context=multiprocessing.get_context("fork"), initializer=_worker_init)
     try:
-        yield from pool.imap(_worker_run, [(token, i) for i in range(len(items))])
-    except BaseException:  # an error, or the caller left the loop: stop the workers
-        pool.terminate()
+        for f in [ex.submit(_worker_run, (token, i)) for i in range(len(items))]:
+            try:
+                result = f.result()
+            except BrokenProcessPool:
+                raise RuntimeError("parallel_map: a worker process died (killed, e.g. out of memory); "
+                                   "GSCD_WORKERS=1 runs the work in the main process") from None
+            yield result
+    except BaseException:  # an error, or the caller left the loop: no new items start
+        ex.shutdown(wait=True, cancel_futures=True)
         raise
     else:
-        pool.close()  # all done: the workers exit on their own
+        ex.shutdown(wait=True)
     finally:
-        pool.join()
         del _TASKS[token]
 
 

@@ -155,3 +155,19 @@ def test_parallel_map_loops_inside_no_fork():
     with no_fork():
         assert set(parallel_map(lambda x: os.getpid(), range(2), workers=2)) == {os.getpid()}
     assert os.getpid() not in set(parallel_map(lambda x: os.getpid(), range(2), workers=2))
+
+
+def test_parallel_map_raises_when_a_worker_dies():
+    """A worker killed mid-item (as the kernel does out of memory) is an error, not a hang."""
+    import os
+    import signal
+
+    from gscd.runtime import parallel_map
+
+    def die_on_one(x):
+        if x == 1:
+            os.kill(os.getpid(), signal.SIGKILL)
+        return x
+
+    with pytest.raises(RuntimeError, match="worker process died"):
+        list(parallel_map(die_on_one, range(4), workers=2))
