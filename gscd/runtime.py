@@ -19,37 +19,34 @@ def available_cores() -> int:
         return max(1, os.cpu_count() or 1)
 
 
+def _count_from_env(var: str, default: str) -> int:
+    """Env ``var`` (``default`` when unset): a positive int, or ``auto`` for every available core
+    (at most 8)."""
+    raw = os.environ.get(var, default).strip()
+    if raw == "auto":
+        return min(8, available_cores())
+    try:
+        n = int(raw)
+    except ValueError:
+        raise ValueError(f"{var}: expected a positive int or 'auto', got {raw!r}") from None
+    if n < 1:
+        raise ValueError(f"{var}: expected a positive int or 'auto', got {n}")
+    return n
+
+
 def torch_threads() -> int:
     """Torch intra-op thread count: env ``GSCD_TORCH_THREADS``, a positive int or ``auto`` (every
     available core, at most 8). Default 1, which gives byte-identical artifacts from run to run
     on one machine (not across CPU models, whose float kernels differ): at 2 threads the trained
     model of a clean clone differed from one trained earlier under the same cache key (demo F1
     0.73 against 0.86), so results were not reproducible."""
-    raw = os.environ.get("GSCD_TORCH_THREADS", "1").strip()
-    if raw == "auto":
-        return min(8, available_cores())
-    try:
-        n = int(raw)
-    except ValueError:
-        raise ValueError(f"GSCD_TORCH_THREADS: expected a positive int or 'auto', got {raw!r}") from None
-    if n < 1:
-        raise ValueError(f"GSCD_TORCH_THREADS: expected a positive int or 'auto', got {n}")
-    return n
+    return _count_from_env("GSCD_TORCH_THREADS", "1")
 
 
 def worker_count() -> int:
     """Processes `parallel_map` may use: env ``GSCD_WORKERS``, a positive int or ``auto`` (the
     default: every available core, at most 8). 1 runs everything in the calling process."""
-    raw = os.environ.get("GSCD_WORKERS", "auto").strip()
-    if raw == "auto":
-        return min(8, available_cores())
-    try:
-        n = int(raw)
-    except ValueError:
-        raise ValueError(f"GSCD_WORKERS: expected a positive int or 'auto', got {raw!r}") from None
-    if n < 1:
-        raise ValueError(f"GSCD_WORKERS: expected a positive int or 'auto', got {n}")
-    return n
+    return _count_from_env("GSCD_WORKERS", "auto")
 
 
 _TASKS: dict[int, tuple] = {}  # token -> (fn, items); forked workers inherit it
