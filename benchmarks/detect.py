@@ -11,9 +11,10 @@ Usage: python benchmarks/detect.py [--scene demo] [--cache DIR] [--repeat 1] [--
        [--set STAGE.PARAM=VALUE ...]
 The first run builds whatever is missing; each timed run then forces every change-detection
 stage to rebuild and reports per-stage and total wall seconds (goal on the 2-core machine:
-<= 60 s for 4 + 4 post views at 320x240). The fastest setting there is GSCD_TORCH_THREADS=2
-with the default GSCD_WORKERS (both cores): the stages' per-view and per-object work runs in two
-worker processes at one thread each, the rest in this process at two threads.
+<= 60 s for 4 + 4 post views at 320x240). GSCD_TORCH_THREADS=2 was the fastest setting there in
+session 29 (63.9-79 s against 75 s at one thread): the stages' per-view and per-object work then
+runs in GSCD_WORKERS worker processes at one thread each (default both cores), the rest in this
+process at two threads; at two threads the workers gain little over GSCD_WORKERS=1.
 """
 
 from __future__ import annotations
