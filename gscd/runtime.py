@@ -134,9 +134,8 @@ def parallel_map(fn, items, workers: int | None = None):
     and arrays; whatever it changes stays in the worker, and its results travel back pickled.
     An exception in ``fn`` is raised here, a worker's death as a RuntimeError. Runs a plain loop
     when ``workers`` (default `worker_count`) or the item count is 1, in another call's worker or
-    a daemon process, while
-    another stage runs in this process (``--jobs``) or inside `no_fork` (a Dask task), where fork
-    is not available, or where CUDA is in use.
+    a daemon process, while another stage runs in this process (``--jobs``) or inside `no_fork`
+    (a Dask task), where fork is not available, or where CUDA is in use.
     """
     items = list(items)
     n = min(worker_count() if workers is None else workers, len(items))

@@ -443,7 +443,10 @@ def segment3d(ctx: Ctx, params: Segment3dStageParams, objects, templates, move_i
     old = [k for k, o in enumerate(objs) if o.cls in ("moved", "removed")]
     candidates = [k for k, o in enumerate(objs) if o.cls == "candidate"]
 
-    up = support_up(pre_cameras, points) if params.template_base_height is not None else None
+    # The support's normal, computed once: the template rule and the inserted footprint use it.
+    normal = (support_up(pre_cameras, points) if params.template_base_height is not None
+              or params.inserted_footprint_margin is not None else None)
+    up = normal if params.template_base_height is not None else None
 
     def clouds_of(rows):
         from gscd.change.support import beside_the_base
@@ -507,9 +510,7 @@ def segment3d(ctx: Ctx, params: Segment3dStageParams, objects, templates, move_i
                 surface = depth_without(model, gone, det, params.backend, params.depth_max_scale,
                                         model_scene_scale(pre_cameras))
         lo, hi = scene_box(points, params.scene_box_percentile)
-        up = None
-        if params.inserted_footprint_margin is not None:
-            up = support_up(pre_cameras, points)
+        up = normal if params.inserted_footprint_margin is not None else None
         jobs = []
         for k in new:
             g = objs[k].move_in_group
