@@ -74,7 +74,8 @@ _no_fork_depth = 0
 @contextlib.contextmanager
 def no_fork():
     """`parallel_map` loops in the calling process inside this block (process-wide): for callers
-    with threads of their own that a fork would copy mid-work (the Dask executor)."""
+    with threads of their own that a fork would copy mid-work (the Dask executor, whose tasks may
+    also run side by side: see `side_by_side`)."""
     global _no_fork_depth
     with _running_lock:
         _no_fork_depth += 1
@@ -83,6 +84,55 @@ def no_fork():
     finally:
         with _running_lock:
             _no_fork_depth -= 1
+
+
+_side_by_side_depth = 0
+
+
+@contextlib.contextmanager
+def side_by_side():
+    """Stages may run side by side in this process inside this block (``--jobs`` > 1; Dask tasks
+    are run under `no_fork`, which counts too): `parallel_map` then computes its items at the
+    process's torch thread count (see `map_item_threads`)."""
+    global _side_by_side_depth
+    with _running_lock:
+        _side_by_side_depth += 1
+    try:
+        yield
+    finally:
+        with _running_lock:
+            _side_by_side_depth -= 1
+
+
+def map_item_threads() -> int:
+    """Torch threads at which `parallel_map` computes each item: 1, so that a result is the same
+    whether its item ran in a worker or in a loop, and whatever the item count (float rounding
+    depends on the thread count); `torch_threads` where stages may run side by side in this
+    process (`side_by_side`, `no_fork`), as torch's thread count is process-wide and cannot be
+    lowered for one stage's items there."""
+    return torch_threads() if (_side_by_side_depth or _no_fork_depth) else 1
+
+
+def threads_fact():
+    """The environment fact ``torch_threads`` of cache keys: the int 1 at one thread (nothing
+    then depends on where an item ran); at more, a dict that also says at how many threads the
+    map items ran."""
+    n = torch_threads()
+    return n if n == 1 else {"threads": n, "map_items": map_item_threads()}
+
+
+@contextlib.contextmanager
+def _torch_threads_at(n: int):
+    """torch (when loaded) at ``n`` intra-op threads inside this block."""
+    torch = sys.modules.get("torch")
+    before = torch.get_num_threads() if torch is not None else n
+    if before != n:
+        torch.set_num_threads(n)
+    try:
+        yield
+    finally:
+        if before != n:
+            torch.set_num_threads(before)
 
 
 _in_worker = False  # set in a worker: a map inside it loops (no workers of workers)
@@ -128,20 +178,31 @@ def parallel_map(fn, items, workers: int | None = None):
 
     For per-view and per-object work of the 2-core machines: two processes at one torch thread
     each do 1.9x the MobileSAM embeddings of one process, two threads in one process 1.5x.
-    Each worker runs torch at one thread, the default of `torch_threads`, and an item is
-    computed alone, in the order of its operations, so the results are those of a plain loop
-    at one thread, bit for bit. The workers are forked, so ``fn`` may close over loaded models
-    and arrays; whatever it changes stays in the worker, and its results travel back pickled.
-    An exception in ``fn`` is raised here, a worker's death as a RuntimeError. Runs a plain loop
-    when ``workers`` (default `worker_count`) or the item count is 1, in another call's worker or
-    a daemon process, while another stage runs in this process (``--jobs``) or inside `no_fork`
-    (a Dask task), where fork is not available, or where CUDA is in use.
+    Every item is computed alone, in the order of its operations, at one torch thread, in a
+    worker or, where the map loops, in this process (`map_item_threads`): its result is that of
+    a plain loop at one thread, bit for bit, so neither GSCD_WORKERS nor the item count changes a
+    result. The workers are forked, so ``fn`` may close over loaded models and arrays; whatever
+    it changes stays in the worker, and its results travel back pickled. An exception in ``fn``
+    is raised here, a worker's death as a RuntimeError.
+
+    Runs a loop instead when ``workers`` (default `worker_count`) or the item count is 1, in
+    another call's worker or a daemon process, where fork is not available or CUDA is in use;
+    and where stages may run side by side (`side_by_side`, ``--jobs``; `no_fork`, a Dask task),
+    at the process's thread count there.
     """
     items = list(items)
     n = min(worker_count() if workers is None else workers, len(items))
-    if n <= 1 or _in_worker or _running_stages > 1 or _no_fork_depth or not _can_fork():
+    if _side_by_side_depth or _no_fork_depth or _running_stages > 1:
+        # (Two stages running outside `side_by_side` is a caller's error; the items then loop at
+        # the process's threads as there, since lowering them would change the other stage's.)
         for item in items:
             yield fn(item)
+        return
+    if n <= 1 or _in_worker or not _can_fork():
+        for item in items:
+            with _torch_threads_at(1):  # as in a worker (`map_item_threads`)
+                result = fn(item)
+            yield result
         return
     import multiprocessing
     from concurrent.futures import ProcessPoolExecutor

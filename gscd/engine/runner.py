@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import shutil
 import sys
 import time
@@ -319,7 +320,10 @@ def run_local(engine: Engine, run: set[str], lookup: set[str], jobs: int = 1,
             on_result(r)
 
     pending = [n for n in pl.order]
-    with ThreadPoolExecutor(max_workers=max(1, jobs)) as pool:
+    from gscd.runtime import side_by_side
+
+    # (Entered before any key is made: the torch_threads fact depends on it.)
+    with side_by_side() if jobs > 1 else contextlib.nullcontext(), ThreadPoolExecutor(max_workers=max(1, jobs)) as pool:
         running = {}
         while pending or running:
             for n in list(pending):

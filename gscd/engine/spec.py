@@ -379,7 +379,7 @@ def exporter(stage_name: str, output: str):
 
 
 @env_fact("torch_threads")
-def _torch_threads() -> int:
-    from gscd.runtime import torch_threads
+def _torch_threads():
+    from gscd.runtime import threads_fact
 
-    return torch_threads()
+    return threads_fact()

@@ -171,3 +171,77 @@ def test_parallel_map_raises_when_a_worker_dies():
 
     with pytest.raises(RuntimeError, match="worker process died"):
         list(parallel_map(die_on_one, range(4), workers=2))
+
+
+def _threads_and_sum(seed):
+    """(torch threads this ran at, a float32 sum whose rounding depends on that count)."""
+    import torch
+
+    g = torch.Generator().manual_seed(seed)
+    return torch.get_num_threads(), float(torch.randn(2_000_000, generator=g).sum())
+
+
+def test_parallel_map_items_run_at_one_thread_whatever_the_workers(monkeypatch):
+    """At GSCD_TORCH_THREADS=2 a map's items run at one thread in workers and in a loop alike
+    (a single item too), so GSCD_WORKERS changes no result (it is not in the cache key). The sum
+    of item 1 differs in its last bits at two threads on the 2-core machines."""
+    import torch
+
+    from gscd.runtime import parallel_map
+
+    monkeypatch.setenv("GSCD_TORCH_THREADS", "2")
+    before = torch.get_num_threads()
+    torch.set_num_threads(2)
+    try:
+        looped = list(parallel_map(_threads_and_sum, range(3), workers=1))
+        assert torch.get_num_threads() == 2  # restored between and after the items
+        forked = list(parallel_map(_threads_and_sum, range(3), workers=2))
+        assert looped == forked and {t for t, _ in looped} == {1}
+        assert list(parallel_map(_threads_and_sum, [1], workers=2)) == looped[1:2]  # one item: a loop
+    finally:
+        torch.set_num_threads(before)
+
+
+def test_side_by_side_stages_compute_map_items_at_the_process_threads(monkeypatch):
+    """Where stages may run side by side (--jobs 2) torch's process-wide thread count cannot be
+    lowered for one stage's items: they loop at GSCD_TORCH_THREADS, and the cache keys' fact says so."""
+    import os
+
+    import torch
+
+    from gscd.runtime import map_item_threads, parallel_map, side_by_side, threads_fact
+
+    monkeypatch.setenv("GSCD_TORCH_THREADS", "2")
+    assert threads_fact() == {"threads": 2, "map_items": 1} and map_item_threads() == 1
+    before = torch.get_num_threads()
+    torch.set_num_threads(2)
+    try:
+        with side_by_side():
+            assert threads_fact() == {"threads": 2, "map_items": 2} and map_item_threads() == 2
+            got = list(parallel_map(lambda s: (os.getpid(), _threads_and_sum(s)[0]), range(2), workers=2))
+            assert got == [(os.getpid(), 2)] * 2
+    finally:
+        torch.set_num_threads(before)
+    monkeypatch.setenv("GSCD_TORCH_THREADS", "1")
+    with side_by_side():
+        assert threads_fact() == 1  # one thread everywhere: nothing differs, keys unchanged
+
+
+def test_run_with_jobs_keys_the_side_by_side_fact(tmp_path, monkeypatch):
+    """run_dag(jobs=2) makes its keys inside `side_by_side`: at two torch threads a stage keyed on
+    torch_threads gets another key (its map items ran at two threads, not one)."""
+    from helpers import TOY, make_scene
+
+    from gscd.engine import run_dag, spec
+    from gscd.runtime import threads_fact
+
+    scene = make_scene(tmp_path / "sc")
+    run_dag(str(scene), workflow=TOY, cache=str(tmp_path / "c0"), until="src")  # registers the toy stages
+    monkeypatch.setitem(spec.ENV_FACTS, "toy_fact", threads_fact)
+    monkeypatch.setenv("GSCD_TORCH_THREADS", "2")
+    one = run_dag(str(scene), workflow=TOY, cache=str(tmp_path / "c"), until="src")
+    two = run_dag(str(scene), workflow=TOY, cache=str(tmp_path / "c"), until="src", jobs=2)
+    assert one[0].key != two[0].key and two[0].status == "ran"
+    monkeypatch.setenv("GSCD_TORCH_THREADS", "1")
+    assert run_dag(str(scene), workflow=TOY, cache=str(tmp_path / "c1"), until="src")[0].key == \
+        run_dag(str(scene), workflow=TOY, cache=str(tmp_path / "c1"), until="src", jobs=2)[0].key
