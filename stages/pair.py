@@ -38,8 +38,6 @@ removed object and detection view, its visible old place and how much of it chan
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import NamedTuple
-
 import numpy as np
 
 from gscd.engine import Ctx, InputError, stage
@@ -211,22 +209,6 @@ def _covered_by_moved(group_obj, objects, grids, cams, det, per_view, move_in_gr
     return False
 
 
-class _PoseCheck(NamedTuple):
-    """One moved object's pose check: its row in classify's table, the appearance ratio at the
-    PnP pose and after the search, the search's silhouette IoU, whether the search's pose
-    replaces PnP's (and that pose), the search's ratio where its silhouettes fit (inf where they
-    do not), and the silhouette IoU at the PnP pose."""
-
-    row: int
-    appearance_pnp: float
-    appearance_search: float
-    silhouette_search: float
-    replaced: bool
-    dT: np.ndarray
-    appearance_fit: float
-    silhouette_pnp: float
-
-
 @stage(
     name="pair",
     version="24",
@@ -249,6 +231,7 @@ def pair(ctx: Ctx, params: PairStageParams, objects, grids, gaussians, move_in_g
     from gscd.change import pairing as pg
     from gscd.change.classify import ChangedObject, objects_table, read_objects
     from gscd.change.pair_scene import PairScene
+    from gscd.change.pair_search import PairSearch, SearchRules, run_searches
     from gscd.runtime import configure_threads, parallel_map
     from stages.associate import masks_per_view
     from stages.segment3d import read_grids
@@ -294,96 +277,34 @@ def pair(ctx: Ctx, params: PairStageParams, objects, grids, gaussians, move_in_g
         up = support_up(pre_cameras, points)
         scene = PairScene(model, cams, det, post_images, params.backend)
 
-        surfaces: dict[int, tuple] = {}
+        for k, o in enumerate(objs):  # every group a search may read
+            if o.move_in_group >= 0 and f"g{o.move_in_group}.views" not in move_in_groups:
+                raise InputError(f"associate.move_in_groups: no g{o.move_in_group}.views (object {ids[k]})")
+        search = PairSearch(objs, ids, gr, gaussians, move_in_groups, per_view, cams, det, scene, up, lib,
+                            SearchRules(params.check_moved_from_masks, params.min_improvement,
+                                        params.restart_fitting_silhouettes, params.max_points))
 
-        def scores(k_obj, group):
-            """(points, silhouette score, appearance score, move-in masks' centre, a function
-            giving the centres with each view left out) of object row k_obj against move-in
-            group ``group``; None when there is nothing to compare."""
-            g = gr.get(ids[k_obj])
-            if g is None:
-                return None
-            if k_obj not in surfaces:  # (subset projected, count of all surface nodes)
-                surfaces[k_obj] = pg.surface_points(g.occupancy, g.bbox_min, g.spacing, params.max_points)
-            pts, n_surf = surfaces[k_obj]
-            if f"g{group}.views" not in move_in_groups:
-                raise InputError(f"associate.move_in_groups: no g{group}.views (object {ids[k_obj]})")
-            views = np.asarray(move_in_groups[f"g{group}.views"]).astype(int)
-            midx = np.asarray(move_in_groups[f"g{group}.mask_index"]).astype(int)
-            if len(views) < 1 or len(pts) == 0:
-                return None
-            ms = np.stack([per_view[v][j] > 0 for v, j in zip(views, midx)])
-            Ks, w2cs = cams.K[[det[v] for v in views]], cams.w2c[[det[v] for v in views]]
-            radii = [pg.footprint_radius(pts, g.spacing.max(), K, w, len(pts), n_surf) for K, w in zip(Ks, w2cs)]
-            try:
-                center = pg.ray_center(ms, Ks, w2cs) if len(views) >= 2 else _one_view_center(pts, ms[0], Ks[0], w2cs[0])
-            except ValueError:
-                return None
-            app = scene.appearance(ids[k_obj], np.asarray(gaussians[f"o{ids[k_obj]}"], np.int64), views, ms)
-            return (pts, pg.SilhouetteScore(pts, Ks, w2cs, ms, radii), app, center,
-                    lambda: pg.leave_one_out_centers(ms, Ks, w2cs))
+        def sources_after(checks):
+            """(row, rows whose groups it tries) of every pair search, given the pose checks."""
+            # Moved objects explained badly at both poses: their groups are offered like inserted ones.
+            bad = [c.row for c in checks if min(c.appearance_pnp, c.appearance_fit) > params.max_appearance_ratio]
+            targets = inserted + (bad if params.offer_unexplained else [])
+            # A badly explained moved object tries the inserted groups (its own group is its bad fit)
+            # and, trading, the other badly explained moved objects' groups.
+            takers = bad if params.unexplained_take_inserted else []
+            sources = [(kr, targets) for kr in removed + candidates]
+            sources += [(km, inserted + ([b for b in bad if b != km] if params.unexplained_trade else []))
+                        for km in takers]
+            return [(k, tried) for k, tried in sources if tried]
 
-        def check(km):
-            """(_PoseCheck or None, log lines) of moved object row km."""
-            sc = scores(km, objs[km].move_in_group)
-            if sc is None:
-                return None, []
-            pts, sil, app, mask_center, other_centers = sc
-            dT0 = objs[km].dT
-            a0 = app(dT0)
-            # Search from where the PnP pose puts the object.
-            center = dT0[:3, :3] @ pts.mean(0) + dT0[:3, 3]
-            dT, s, a = pg.best_pose(pts, center, sil, app, up, lib)
-            # A search's pose counts only where its silhouettes fit (see `check_moved`).
-            a_fit = a if s >= params.min_silhouette_iou else np.inf
-            lines = []
-            if params.check_moved_from_masks and a_fit > params.max_appearance_ratio:
-                # PnP may have put the object elsewhere: search from the masks' centre too.
-                dT2, s2, a2 = pg.best_pose_restarted(pts, mask_center, other_centers, sil, app, up, lib)
-                lines.append(f"moved {ids[km]}: search from the masks' centre {a2:.3f} (from the PnP pose {a:.3f})")
-                if s2 >= params.min_silhouette_iou and a2 < a_fit:
-                    dT, s, a, a_fit = dT2, s2, a2, a2
-            better = a_fit <= params.max_appearance_ratio and a_fit < a0 - params.min_improvement
-            lines.append(f"moved {ids[km]}: PnP pose appearance ratio {a0:.3f}, search {a:.3f} (silhouette IoU "
-                         f"{s:.3f})" + (" -> the search's pose" if better else ""))
-            return _PoseCheck(km, a0, a, s, better, dT, a_fit, sil(dT0)), lines
-
-        # Objects and pairs are independent searches: each runs in a worker process.
-        for c, lines in parallel_map(check, moved if params.check_moved else []):
-            for line in lines:
-                ctx.log(line)
-            if c is not None:
-                checks.append(c)
-
-        # Moved objects explained badly at both poses: their groups are offered like inserted ones.
-        bad = [c.row for c in checks if min(c.appearance_pnp, c.appearance_fit) > params.max_appearance_ratio]
-        unexplained = bad if params.offer_unexplained else []
-        targets = inserted + unexplained
-        # A badly explained moved object tries the inserted groups (its own group is its bad fit)
-        # and, trading, the other badly explained moved objects' groups.
-        takers = bad if params.unexplained_take_inserted else []
-        sources = [(kr, targets) for kr in removed + candidates]
-        sources += [(km, inserted + ([b for b in bad if b != km] if params.unexplained_trade else [])) for km in takers]
-        sources = [(k, tried) for k, tried in sources if tried]
-
-        def try_pair(job):
-            kr, ki = job
-            sc = scores(kr, objs[ki].move_in_group)
-            if sc is None:
-                return None
-            pts, sil, app, center, other_centers = sc
-            if params.restart_fitting_silhouettes:
-                dT, s, a = pg.best_pose_restarted(pts, center, other_centers, sil, app, up, lib)
-            else:
-                dT, s, a = pg.best_pose(pts, center, sil, app, up, lib)
-            flat = app.flat_ratio(dT) if params.max_flat_ratio is not None else None
-            return pg.PairResult(kr, ki, dT, s, a, flat=flat)
-
-        jobs = [(kr, ki) for kr, tried in sources for ki in tried]
-        for r in ctx.progress(parallel_map(try_pair, jobs), total=len(jobs), desc="pair"):
-            if r is None:
-                continue
-            results.append(r)
+        # Objects and pairs are independent searches, each in a worker process; the pairs that do
+        # not depend on the pose checks run beside them.
+        lines, checks, results = run_searches(
+            search, moved if params.check_moved else [], [(kr, inserted) for kr in removed + candidates if inserted],
+            sources_after, parallel_map, lambda it, total: ctx.progress(it, total=total, desc="pair"))
+        for line in lines:
+            ctx.log(line)
+        for r in results:
             kr, ki, flat = r.removed, r.inserted, r.flat
             ctx.log(f"{objs[kr].cls} {ids[kr]} + {objs[ki].cls} {ids[ki]}'s group: silhouette IoU {r.silhouette:.3f}, "
                     f"appearance ratio {r.appearance:.3f}" + ("" if flat is None else f", flat ratio {flat:.3f}"))
@@ -421,7 +342,7 @@ def pair(ctx: Ctx, params: PairStageParams, objects, grids, gaussians, move_in_g
                 and max(c.silhouette_pnp, c.silhouette_search) < params.min_silhouette_iou
                 and km not in took and km not in demoted):
             o = objs[km]
-            sc = scores(km, o.move_in_group) if params.leave_one_view_out else None
+            sc = search.scores(km, o.move_in_group) if params.leave_one_view_out else None
             found = pg.best_pose_leaving_views_out(sc[0], sc[1], sc[2], up, lib) if sc is not None else None
             if found is not None and found[2] <= params.max_appearance_ratio:
                 out[km] = ChangedObject("moved", found[0], o.inliers, o.views, o.template, o.move_in_group, o.best_view)
@@ -556,13 +477,3 @@ def _old_places(rows, ids, grids: dict, post_cameras, post_images, render_rgb, r
     det, maps = detection_change_maps(post_cameras, render_rgb, render_depth, post_images, change_stats,
                                       params.removed_pixel_change)
     return {k: old_place(g, det.K, det.w2c, maps) for k, g in gr.items()}
-
-
-def _one_view_center(points, mask, K, w2c):
-    """With one view, the new centre is on the mask centroid's ray at the object's old depth."""
-    ys, xs = np.nonzero(mask)
-    if not len(xs):
-        raise ValueError("empty mask")
-    z = float(np.median(points @ w2c[2, :3] + w2c[2, 3]))
-    xc = np.linalg.solve(K, [xs.mean() + 0.5, ys.mean() + 0.5, 1.0]) * z
-    return w2c[:3, :3].T @ (xc - w2c[:3, 3])
