@@ -38,6 +38,7 @@ removed object and detection view, its visible old place and how much of it chan
 from __future__ import annotations
 
 from dataclasses import dataclass
+
 import numpy as np
 
 from gscd.engine import Ctx, InputError, stage

@@ -212,6 +212,16 @@ def test_pair_stage_names_change_stats_without_homographies():
         pair(_Ctx(), PairStageParams(), **inputs)
 
 
+def test_pair_stage_names_a_move_in_group_missing_from_association():
+    from gscd.engine import InputError
+    from stages.pair import PairStageParams, pair
+
+    inputs, _ = _inputs()
+    inputs["move_in_groups"] = {"g1.views": np.array([0]), "g1.mask_index": np.array([0])}  # object 1 holds g0
+    with pytest.raises(InputError, match=r"associate.move_in_groups: no g0.views \(object 1\)"):
+        pair(_Ctx(), PairStageParams(), **inputs)
+
+
 def test_pair_stage_passes_objects_through_when_disabled():
     from stages.pair import PairStageParams, pair
 
