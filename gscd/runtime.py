@@ -49,6 +49,15 @@ def worker_count() -> int:
     return _count_from_env("GSCD_WORKERS", "auto")
 
 
+def render_threads() -> int:
+    """Threads of the CPU rasterizer's own pool (`gscd.splat._cpu`): env ``GSCD_RENDER_THREADS``,
+    a positive int or ``auto`` (the default: every available core, at most 8); 1 in a
+    `parallel_map` worker, whose siblings hold the other cores. Not a cache-key fact: the
+    rasterizer gives the same bits at any count, so it may use every core where torch runs at
+    one thread (torch's own thread count does change float rounding)."""
+    return 1 if _in_worker else _count_from_env("GSCD_RENDER_THREADS", "auto")
+
+
 _TASKS: dict[int, tuple] = {}  # token -> (fn, items); forked workers inherit it
 _running_stages = 0
 _running_lock = threading.Lock()

@@ -211,6 +211,28 @@ def test_gradients_match_brute_force(backend, opaque, cpu_ready):
         assert err < 1e-4, f"{backend} grad {k}: max error {err:.2e} relative to max |grad|"
 
 
+def test_cpu_rasterizer_gives_the_same_bits_at_any_thread_count(cpu_ready, monkeypatch):
+    """Renders and every gradient at GSCD_RENDER_THREADS 1, 2 and 3 are equal bit for bit (the
+    backward sums each Gaussian's per-tile gradients in one thread's order), so the rasterizer
+    may use every core where torch runs at one thread without changing an artifact."""
+    _skip_if_no_cpu("cpu", cpu_ready)
+    s = _scene(n=300, seed=3, C=3, width=97, height=61)  # 7 x 4 tiles per camera, boxes across them
+    names = ["means", "quats", "scales", "opacities", "colors", "viewmats"]
+    w = torch.rand(3, 61, 97, 4, generator=torch.Generator().manual_seed(1))
+
+    def run(threads):
+        monkeypatch.setenv("GSCD_RENDER_THREADS", str(threads))
+        leaves = {k: s[k].clone().requires_grad_(True) for k in names}
+        out, alpha, _ = rasterize(**{**s, **leaves}, render_mode="RGB+ED", backend="cpu")
+        ((w * out).sum() + alpha.sum()).backward()
+        return [out.detach(), alpha.detach()] + [leaves[k].grad for k in names]
+
+    one = run(1)
+    assert all(t.abs().sum() > 0 for t in one)
+    for threads in (2, 3):
+        assert all(torch.equal(a, b) for a, b in zip(one, run(threads))), threads
+
+
 @pytest.mark.parametrize("sh_degree", [0, 1, 3])
 def test_sh_colours_backends_agree(sh_degree, cpu_ready):
     if not cpu_ready:

@@ -6,7 +6,8 @@ Three compiled stages, each with a hand-written backward where it has one:
   w.r.t. means, quats, scales and viewmats (the same maths as ``projection.project_gaussians``);
 - ``bin_cpu``: depth-sorted tile lists (a counting sort by tile over a radix sort of depths),
   identical to ``projection.bin_gaussians``;
-- ``rasterize_cpu``: the tile rasterizer (same contract as ``_torch_ref.rasterize_torch``).
+- ``rasterize_cpu``: the tile rasterizer (same contract as ``_torch_ref.rasterize_torch``), on
+  `gscd.runtime.render_threads` threads of its own: its results are the same bits at any count.
 
 The extension is built on first use with ``torch.utils.cpp_extension.load`` (g++ + ninja,
 ~30-40 s once) into torch's per-machine extensions folder, or ``$GSCD_EXT_DIR`` when set, under
@@ -24,6 +25,7 @@ from pathlib import Path
 
 import torch
 
+from ...runtime import render_threads
 from ..projection import TILE_SIZE, Projected, TileBins
 
 _SOURCES = (Path(__file__).with_name("splat.cpp"), Path(__file__).with_name("project.h"))
@@ -150,8 +152,8 @@ class _RasterizeCPU(torch.autograd.Function):
     @staticmethod
     def forward(ctx, means2d, conics, colors, opacities, radii, offsets, flat_ids, width, height):
         out, alpha, t_final, last = load_extension().rasterize_fwd(
-            means2d, conics, colors, opacities, radii, offsets, flat_ids, width, height, TILE_SIZE
-        )
+            means2d, conics, colors, opacities, radii, offsets, flat_ids, width, height, TILE_SIZE,
+            render_threads())
         ctx.save_for_backward(means2d, conics, colors, opacities, radii, offsets, flat_ids,
                               t_final, last)
         ctx.size = (width, height)
@@ -164,8 +166,7 @@ class _RasterizeCPU(torch.autograd.Function):
         width, height = ctx.size
         g = load_extension().rasterize_bwd(
             means2d, conics, colors, opacities, radii, offsets, flat_ids, width, height, TILE_SIZE,
-            t_final, last, v_out.contiguous().float(), v_alpha.contiguous().float(),
-        )
+            t_final, last, v_out.contiguous().float(), v_alpha.contiguous().float(), render_threads())
         return g[0], g[1], g[2], g[3], None, None, None, None, None
 
 

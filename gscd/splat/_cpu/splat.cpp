@@ -8,12 +8,20 @@
 // by (1 - alpha) down from T ~ 1e-4 stays accurate). Projection, SH and binning are done in
 // project.h (the caller may instead supply PyTorch-made tile lists). Within a Gaussian's box
 // only each row's span of the sigma_skip ellipse is visited (solved per row).
+//
+// The rasterizer runs its tiles on `n_threads` threads of its own (not torch's pool: it gives
+// the same bits at any count, so it may use every core where torch runs at one thread). The
+// backward stores each (tile, Gaussian) gradient and sums them per Gaussian afterwards in the
+// order one thread would have added them, tile by tile and back to front.
 #include <torch/extension.h>
 #include <ATen/Parallel.h>
 
 #include <algorithm>
+#include <atomic>
 #include <cmath>
 #include <cstring>
+#include <memory>
+#include <thread>
 #include <vector>
 #if defined(__AVX2__)
 #include <immintrin.h>
@@ -22,6 +30,23 @@
 #include "project.h"
 
 namespace {
+
+// Calls make_worker() once per thread (its scratch buffers) and the worker it returns on
+// items 0 .. n-1, each exactly once, taken in turn from a shared counter. Items must write
+// disjoint outputs; a worker must not throw.
+template <class MakeWorker>
+void for_each_item(int64_t n, int n_threads, const MakeWorker& make_worker) {
+  std::atomic<int64_t> next{0};
+  auto run = [&]() {
+    auto work = make_worker();
+    for (int64_t i = next.fetch_add(1); i < n; i = next.fetch_add(1)) work(i);
+  };
+  const int64_t extra = std::min<int64_t>(std::max(n_threads, 1), n) - 1;
+  std::vector<std::thread> pool;
+  for (int64_t t = 0; t < extra; ++t) pool.emplace_back(run);
+  run();
+  for (auto& th : pool) th.join();
+}
 
 constexpr float kAlphaThreshold = 1.0f / 255.0f;
 constexpr float kAlphaMax = 0.999f;
@@ -136,16 +161,13 @@ template <int D>
 void forward_impl(const float* means2d, const float* conics, const float* colors, const float* opac,
                   const int32_t* radii, const int64_t* offsets, const int64_t* ids, int64_t C,
                   int64_t N, int W, int H, int ts, float* out, float* out_alpha, double* t_final,
-                  int32_t* last_ids) {
+                  int32_t* last_ids, int n_threads) {
   const int tiles_x = (W + ts - 1) / ts, tiles_y = (H + ts - 1) / ts;
   const int64_t n_tiles = int64_t(tiles_x) * tiles_y;
-  at::parallel_for(0, C * n_tiles, 1, [&](int64_t begin, int64_t end) {
-    std::vector<double> T(ts * ts);
-    std::vector<float> acc(ts * ts * D);
-    std::vector<int32_t> last(ts * ts);
-    std::vector<char> done(ts * ts);
-    alignas(64) float al[kLanes], vis[kLanes];
-    for (int64_t ct = begin; ct < end; ++ct) {
+  for_each_item(C * n_tiles, n_threads, [&]() {  // one thread's scratch, reused tile after tile
+    return [&, T = std::vector<double>(ts * ts), acc = std::vector<float>(ts * ts * D),
+            last = std::vector<int32_t>(ts * ts), done = std::vector<char>(ts * ts)](int64_t ct) mutable {
+      alignas(64) float al[kLanes], vis[kLanes];
       const int64_t c = ct / n_tiles;
       const Tile t = tile_rect(ct % n_tiles, tiles_x, ts, W, H);
       const int npix = t.w * t.h;
@@ -202,7 +224,7 @@ void forward_impl(const float* means2d, const float* conics, const float* colors
           last_ids[pix] = last[p];
         }
       }
-    }
+    };
   });
 }
 
@@ -212,29 +234,19 @@ void backward_impl(const float* means2d, const float* conics, const float* color
                    const int64_t* ids, int64_t C, int64_t N, int W, int H, int ts,
                    const double* t_final, const int32_t* last_ids, const float* v_out,
                    const float* v_out_alpha, float* v_means2d, float* v_conics, float* v_colors,
-                   float* v_opac) {
+                   float* v_opac, int n_threads) {
   const int tiles_x = (W + ts - 1) / ts, tiles_y = (H + ts - 1) / ts;
   const int64_t n_tiles = int64_t(tiles_x) * tiles_y;
-  // One gradient buffer per worker thread (tiles share Gaussians); thread 0 writes in place.
-  const int n_threads = std::max(1, at::get_num_threads());
-  const int64_t stride = C * N * (6 + D);
-  std::vector<std::vector<float>> extra(n_threads - 1);
-  at::parallel_for(0, C * n_tiles, 1, [&](int64_t begin, int64_t end) {
-    const int tid = at::get_thread_num();
-    float *gm = v_means2d, *gc = v_conics, *gcol = v_colors, *go = v_opac;
-    if (tid > 0) {
-      auto& buf = extra[tid - 1];
-      if (buf.empty()) buf.assign(stride, 0.0f);
-      gm = buf.data();
-      gc = gm + C * N * 2;
-      go = gc + C * N * 3;
-      gcol = go + C * N;
-    }
-    std::vector<double> T(ts * ts), Tf(ts * ts), buf(ts * ts * D);
-    std::vector<float> vr(ts * ts * D), va(ts * ts);
-    std::vector<int32_t> last(ts * ts);
-    alignas(64) float al[kLanes], vis_row[kLanes];
-    for (int64_t ct = begin; ct < end; ++ct) {
+  // Per (tile, Gaussian) entry k of the tile lists, its gradients (means2d 2, conic 3, opacity
+  // 1, colours D); per tile, how many of its entries got one (the front ones).
+  constexpr int S = 6 + D;
+  std::unique_ptr<float[]> grad(new float[std::max<int64_t>(offsets[C * n_tiles], 1) * S]);
+  std::vector<int32_t> tile_last(C * n_tiles, 0);
+  for_each_item(C * n_tiles, n_threads, [&]() {  // one thread's scratch, reused tile after tile
+    return [&, T = std::vector<double>(ts * ts), Tf = std::vector<double>(ts * ts),
+            buf = std::vector<double>(ts * ts * D), vr = std::vector<float>(ts * ts * D),
+            va = std::vector<float>(ts * ts), last = std::vector<int32_t>(ts * ts)](int64_t ct) mutable {
+      alignas(64) float al[kLanes], vis_row[kLanes];
       const int64_t c = ct / n_tiles;
       const Tile t = tile_rect(ct % n_tiles, tiles_x, ts, W, H);
       int32_t max_last = 0;
@@ -252,6 +264,7 @@ void backward_impl(const float* means2d, const float* conics, const float* color
           }
         }
       }
+      tile_last[ct] = max_last;
       const int64_t start = offsets[ct];
       for (int64_t k = start + max_last - 1; k >= start; --k) {
         const int32_t rank = int32_t(k - start);
@@ -300,26 +313,31 @@ void backward_impl(const float* means2d, const float* conics, const float* color
             }
           }
         }
-        gm[cg * 2] += float(g_mx);
-        gm[cg * 2 + 1] += float(g_my);
-        gc[cg * 3] += float(g_ca);
-        gc[cg * 3 + 1] += float(g_cb);
-        gc[cg * 3 + 2] += float(g_cc);
-        go[cg] += float(g_op);
-        for (int d = 0; d < D; ++d) gcol[cg * D + d] += float(g_col[d]);
+        float* g = grad.get() + k * S;
+        g[0] = float(g_mx);
+        g[1] = float(g_my);
+        g[2] = float(g_ca);
+        g[3] = float(g_cb);
+        g[4] = float(g_cc);
+        g[5] = float(g_op);
+        for (int d = 0; d < D; ++d) g[6 + d] = float(g_col[d]);
       }
-    }
+    };
   });
-  for (auto& buf : extra) {
-    if (buf.empty()) continue;
-    const float* gm = buf.data();
-    const float* gc = gm + C * N * 2;
-    const float* go = gc + C * N * 3;
-    const float* gcol = go + C * N;
-    for (int64_t i = 0; i < C * N * 2; ++i) v_means2d[i] += gm[i];
-    for (int64_t i = 0; i < C * N * 3; ++i) v_conics[i] += gc[i];
-    for (int64_t i = 0; i < C * N; ++i) v_opac[i] += go[i];
-    for (int64_t i = 0; i < C * N * D; ++i) v_colors[i] += gcol[i];
+  // Sums in the order of one thread walking the tiles: the same float additions, the same bits.
+  for (int64_t ct = 0; ct < C * n_tiles; ++ct) {
+    const int64_t c = ct / n_tiles, start = offsets[ct];
+    for (int64_t k = start + tile_last[ct] - 1; k >= start; --k) {
+      const int64_t cg = c * N + ids[k];
+      const float* g = grad.get() + k * S;
+      v_means2d[cg * 2] += g[0];
+      v_means2d[cg * 2 + 1] += g[1];
+      v_conics[cg * 3] += g[2];
+      v_conics[cg * 3 + 1] += g[3];
+      v_conics[cg * 3 + 2] += g[4];
+      v_opac[cg] += g[5];
+      for (int d = 0; d < D; ++d) v_colors[cg * D + d] += g[6 + d];
+    }
   }
 }
 
@@ -341,7 +359,8 @@ void check(const torch::Tensor& x, const char* name, torch::ScalarType dtype) {
 std::vector<torch::Tensor> rasterize_fwd(torch::Tensor means2d, torch::Tensor conics,
                                          torch::Tensor colors, torch::Tensor opac,
                                          torch::Tensor radii, torch::Tensor offsets,
-                                         torch::Tensor ids, int64_t W, int64_t H, int64_t ts) {
+                                         torch::Tensor ids, int64_t W, int64_t H, int64_t ts,
+                                         int64_t n_threads) {
   check(means2d, "means2d", torch::kFloat32);
   check(conics, "conics", torch::kFloat32);
   check(colors, "colors", torch::kFloat32);
@@ -360,7 +379,7 @@ std::vector<torch::Tensor> rasterize_fwd(torch::Tensor means2d, torch::Tensor co
                                  radii.data_ptr<int32_t>(), offsets.data_ptr<int64_t>(),
                                  ids.data_ptr<int64_t>(), C, N, int(W), int(H), int(ts),
                                  out.data_ptr<float>(), out_alpha.data_ptr<float>(),
-                                 t_final.data_ptr<double>(), last.data_ptr<int32_t>()));
+                                 t_final.data_ptr<double>(), last.data_ptr<int32_t>(), int(n_threads)));
   return {out, out_alpha, t_final, last};
 }
 
@@ -369,7 +388,8 @@ std::vector<torch::Tensor> rasterize_bwd(torch::Tensor means2d, torch::Tensor co
                                          torch::Tensor radii, torch::Tensor offsets,
                                          torch::Tensor ids, int64_t W, int64_t H, int64_t ts,
                                          torch::Tensor t_final, torch::Tensor last,
-                                         torch::Tensor v_out, torch::Tensor v_out_alpha) {
+                                         torch::Tensor v_out, torch::Tensor v_out_alpha,
+                                         int64_t n_threads) {
   check(t_final, "t_final", torch::kFloat64);
   check(last, "last_ids", torch::kInt32);
   check(v_out, "grad colors", torch::kFloat32);
@@ -385,7 +405,7 @@ std::vector<torch::Tensor> rasterize_bwd(torch::Tensor means2d, torch::Tensor co
       ids.data_ptr<int64_t>(), C, N, int(W), int(H), int(ts), t_final.data_ptr<double>(),
       last.data_ptr<int32_t>(), v_out.data_ptr<float>(), v_out_alpha.data_ptr<float>(),
       v_means2d.data_ptr<float>(), v_conics.data_ptr<float>(), v_colors.data_ptr<float>(),
-      v_opac.data_ptr<float>()));
+      v_opac.data_ptr<float>(), int(n_threads)));
   return {v_means2d, v_conics, v_colors, v_opac};
 }
 
