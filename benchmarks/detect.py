@@ -11,10 +11,11 @@ Usage: python benchmarks/detect.py [--scene demo] [--cache DIR] [--repeat 1] [--
        [--set STAGE.PARAM=VALUE ...]
 The first run builds whatever is missing; each timed run then forces every change-detection
 stage to rebuild and reports per-stage and total wall seconds (goal on the 2-core machine:
-<= 60 s for 4 + 4 post views at 320x240). GSCD_TORCH_THREADS=2 was the fastest setting there in
-session 29 (63.9-79 s against 75 s at one thread): the stages' per-view and per-object work then
-runs in GSCD_WORKERS worker processes at one thread each (default both cores), the rest in this
-process at two threads; at two threads the workers gain little over GSCD_WORKERS=1.
+<= 60 s for 4 + 4 post views at 320x240). The stages' per-view and per-object work runs in
+GSCD_WORKERS worker processes at one torch thread each (default every core), and the CPU
+rasterizer on GSCD_RENDER_THREADS threads of its own (default every core), so since session 30
+the default one torch thread is as fast as GSCD_TORCH_THREADS=2 was (66.8 / 69.1 s against
+75.8 / 74.6 s with session 29's code, run alternately; 68.3 s at two threads).
 """
 
 from __future__ import annotations
