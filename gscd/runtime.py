@@ -58,6 +58,14 @@ def render_threads() -> int:
     return 1 if _in_worker else _count_from_env("GSCD_RENDER_THREADS", "auto")
 
 
+def check_env() -> None:
+    """ValueError naming the first of GSCD_TORCH_THREADS, GSCD_WORKERS and GSCD_RENDER_THREADS
+    whose value is not a positive int or ``auto`` (run_dag checks them before any stage runs)."""
+    torch_threads()
+    worker_count()
+    _count_from_env("GSCD_RENDER_THREADS", "auto")
+
+
 _TASKS: dict[int, tuple] = {}  # token -> (fn, items); forked workers inherit it
 _running_stages = 0
 _running_lock = threading.Lock()

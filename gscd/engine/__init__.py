@@ -18,10 +18,16 @@ def run_dag(scene: str, workflow=None, cache: str | None = None, sets=None, unti
 
     Raises InputError for bad input, exactly where the CLI exits 2.
     """
+    from gscd.runtime import check_env
+
     from .runner import Engine, plan_selection, run_local
     from .store import Store, default_cache_url
     from .workflow import load_pipeline, resolve_scene
 
+    try:
+        check_env()
+    except ValueError as e:  # a bad GSCD_* count: named before anything runs
+        raise InputError(str(e)) from None
     sc = resolve_scene(scene, data_root)
     pl = load_pipeline(workflow, sc, list(sets or ()), list(enable or ()))
     for f in force:

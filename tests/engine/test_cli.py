@@ -222,3 +222,12 @@ def test_every_command_prints_its_help():
         res = runner.invoke(app, [*path, "--help"])
         assert res.exit_code == 0, (path, res.output, res.exception)
         assert "Usage" in res.output, path
+
+
+@pytest.mark.parametrize("var", ["GSCD_TORCH_THREADS", "GSCD_WORKERS", "GSCD_RENDER_THREADS"])
+def test_a_bad_thread_or_worker_count_is_named_before_anything_runs(var, scene, tmp_path, monkeypatch):
+    monkeypatch.setenv(var, "two")
+    r = gscd("dag", "run", "--scene", scene, "--cache", tmp_path / "cache", "--workflow", TOY)
+    assert r.exit_code == 2, r.output
+    assert r.stderr.strip() == f"error: {var}: expected a positive int or 'auto', got 'two'"
+    assert not (tmp_path / "cache").exists() or not list((tmp_path / "cache").rglob("manifest.json"))
