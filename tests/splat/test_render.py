@@ -213,10 +213,12 @@ def test_gradients_match_brute_force(backend, opaque, cpu_ready):
 
 def test_cpu_rasterizer_gives_the_same_bits_at_any_thread_count(cpu_ready, monkeypatch):
     """Renders and every gradient at GSCD_RENDER_THREADS 1, 2 and 3 are equal bit for bit (the
-    backward sums each Gaussian's per-tile gradients in one thread's order), so the rasterizer
-    may use every core where torch runs at one thread without changing an artifact."""
+    backward sums each Gaussian's per-tile gradients in one thread's order; the projection's
+    forward writes each Gaussian's outputs alone), so the rasterizer may use every core where
+    torch runs at one thread without changing an artifact."""
     _skip_if_no_cpu("cpu", cpu_ready)
-    s = _scene(n=300, seed=3, C=3, width=97, height=61)  # 7 x 4 tiles per camera, boxes across them
+    # 7 x 4 tiles per camera, boxes across them; more Gaussians than one projection item (2048).
+    s = _scene(n=5000, seed=3, C=3, width=97, height=61)
     names = ["means", "quats", "scales", "opacities", "colors", "viewmats"]
     w = torch.rand(3, 61, 97, 4, generator=torch.Generator().manual_seed(1))
 

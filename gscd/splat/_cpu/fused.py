@@ -109,7 +109,7 @@ class _ProjectCPU(torch.autograd.Function):
     @staticmethod
     def forward(ctx, means, quats, scales, viewmats, opacities, Ks, width, height, near, far, eps2d):
         means2d, conics, depths, radii = load_extension().project_fwd(
-            means, quats, scales, opacities, viewmats, Ks, width, height, near, far, eps2d)
+            means, quats, scales, opacities, viewmats, Ks, width, height, near, far, eps2d, render_threads())
         ctx.save_for_backward(means, quats, scales, viewmats, Ks)
         ctx.args = (width, height, near, far, eps2d)
         ctx.mark_non_differentiable(radii)

@@ -4,19 +4,40 @@
 // treatment of culled entries (z outside [near, far] -> z replaced by 1, degenerate 2D
 // covariance -> det replaced by 1), so that gradients agree with autograd through the PyTorch
 // version. Per Gaussian the maths is explicit 3x3/2x3 algebra in double (no batched matmuls);
-// camera-pose gradients are summed per camera in double.
+// camera-pose gradients are summed per camera in double. The forward runs on threads of our
+// own (the same bits at any count); the backward on torch's, whose per-thread camera sums depend
+// on the count (one thread by default).
 #pragma once
 #include <torch/extension.h>
 #include <ATen/Parallel.h>
 
 #include <algorithm>
+#include <atomic>
 #include <cmath>
 #include <cstdint>
 #include <cstring>
 #include <mutex>
+#include <thread>
 #include <vector>
 
 namespace gscd_proj {
+
+// Calls make_worker() once per thread (its scratch buffers) and the worker it returns on
+// items 0 .. n-1, each exactly once, taken in turn from a shared counter, on n_threads threads
+// of our own (not torch's pool). Items must write disjoint outputs; a worker must not throw.
+template <class MakeWorker>
+void for_each_item(int64_t n, int n_threads, const MakeWorker& make_worker) {
+  std::atomic<int64_t> next{0};
+  auto run = [&]() {
+    auto work = make_worker();
+    for (int64_t i = next.fetch_add(1); i < n; i = next.fetch_add(1)) work(i);
+  };
+  const int64_t extra = std::min<int64_t>(std::max(n_threads, 1), n) - 1;
+  std::vector<std::thread> pool;
+  for (int64_t t = 0; t < extra; ++t) pool.emplace_back(run);
+  run();
+  for (auto& th : pool) th.join();
+}
 
 constexpr float kAlphaThreshold = 1.0f / 255.0f;
 constexpr float kMaxExtend = 3.33f;
@@ -125,12 +146,13 @@ inline void project_one(const float* mean, const Covar& cv, const Cam& k, double
 inline void project_fwd(const float* means, const float* quats, const float* scales,
                         const float* opac, const float* viewmats, const float* Ks, int64_t C,
                         int64_t N, int W, int H, double near, double far, double eps2d,
-                        float* means2d, float* conics, float* depths, int32_t* radii) {
+                        float* means2d, float* conics, float* depths, int32_t* radii, int n_threads) {
   const std::vector<Cam> cams = load_cams(viewmats, Ks, C, W, H);
-  at::parallel_for(0, N, 2048, [&](int64_t begin, int64_t end) {
+  constexpr int64_t kChunk = 2048;  // Gaussians per item (each Gaussian's outputs are its own)
+  for_each_item((N + kChunk - 1) / kChunk, n_threads, [&]() { return [&](int64_t item) {
     Covar cv;
     Proj2D p;
-    for (int64_t n = begin; n < end; ++n) {
+    for (int64_t n = item * kChunk; n < std::min(N, (item + 1) * kChunk); ++n) {
       covar(quats + n * 4, scales + n * 3, cv);
       for (int64_t c = 0; c < C; ++c) {
         const Cam& k = cams[c];
@@ -159,7 +181,7 @@ inline void project_fwd(const float* means, const float* quats, const float* sca
         radii[cn * 2 + 1] = ok ? int32_t(ry) : 0;
       }
     }
-  });
+  }; });
 }
 
 // Gradients w.r.t. means (N,3), quats (N,4), scales (N,3) and viewmats (C,4,4) from those of

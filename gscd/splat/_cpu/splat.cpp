@@ -9,19 +9,18 @@
 // project.h (the caller may instead supply PyTorch-made tile lists). Within a Gaussian's box
 // only each row's span of the sigma_skip ellipse is visited (solved per row).
 //
-// The rasterizer runs its tiles on `n_threads` threads of its own (not torch's pool: it gives
-// the same bits at any count, so it may use every core where torch runs at one thread). The
-// backward stores each (tile, Gaussian) gradient and sums them per Gaussian afterwards in the
-// order one thread would have added them, tile by tile and back to front.
+// The rasterizer runs its tiles on `n_threads` threads of its own (project.h's for_each_item,
+// not torch's pool: it gives the same bits at any count, so it may use every core where torch
+// runs at one thread). The backward stores each (tile, Gaussian) gradient and sums them per
+// Gaussian afterwards in the order one thread would have added them, tile by tile and back to
+// front.
 #include <torch/extension.h>
 #include <ATen/Parallel.h>
 
 #include <algorithm>
-#include <atomic>
 #include <cmath>
 #include <cstring>
 #include <memory>
-#include <thread>
 #include <vector>
 #if defined(__AVX2__)
 #include <immintrin.h>
@@ -31,22 +30,7 @@
 
 namespace {
 
-// Calls make_worker() once per thread (its scratch buffers) and the worker it returns on
-// items 0 .. n-1, each exactly once, taken in turn from a shared counter. Items must write
-// disjoint outputs; a worker must not throw.
-template <class MakeWorker>
-void for_each_item(int64_t n, int n_threads, const MakeWorker& make_worker) {
-  std::atomic<int64_t> next{0};
-  auto run = [&]() {
-    auto work = make_worker();
-    for (int64_t i = next.fetch_add(1); i < n; i = next.fetch_add(1)) work(i);
-  };
-  const int64_t extra = std::min<int64_t>(std::max(n_threads, 1), n) - 1;
-  std::vector<std::thread> pool;
-  for (int64_t t = 0; t < extra; ++t) pool.emplace_back(run);
-  run();
-  for (auto& th : pool) th.join();
-}
+using gscd_proj::for_each_item;
 
 constexpr float kAlphaThreshold = 1.0f / 255.0f;
 constexpr float kAlphaMax = 0.999f;
@@ -412,7 +396,8 @@ std::vector<torch::Tensor> rasterize_bwd(torch::Tensor means2d, torch::Tensor co
 std::vector<torch::Tensor> project_fwd(torch::Tensor means, torch::Tensor quats,
                                        torch::Tensor scales, torch::Tensor opac,
                                        torch::Tensor viewmats, torch::Tensor Ks, int64_t W,
-                                       int64_t H, double near, double far, double eps2d) {
+                                       int64_t H, double near, double far, double eps2d,
+                                       int64_t n_threads) {
   check(means, "means", torch::kFloat32);
   check(quats, "quats", torch::kFloat32);
   check(scales, "scales", torch::kFloat32);
@@ -428,7 +413,7 @@ std::vector<torch::Tensor> project_fwd(torch::Tensor means, torch::Tensor quats,
                          scales.data_ptr<float>(), opac.data_ptr<float>(),
                          viewmats.data_ptr<float>(), Ks.data_ptr<float>(), C, N, int(W), int(H),
                          near, far, eps2d, means2d.data_ptr<float>(), conics.data_ptr<float>(),
-                         depths.data_ptr<float>(), radii.data_ptr<int32_t>());
+                         depths.data_ptr<float>(), radii.data_ptr<int32_t>(), int(n_threads));
   return {means2d, conics, depths, radii};
 }
 
