@@ -63,7 +63,7 @@ def check_env() -> None:
     whose value is not a positive int or ``auto`` (run_dag checks them before any stage runs)."""
     torch_threads()
     worker_count()
-    _count_from_env("GSCD_RENDER_THREADS", "auto")
+    render_threads()
 
 
 _TASKS: dict[int, tuple] = {}  # token -> (fn, items); forked workers inherit it

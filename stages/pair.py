@@ -3,8 +3,9 @@
 Classification calls an object moved only when its template features match the move-in
 features; a small or weakly textured object that moved comes out as *removed* at its old place
 and *inserted* at its new one. Here each such pair is tested by shape and appearance
-(`gscd.change.pairing`): the removed object's voxel grid is turned about the support-plane
-normal and slid until its silhouettes cover the inserted object's move-in masks, and its
+(`gscd.change.pairing`, its searches run as jobs by `gscd.change.pair_search`): the removed
+object's voxel grid is turned about the support-plane normal and slid until its silhouettes
+cover the inserted object's move-in masks, and its
 Gaussians, moved there, must explain the captures inside those masks much better than the model
 without them. An accepted pair becomes a moved object (the removed row, with the pose change
 found and the inserted row's move-in group); the inserted row goes. The 3DGS-CD paper has no

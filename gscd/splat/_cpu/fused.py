@@ -3,7 +3,8 @@
 Three compiled stages, each with a hand-written backward where it has one:
 
 - ``project_cpu``: gsplat-classic projection (means2d, conics, depths, radii), differentiable
-  w.r.t. means, quats, scales and viewmats (the same maths as ``projection.project_gaussians``);
+  w.r.t. means, quats, scales and viewmats (the same maths as ``projection.project_gaussians``),
+  its forward on the rasterizer's threads (below), its backward on torch's;
 - ``bin_cpu``: depth-sorted tile lists (a counting sort by tile over a radix sort of depths),
   identical to ``projection.bin_gaussians``;
 - ``rasterize_cpu``: the tile rasterizer (same contract as ``_torch_ref.rasterize_torch``), on
