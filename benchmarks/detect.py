@@ -47,7 +47,7 @@ def reference_seconds(repeats: int = 3) -> float:
 def main() -> None:
     from gscd.engine import run_dag
     from gscd.engine.store import default_cache_url
-    from gscd.runtime import configure_threads
+    from gscd.runtime import configure_threads, render_threads, worker_count
 
     ap = argparse.ArgumentParser()
     ap.add_argument("--scene", default="demo")
@@ -59,6 +59,8 @@ def main() -> None:
     ap.add_argument("--no-reference", action="store_true", help="skip the reference workload")
     a = ap.parse_args()
     threads = configure_threads(import_torch=True)
+    print(f"{threads} torch threads, {worker_count()} worker processes (GSCD_WORKERS), "
+          f"{render_threads()} render threads (GSCD_RENDER_THREADS)")
     if not a.no_reference:
         print(f"reference: one MobileSAM embedding {reference_seconds():.2f} s ({threads} torch threads)")
     cache = a.cache or default_cache_url()
