@@ -11,9 +11,9 @@
 //
 // The rasterizer runs its tiles on `n_threads` threads of its own (project.h's for_each_item,
 // not torch's pool: it gives the same bits at any count, so it may use every core where torch
-// runs at one thread). The backward stores each (tile, Gaussian) gradient and sums them per
-// Gaussian afterwards in the order one thread would have added them, tile by tile and back to
-// front.
+// runs at one thread). The backward stores the gradients of each (tile, Gaussian) entry that
+// reaches a pixel (the front of each tile's list) and sums them per Gaussian afterwards in the
+// order one thread would have added them, tile by tile and back to front.
 #include <torch/extension.h>
 #include <ATen/Parallel.h>
 
@@ -221,11 +221,22 @@ void backward_impl(const float* means2d, const float* conics, const float* color
                    float* v_opac, int n_threads) {
   const int tiles_x = (W + ts - 1) / ts, tiles_y = (H + ts - 1) / ts;
   const int64_t n_tiles = int64_t(tiles_x) * tiles_y;
-  // Per (tile, Gaussian) entry k of the tile lists, its gradients (means2d 2, conic 3, opacity
-  // 1, colours D); per tile, how many of its entries got one (the front ones).
+  // Per tile, how many of its list's entries reach a pixel (the front ones: the rest get no
+  // gradient), and where their gradients (means2d 2, conic 3, opacity 1, colours D) start in
+  // `grad`, which holds only those entries.
   constexpr int S = 6 + D;
-  std::unique_ptr<float[]> grad(new float[std::max<int64_t>(offsets[C * n_tiles], 1) * S]);
   std::vector<int32_t> tile_last(C * n_tiles, 0);
+  std::vector<int64_t> grad_start(C * n_tiles + 1, 0);
+  for (int64_t ct = 0; ct < C * n_tiles; ++ct) {
+    const int64_t c = ct / n_tiles;
+    const Tile t = tile_rect(ct % n_tiles, tiles_x, ts, W, H);
+    int32_t max_last = 0;
+    for (int y = 0; y < t.h; ++y)
+      for (int x = 0; x < t.w; ++x) max_last = std::max(max_last, last_ids[(c * H + t.y0 + y) * W + t.x0 + x]);
+    tile_last[ct] = max_last;
+    grad_start[ct + 1] = grad_start[ct] + max_last;
+  }
+  std::unique_ptr<float[]> grad(new float[std::max<int64_t>(grad_start[C * n_tiles], 1) * S]);
   for_each_item(C * n_tiles, n_threads, [&]() {  // one thread's scratch, reused tile after tile
     return [&, T = std::vector<double>(ts * ts), Tf = std::vector<double>(ts * ts),
             buf = std::vector<double>(ts * ts * D), vr = std::vector<float>(ts * ts * D),
@@ -233,14 +244,13 @@ void backward_impl(const float* means2d, const float* conics, const float* color
       alignas(64) float al[kLanes], vis_row[kLanes];
       const int64_t c = ct / n_tiles;
       const Tile t = tile_rect(ct % n_tiles, tiles_x, ts, W, H);
-      int32_t max_last = 0;
+      const int32_t max_last = tile_last[ct];
       for (int y = 0; y < t.h; ++y) {
         for (int x = 0; x < t.w; ++x) {
           const int p = y * t.w + x;
           const int64_t pix = (c * H + t.y0 + y) * W + t.x0 + x;
           T[p] = Tf[p] = t_final[pix];
           last[p] = last_ids[pix];
-          max_last = std::max(max_last, last[p]);
           va[p] = v_out_alpha[pix];
           for (int d = 0; d < D; ++d) {
             vr[p * D + d] = v_out[pix * D + d];
@@ -248,7 +258,6 @@ void backward_impl(const float* means2d, const float* conics, const float* color
           }
         }
       }
-      tile_last[ct] = max_last;
       const int64_t start = offsets[ct];
       for (int64_t k = start + max_last - 1; k >= start; --k) {
         const int32_t rank = int32_t(k - start);
@@ -297,7 +306,7 @@ void backward_impl(const float* means2d, const float* conics, const float* color
             }
           }
         }
-        float* g = grad.get() + k * S;
+        float* g = grad.get() + (grad_start[ct] + k - start) * S;
         g[0] = float(g_mx);
         g[1] = float(g_my);
         g[2] = float(g_ca);
@@ -313,7 +322,7 @@ void backward_impl(const float* means2d, const float* conics, const float* color
     const int64_t c = ct / n_tiles, start = offsets[ct];
     for (int64_t k = start + tile_last[ct] - 1; k >= start; --k) {
       const int64_t cg = c * N + ids[k];
-      const float* g = grad.get() + k * S;
+      const float* g = grad.get() + (grad_start[ct] + k - start) * S;
       v_means2d[cg * 2] += g[0];
       v_means2d[cg * 2 + 1] += g[1];
       v_conics[cg * 3] += g[2];
