@@ -67,58 +67,43 @@ def check_env() -> None:
 
 
 _TASKS: dict[int, tuple] = {}  # token -> (fn, items); forked workers inherit it
-_running_stages = 0
-_running_lock = threading.Lock()
+_open = {"stages": 0, "no_fork": 0, "side_by_side": 0}  # blocks open in this process, by kind
+_open_lock = threading.Lock()
 
 
 @contextlib.contextmanager
-def stage_running():
-    """Counts the stages running in this process (the engine wraps each build in it): with two
-    at once (``--jobs``), a fork could copy a lock the other holds, so `parallel_map` loops."""
-    global _running_stages
-    with _running_lock:
-        _running_stages += 1
+def _counted(kind: str):
+    with _open_lock:
+        _open[kind] += 1
     try:
         yield
     finally:
-        with _running_lock:
-            _running_stages -= 1
+        with _open_lock:
+            _open[kind] -= 1
 
 
-_no_fork_depth = 0
+def stage_running():
+    """Counts the stages running in this process (the engine wraps each build in it): with two
+    at once (``--jobs``), a fork could copy a lock the other holds, so `parallel_map` loops."""
+    return _counted("stages")
 
 
-@contextlib.contextmanager
 def no_fork():
     """`parallel_map` loops in the calling process inside this block (process-wide): for callers
     with threads of their own that a fork would copy mid-work (the Dask executor, whose tasks may
     also run side by side: see `side_by_side`)."""
-    global _no_fork_depth
-    with _running_lock:
-        _no_fork_depth += 1
-    try:
-        yield
-    finally:
-        with _running_lock:
-            _no_fork_depth -= 1
+    return _counted("no_fork")
 
 
-_side_by_side_depth = 0
-
-
-@contextlib.contextmanager
 def side_by_side():
     """Stages may run side by side in this process inside this block (``--jobs`` > 1; Dask tasks
     are run under `no_fork`, which counts too): `parallel_map` then computes its items at the
     process's torch thread count (see `map_item_threads`)."""
-    global _side_by_side_depth
-    with _running_lock:
-        _side_by_side_depth += 1
-    try:
-        yield
-    finally:
-        with _running_lock:
-            _side_by_side_depth -= 1
+    return _counted("side_by_side")
+
+
+def _stages_side_by_side() -> bool:
+    return bool(_open["side_by_side"] or _open["no_fork"])
 
 
 def map_item_threads() -> int:
@@ -127,7 +112,7 @@ def map_item_threads() -> int:
     depends on the thread count); `torch_threads` where stages may run side by side in this
     process (`side_by_side`, `no_fork`), as torch's thread count is process-wide and cannot be
     lowered for one stage's items there."""
-    return torch_threads() if (_side_by_side_depth or _no_fork_depth) else 1
+    return torch_threads() if _stages_side_by_side() else 1
 
 
 def threads_fact():
@@ -209,7 +194,7 @@ def parallel_map(fn, items, workers: int | None = None):
     """
     items = list(items)
     n = min(worker_count() if workers is None else workers, len(items))
-    if _side_by_side_depth or _no_fork_depth or _running_stages > 1:
+    if _stages_side_by_side() or _open["stages"] > 1:
         # (Two stages running outside `side_by_side` is a caller's error; the items then loop at
         # the process's threads as there, since lowering them would change the other stage's.)
         for item in items:
