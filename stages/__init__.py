@@ -4,6 +4,8 @@ Environment facts shared by several stages are registered here, since the engine
 package before any stage module.
 """
 
+import re
+
 from gscd.engine import env_fact
 
 
@@ -14,6 +16,39 @@ def library_params(stage_params, lib_cls):
 
     have = {f.name for f in fields(stage_params)}
     return lib_cls(**{f.name: getattr(stage_params, f.name) for f in fields(lib_cls) if f.name in have})
+
+
+_INTERVAL = re.compile(r"in ([\[(])(-?[\d.e]+|-inf), (-?[\d.e]+|inf)([\])])")
+_BOUND = re.compile(r"(>=|>|<=|<) (-?[\d.e]+)")
+
+
+def check_ranges(stage_name: str, params, rules: dict[str, str]) -> None:
+    """Raise InputError naming the first field of ``params`` outside its rule in ``rules``.
+
+    A rule is the text the error quotes after "expected": an interval ("in [0, 1)", either end
+    may be inf) or a bound (">= 0", "> 0", "<= 1"), then optional words (a unit), then
+    optionally "or None" (None passes). E.g. {"resolution": ">= 2 nodes per axis",
+    "vote_hidden_margin": ">= 0 or None"}.
+    """
+    from gscd.engine import InputError
+
+    for name, rule in rules.items():
+        value = getattr(params, name)
+        if value is None and rule.endswith(" or None"):
+            continue
+        m = _INTERVAL.match(rule)
+        if m:
+            lo, hi = float(m[2]), float(m[3])
+            ok = value is not None and (lo <= value if m[1] == "[" else lo < value) and (
+                value <= hi if m[4] == "]" else value < hi)
+        else:
+            b = _BOUND.match(rule)
+            if b is None:
+                raise ValueError(f"check_ranges: rule {rule!r} of {name} is neither an interval nor a bound")
+            x = float(b[2])
+            ok = value is not None and {">=": value >= x, ">": value > x, "<=": value <= x, "<": value < x}[b[1]]
+        if not ok:
+            raise InputError(f"{stage_name}.{name}: {value}; expected {rule}")
 
 
 def support_up(pre_cameras, points):

@@ -134,3 +134,13 @@ def render_post(ctx: Ctx, params: RenderPostParams, model, cameras, pre_cameras)
         raise InputError(f"train.model: {e}") from None
     ctx.log(f"rendered {len(cams)} detection views at {rgb.shape[2]}x{rgb.shape[1]}")
     return {"rgb": rgb, "depth": depth, "alpha": alpha}
+
+
+def depth_without(model, drop: np.ndarray, cams, backend: str, depth_max_scale: float | None,
+                  scene_scale: float) -> np.ndarray:
+    """(C, H, W) z-depth at ``cams`` of the model arrays without the Gaussians ``drop`` (int
+    indices): what the pre-change scene shows once its moved and removed objects are gone."""
+    keep = np.ones(len(model["means"]), bool)
+    keep[np.asarray(drop, np.int64)] = False
+    rp = RenderPostParams(backend=backend, depth_max_scale=depth_max_scale)
+    return render_views({key: np.asarray(model[key])[keep] for key in model}, cams, rp, scene_scale=scene_scale)[1]

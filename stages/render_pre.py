@@ -26,6 +26,27 @@ def check_depth_shape(depth, n_cameras: int, hw) -> None:
                          f"{(n_cameras, *hw)} (one depth map per sfm.cameras row)")
 
 
+class RowsAsFloat32:
+    """Rows ``rows`` of an (N, H, W) array as float32 maps, each read when indexed (a Zarr
+    array's: the vote reads only the views it keeps)."""
+
+    def __init__(self, array, rows) -> None:
+        self.array, self.rows = array, np.asarray(rows, np.int64)
+
+    def __len__(self) -> int:
+        return len(self.rows)
+
+    def __getitem__(self, i: int) -> np.ndarray:
+        return np.asarray(self.array[int(self.rows[i])], np.float32)
+
+
+def pre_view_depths(pre_depth, n_cameras: int, hw, posed) -> RowsAsFloat32:
+    """`render_pre.depth` ((n_cameras, H, W), one map per sfm.cameras row) -> the maps of the
+    posed rows ``posed``, in that order. Raises InputError on another shape."""
+    check_depth_shape(pre_depth, n_cameras, hw)
+    return RowsAsFloat32(pre_depth, posed)
+
+
 @dataclass
 class RenderPreParams(RenderPostParams):
     """As render_post's (the depth is rendered the same way, so the two views' surfaces agree)."""

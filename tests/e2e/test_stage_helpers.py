@@ -189,7 +189,7 @@ def test_render_views_depth_leaves_out_large_faint_gaussians():
 
 
 def test_depth_without_the_gone_objects_shows_what_is_behind_them():
-    from stages.segment3d import depth_without
+    from stages.render_post import depth_without
 
     # A wall at z = 1 and, in front of its centre, a small object at z = 0.5 that has gone.
     xs = np.linspace(-0.6, 0.6, 25)
@@ -235,7 +235,7 @@ def test_member_weights_are_the_share_the_members_explain():
 
 def test_pre_view_depths_reads_the_posed_rows_of_render_pre():
     from gscd.engine import InputError
-    from stages.segment3d import pre_view_depths
+    from stages.render_pre import pre_view_depths
 
     stored = (np.arange(4)[:, None, None] + np.zeros((4, 3, 5))).astype(np.float64)  # row i holds i
     maps = pre_view_depths(stored, 4, (3, 5), np.array([1, 3]))
