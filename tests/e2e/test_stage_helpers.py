@@ -242,3 +242,28 @@ def test_pre_view_depths_reads_the_posed_rows_of_render_pre():
     assert len(maps) == 2 and maps[1].dtype == np.float32 and (maps[0] == 1).all() and (maps[1] == 3).all()
     with pytest.raises(InputError, match=r"render_pre.depth has shape \(4, 3, 5\); expected \(5, 3, 5\)"):
         pre_view_depths(stored, 5, (3, 5), np.array([1]))
+
+
+def test_check_ranges_reads_intervals_bounds_and_or_none():
+    from dataclasses import dataclass
+
+    from gscd.engine import InputError
+    from stages import check_ranges
+
+    @dataclass
+    class P:
+        a: float = 0.5
+        b: int = 2
+        c: float | None = None
+
+    rules = {"a": "in (0, 1]", "b": ">= 2 nodes", "c": "in [0, 1) or None"}
+    check_ranges("s", P(), rules)
+    check_ranges("s", P(a=1.0, c=0.0), rules)
+    for bad, match in [({"a": 0.0}, r"s\.a: 0\.0; expected in \(0, 1\]"), ({"a": 1.5}, "s.a"),
+                       ({"b": 1}, "s.b: 1; expected >= 2 nodes"), ({"c": 1.0}, r"s\.c: 1\.0; expected in \[0, 1\) or None")]:
+        with pytest.raises(InputError, match=match):
+            check_ranges("s", P(**bad), rules)
+    with pytest.raises(InputError, match="s.a: None"):  # None passes only where the rule says so
+        check_ranges("s", P(a=None), rules)
+    with pytest.raises(ValueError, match="neither an interval nor a bound"):
+        check_ranges("s", P(), {"a": "odd"})
