@@ -43,7 +43,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from gscd.engine import Ctx, InputError, stage
-from stages import support_up
+from stages import library_params, support_up
 
 
 @dataclass
@@ -186,31 +186,6 @@ class PairStageParams:
     """Renderer backend (gscd.splat.render.rasterize)."""
 
 
-def _covered_by_moved(group_obj, objects, grids, cams, det, per_view, move_in_groups, min_cover, ctx) -> bool:
-    """Whether some moved object of ``objects`` ((id, ChangedObject) pairs), its grid (``grids``
-    by id) placed by its dT, covers a median of at least ``min_cover`` of the masks of the group
-    ``group_obj`` holds (`gscd.change.inserted.mask_coverage` at each of the group's detection
-    views)."""
-    from gscd.change.inserted import mask_coverage
-
-    g = group_obj.move_in_group
-    views = np.asarray(move_in_groups[f"g{g}.views"]).astype(int)
-    midx = np.asarray(move_in_groups[f"g{g}.mask_index"]).astype(int)
-    ms = [per_view[v][j] > 0 for v, j in zip(views, midx)]
-    Ks, w2cs = cams.K[[det[v] for v in views]], cams.w2c[[det[v] for v in views]]
-    for oid, o in objects:
-        grid = grids.get(oid)
-        if o.cls != "moved" or grid is None or not grid.occupancy.any():
-            continue
-        # The grid is in the pre-change frame: moving it by dT is viewing it through w2c @ dT.
-        cover = mask_coverage(grid, ms, Ks, w2cs @ np.asarray(o.dT, np.float64))
-        if np.median(cover) >= min_cover:
-            ctx.log(f"group {g}, given up, is moved object {oid} seen again (covers {np.median(cover):.2f} of its "
-                    "masks): no inserted row for it")
-            return True
-    return False
-
-
 @stage(
     name="pair",
     version="24",
@@ -231,7 +206,8 @@ def pair(ctx: Ctx, params: PairStageParams, objects, grids, gaussians, move_in_g
 
     from gscd.cameras import CameraSet
     from gscd.change import pairing as pg
-    from gscd.change.classify import ChangedObject, objects_table, read_objects
+    from gscd.change.classify import objects_table, read_objects
+    from gscd.change.pair_outcome import OutcomeRules, covered_by_moved, decide
     from gscd.change.pair_scene import PairScene
     from gscd.change.pair_search import PairSearch, SearchRules, run_searches
     from gscd.runtime import configure_threads, parallel_map
@@ -264,7 +240,7 @@ def pair(ctx: Ctx, params: PairStageParams, objects, grids, gaussians, move_in_g
     candidates = [k for k, o in enumerate(objs) if o.cls == "candidate" and f"o{ids[k]}" in gaussians]
     inserted = [k for k, o in enumerate(objs) if o.cls == "inserted"]
     moved = [k for k, o in enumerate(objs) if o.cls == "moved" and f"o{ids[k]}" in gaussians and o.move_in_group >= 0]
-    results, checks = [], []
+    results, checks, search = [], [], None
     up = None  # the support's normal, once needed
     gr = read_grids(grids, ids) if params.enabled else {}
     lib = pg.PairParams(params.min_silhouette_iou, params.max_appearance_ratio,
@@ -311,80 +287,21 @@ def pair(ctx: Ctx, params: PairStageParams, objects, grids, gaussians, move_in_g
             ctx.log(f"{objs[kr].cls} {ids[kr]} + {objs[ki].cls} {ids[ki]}'s group: silhouette IoU {r.silhouette:.3f}, "
                     f"appearance ratio {r.appearance:.3f}" + ("" if flat is None else f", flat ratio {flat:.3f}"))
         pg.greedy_pairs(results, lib)
-    out = list(objs)
-    drop, demoted, extra = set(), set(), []
-    accepted = [r for r in results if r.accepted]
-    took = {r.removed for r in accepted}  # objects that took a group
-    took_by_others = {r.inserted for r in accepted}  # objects whose group was taken
-    for r in accepted:
-        o, i = objs[r.removed], objs[r.inserted]
-        out[r.removed] = ChangedObject("moved", r.dT, 0, sorted(set(o.views) | set(i.views)), o.template,
-                                       i.move_in_group, -1)
-        if o.cls == "moved" and r.removed not in took_by_others:  # the group it held stays an inserted object
-            g = o.move_in_group
-            extra.append(ChangedObject("inserted", np.eye(4), 0, [int(v) for v in move_in_groups[f"g{g}.views"]],
-                                       -1, g, -1))
-        if i.cls == "inserted":
-            drop.add(r.inserted)
-            ctx.log(f"objects {ids[r.removed]} ({o.cls}) and {ids[r.inserted]} (inserted): one object, moved"
-                    + (f"; group {o.move_in_group} stays an inserted object" if o.cls == "moved" else ""))
-        elif r.inserted not in took:  # an unexplained moved object gives its group away; its old place did change
-            out[r.inserted] = ChangedObject("removed", np.eye(4), 0, i.views, i.template, -1, -1)
-            demoted.add(r.inserted)
-            ctx.log(f"object {ids[r.removed]} (removed) takes moved {ids[r.inserted]}'s group; "
-                    f"{ids[r.inserted]} becomes removed")
-    for c in checks:
-        if c.replaced and c.row not in demoted:
-            o = objs[c.row]
-            out[c.row] = ChangedObject("moved", c.dT, o.inliers, o.views, o.template, o.move_in_group, o.best_view)
-    lost, kept_by_views = [], []  # moved objects whose pose neither cue supports / that a subset of views does
-    for c in checks:
-        km = c.row
-        if (params.demote_unsupported and min(c.appearance_pnp, c.appearance_fit) > params.max_appearance_ratio
-                and max(c.silhouette_pnp, c.silhouette_search) < params.min_silhouette_iou
-                and km not in took and km not in demoted):
-            o = objs[km]
-            sc = search.scores(km, o.move_in_group) if params.leave_one_view_out else None
-            found = pg.best_pose_leaving_views_out(sc[0], sc[1], sc[2], up, lib) if sc is not None else None
-            if found is not None and found[2] <= params.max_appearance_ratio:
-                out[km] = ChangedObject("moved", found[0], o.inliers, o.views, o.template, o.move_in_group, o.best_view)
-                kept_by_views.append(ids[km])
-                left = int(np.asarray(move_in_groups[f"g{o.move_in_group}.views"])[found[3]])
-                ctx.log(f"moved {ids[km]}: with view {left} of its group left out, silhouette IoU {found[1]:.3f} "
-                        f"and appearance ratio {found[2]:.3f}: stays moved there")
-                continue
-            out[km] = ChangedObject("removed", np.eye(4), 0, o.views, o.template, -1, -1)
-            demoted.add(km)
-            lost.append(ids[km])
-            ctx.log(f"moved {ids[km]}: neither its PnP pose (appearance {c.appearance_pnp:.3f}, silhouette IoU "
-                    f"{c.silhouette_pnp:.3f}) nor a search (silhouette IoU {c.silhouette_search:.3f}) explains its "
-                    "group: removed")
-            if not params.drop_maskless_inserted:  # its group, with no 3D mask, as a given-up one
-                extra.append(ChangedObject("inserted", np.eye(4), 0,
-                                           [int(v) for v in move_in_groups[f"g{o.move_in_group}.views"]], -1,
-                                           o.move_in_group, -1))
-    unpaired = [k for k, o in enumerate(objs) if o.cls == "candidate" and k not in took]
-    drop.update(unpaired)
-    unpaired = [ids[k] for k in unpaired]
-    if unpaired:
-        ctx.log(f"candidate templates {unpaired} explain no move-in group: left out")
-    maskless = []
-    if params.enabled and params.drop_maskless_inserted:
-        has_mask = {i for i, g in gr.items() if g.occupancy.any()}
-        for k, o in enumerate(out):
-            if k not in drop and o.cls == "inserted" and ids[k] not in has_mask:
-                drop.add(k)
-                maskless.append(ids[k])
-                ctx.log(f"inserted object {ids[k]} has no 3D mask (segment3d.objects says why): left out")
-        held = {out[k].move_in_group for k in range(len(out)) if k not in drop}
-        for e in extra:
-            if e.move_in_group in held:
-                ctx.log(f"group {e.move_in_group}, given up, is held by another object: no inserted row for it")
-        extra = [e for e in extra if e.move_in_group not in held]
-        if params.given_up_covered is not None and extra:
-            kept = [(ids[k], out[k]) for k in range(len(out)) if k not in drop]
-            extra = [e for e in extra if not _covered_by_moved(e, kept, gr, cams, det, per_view, move_in_groups,
-                                                               params.given_up_covered, ctx)]
+    has_mask = {i for i, g in gr.items() if g.occupancy.any()} if params.enabled else None
+
+    def group_views(g):
+        return [int(v) for v in move_in_groups[f"g{g}.views"]]
+
+    def leave_one_out(km):
+        sc = search.scores(km, objs[km].move_in_group)
+        return None if sc is None else pg.best_pose_leaving_views_out(sc[0], sc[1], sc[2], up, lib)
+
+    def covered(e, kept):
+        return covered_by_moved(e, kept, gr, cams, det, per_view, move_in_groups, params.given_up_covered, ctx.log)
+
+    oc = decide(objs, ids, results, checks, library_params(params, OutcomeRules), group_views, ctx.log,
+                leave_one_out if params.leave_one_view_out else None, has_mask, covered)
+    out, drop, extra = oc.objects, oc.drop, oc.extra
     places = {}
     if params.removed_min_changed is not None:
         from gscd.change.old_place import still_there
@@ -436,9 +353,10 @@ def pair(ctx: Ctx, params: PairStageParams, objects, grids, gaussians, move_in_g
     })
     return {"objects": table, "pairs": pairs, "pose_checks": pose_checks, "old_places": old_places,
             "stats": {"enabled": params.enabled, "tried": len(results), "accepted": int(sum(r.accepted for r in results)),
-                      "poses_replaced": int(sum(c.replaced for c in checks)), "demoted": len(demoted),
-                      "groups_given_up": len(extra), "unsupported_moved": lost, "kept_by_views_left_out": kept_by_views,
-                      "inserted_without_mask": maskless, "candidates_left_out": unpaired,
+                      "poses_replaced": int(sum(c.replaced for c in checks)), "demoted": len(oc.demoted),
+                      "groups_given_up": len(extra), "unsupported_moved": oc.lost,
+                      "kept_by_views_left_out": oc.kept_by_views, "inserted_without_mask": oc.maskless,
+                      "candidates_left_out": oc.unpaired,
                       "removed_still_there": still, "turn_scan_deg": {str(i): t for i, t in turns.items()}}}
 
 

@@ -148,7 +148,7 @@ def test_pair_stage_joins_a_removed_and_an_inserted_object_only_when_it_is_the_s
 
 def test_a_given_up_group_is_a_moved_object_seen_again_where_its_grid_covers_it():
     from stages.associate import masks_per_view
-    from stages.pair import _covered_by_moved
+    from gscd.change.pair_outcome import covered_by_moved
     from stages.segment3d import read_grids
 
     inputs, dT_true = _inputs()
@@ -160,8 +160,8 @@ def test_a_given_up_group_is_a_moved_object_seen_again_where_its_grid_covers_it(
 
     def covered(dT, cls="moved", min_cover=0.5):
         moved = ChangedObject(cls, dT, 0, [0, 1, 2], 0, -1, -1)
-        return _covered_by_moved(group, [(0, moved)], grids, cams, det, per_view, inputs["move_in_groups"],
-                                 min_cover, _Ctx())
+        return covered_by_moved(group, [(0, moved)], grids, cams, det, per_view, inputs["move_in_groups"],
+                                min_cover, _Ctx().log)
 
     assert covered(dT_true)
     assert not covered(np.eye(4))  # at its old place it covers none of them
