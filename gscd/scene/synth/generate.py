@@ -30,7 +30,7 @@ import numpy as np
 
 from gscd.cameras import invert_rigid, make_K, project, w2c_to_opengl_c2w
 from gscd.scene.synth import layout
-from gscd.scene.synth.meshes import Box, Cylinder
+from gscd.scene.synth.meshes import Box
 from gscd.scene.synth.render import TinyRenderer
 from gscd.scene.synth.textures import pattern_texture, tile_texture, value_noise, wood_texture
 
