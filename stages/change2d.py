@@ -310,7 +310,7 @@ class PreCaptureCheck:
         self._depths: dict[int, np.ndarray] = {}
 
     def _pre_blurred(self, j: int) -> np.ndarray:
-        from gscd.change.change2d import blur
+        from gscd.change.change_mask import blur
 
         if j not in self._blurred:
             self._blurred[j] = blur(np.asarray(self.images[self.posed[j]]), self.params.blur_frac).astype(np.float32)
@@ -326,7 +326,7 @@ class PreCaptureCheck:
         import dataclasses
 
         from gscd.cameras import backproject_depth
-        from gscd.change.change2d import blur, match_exposure
+        from gscd.change.change_mask import blur, match_exposure
         from gscd.change.seen_before import seen_before
 
         p = self.params

@@ -25,7 +25,7 @@ from typing import NamedTuple, Sequence
 
 import numpy as np
 
-from gscd.change.change2d import blur, match_exposure, warp_to_render
+from gscd.change.change_mask import blur, match_exposure, warp_to_render
 from gscd.change.project import ProjectParams, project_masks
 from gscd.change.prompts import changed_pixels
 from gscd.change.voxels import VoxelGrid

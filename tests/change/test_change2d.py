@@ -140,7 +140,7 @@ def test_prealign_recovers_known_warp(matcher):
     render = _texture(H, W)
     # A known homography in the +0.5 convention: capture = render seen through H_cr^-1.
     H_rc = np.array([[0.98, 0.02, 7.0], [-0.015, 1.01, -5.0], [2e-5, -1e-5, 1.0]])  # render -> capture
-    capture = cv2.warpPerspective(render, c2._UNSHIFT @ H_rc @ c2._SHIFT, (W, H))
+    capture = cv2.warpPerspective(render, c2.UNSHIFT @ H_rc @ c2.SHIFT, (W, H))
     if matcher == "sift":
         m = _StubMatcher()
     else:
