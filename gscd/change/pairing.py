@@ -12,7 +12,8 @@ Search (`best_pose`): turns about the support-plane normal (objects are moved on
 ``yaw_steps`` steps, each with a translation descent of the silhouette score (median over views
 of the IoU of silhouette and mask) from the masks' centre. A few views' silhouettes fit many
 turns about equally well, so the candidates are ranked by appearance (`AppearanceScore`: the
-object's Gaussians rendered there against the captures), and the best is polished on it.
+object's Gaussians rendered there against the captures), and the best is polished on it. The
+two scores: `gscd.change.pair_scores`.
 
 Conventions: `gscd.cameras` (OpenCV axes, world-to-camera 4x4, +0.5 pixel centres).
 ``X_new = dT @ X_old``.
@@ -23,11 +24,12 @@ from __future__ import annotations
 import itertools
 from dataclasses import dataclass, field
 
-import cv2
 import numpy as np
 
 from gscd.cameras import camera_center
-from gscd.change.voxels import pixel_index, pixel_index_views
+# The scores of a placed object live in gscd.change.pair_scores; re-exported here, where callers know them.
+from gscd.change.pair_scores import (AppearanceScore, SilhouetteScore, footprint_radius, silhouette,  # noqa: F401
+                                     surface_points)
 
 
 @dataclass
@@ -48,114 +50,6 @@ def rotation(axis: np.ndarray, angle: float) -> np.ndarray:
     a = a / np.linalg.norm(a)
     Kx = np.array([[0, -a[2], a[1]], [a[2], 0, -a[0]], [-a[1], a[0], 0]])
     return np.eye(3) + np.sin(angle) * Kx + (1 - np.cos(angle)) * Kx @ Kx
-
-
-def surface_points(occupancy: np.ndarray, bbox_min: np.ndarray, spacing: np.ndarray, max_points: int,
-                   seed: int = 0) -> tuple[np.ndarray, int]:
-    """(M, 3) world coordinates of occupied nodes with an empty 6-neighbour (the silhouette of a
-    solid is that of its surface), at most ``max_points`` of them (a fixed random subset), and the
-    number of all surface nodes (`footprint_radius` scales by it)."""
-    from scipy.ndimage import binary_erosion
-
-    occ = np.asarray(occupancy, bool)
-    surf = occ & ~binary_erosion(occ, border_value=0)
-    idx = np.argwhere(surf)
-    n_surface = len(idx)
-    if n_surface > max_points:
-        idx = idx[np.random.default_rng(seed).choice(n_surface, max_points, replace=False)]
-    return np.asarray(bbox_min, np.float64) + idx * np.asarray(spacing, np.float64), n_surface
-
-
-def _pixels(points: np.ndarray, K: np.ndarray, w2c: np.ndarray, H: int, W: int) -> tuple[np.ndarray, np.ndarray]:
-    """(rows, cols) int64 of the in-image pixels (N, 3) world points in front of the camera fall in."""
-    rows, cols, ok = pixel_index(points, K, w2c, W, H)
-    return rows[ok], cols[ok]
-
-
-def silhouette(points: np.ndarray, K: np.ndarray, w2c: np.ndarray, H: int, W: int, radius: int) -> np.ndarray:
-    """(H, W) bool footprint of (N, 3) world points, each a (2 radius + 1) square (on the whole
-    image: the reference `SilhouetteScore`'s windowed IoU is tested against)."""
-    out = np.zeros((H, W), np.uint8)
-    r, c = _pixels(points, K, w2c, H, W)
-    out[r, c] = 1
-    if radius > 0:
-        out = cv2.dilate(out, np.ones((2 * radius + 1, 2 * radius + 1), np.uint8))
-    return out.astype(bool)
-
-
-def footprint_radius(points: np.ndarray, spacing: float, K: np.ndarray, w2c: np.ndarray, n_points: int,
-                     n_surface: int) -> int:
-    """Square half-side (pixels) that closes the gaps between projected surface nodes: one node
-    spacing at the points' median depth, scaled up by sqrt(n_surface / n_points) for subsampling."""
-    z = np.median(points @ w2c[2, :3] + w2c[2, 3])
-    px = max(K[0, 0], K[1, 1]) * spacing / max(z, 1e-9) * np.sqrt(max(n_surface, 1) / max(n_points, 1))
-    return int(np.ceil(max(px - 1.0, 0.0) / 2))
-
-
-class SilhouetteScore:
-    """Median over views of IoU(silhouette of ``points`` moved by dT, mask).
-
-    Args: points (N, 3) in the frame the grid was built in; Ks (V, 3, 3), w2cs (V, 4, 4) the
-    views; masks (V, H, W) bool target masks; radii (V,) footprint half-sides.
-
-    The search calls this thousands of times; each IoU is computed in the window holding the
-    mask and the projected footprint (the same value as on the whole image, a few times faster).
-    """
-
-    def __init__(self, points, Ks, w2cs, masks, radii):
-        self.points = np.asarray(points, np.float64)
-        self.Ks, self.w2cs = np.asarray(Ks, np.float64), np.asarray(w2cs, np.float64)
-        self.masks = np.asarray(masks, bool)
-        self.radii = [int(r) for r in radii]
-        assert self.masks.ndim == 3 and len(self.masks) == len(self.Ks) == len(self.w2cs) == len(self.radii)
-        self.mask_area = self.masks.reshape(len(self.masks), -1).sum(1)
-        self.mask_box = []
-        for m in self.masks:
-            ys, xs = np.nonzero(m)
-            self.mask_box.append((ys.min(), ys.max() + 1, xs.min(), xs.max() + 1) if len(xs) else None)
-        self.calls = 0
-        self._seen: dict[bytes, np.ndarray] = {}
-
-    def _iou(self, v: int, r: np.ndarray, c: np.ndarray) -> float:
-        """IoU in view v of the footprint of points landing in pixels (r, c) (in-image only)."""
-        H, W = self.masks.shape[1:]
-        if not len(c):
-            return 0.0
-        rad = self.radii[v]
-        r0, r1, c0, c1 = max(r.min() - rad, 0), min(r.max() + rad + 1, H), max(c.min() - rad, 0), min(c.max() + rad + 1, W)
-        box = self.mask_box[v]
-        if box is not None:
-            r0, r1, c0, c1 = min(r0, box[0]), max(r1, box[1]), min(c0, box[2]), max(c1, box[3])
-        sil = np.zeros((r1 - r0, c1 - c0), np.uint8)
-        sil[r - r0, c - c0] = 1
-        if rad > 0:
-            # Dilating inside the window equals dilating the whole image: the window holds every
-            # footprint square, clipped where the image ends.
-            sil = cv2.dilate(sil, np.ones((2 * rad + 1, 2 * rad + 1), np.uint8))
-        sil = sil.astype(bool)
-        inter = int((sil & self.masks[v, r0:r1, c0:c1]).sum())
-        return inter / max(int(sil.sum()) + int(self.mask_area[v]) - inter, 1)
-
-    def per_view(self, dT: np.ndarray) -> np.ndarray:
-        """(V,) IoU per view (copy)."""
-        self.calls += 1
-        # Coordinate descent steps back onto poses it has scored (a quarter of the calls).
-        key = _pose_key(dT)
-        if key not in self._seen:
-            H, W = self.masks.shape[1:]
-            pts = self.points @ dT[:3, :3].T + dT[:3, 3]
-            rows, cols, ok = pixel_index_views(pts, self.Ks, self.w2cs, W, H)
-            self._seen[key] = np.array([self._iou(v, rows[v][ok[v]], cols[v][ok[v]]) for v in range(len(self.masks))])
-        return self._seen[key].copy()
-
-    def __call__(self, dT: np.ndarray) -> float:
-        return float(np.median(self.per_view(dT)))
-
-
-def _pose_key(dT: np.ndarray) -> bytes:
-    """Cache key of a pose change: poses equal to 1e-9 are one (the searches step back onto
-    poses they have scored, up to rounding)."""
-    return np.round(np.asarray(dT, np.float64), 9).tobytes()
 
 
 def _about(R: np.ndarray, c: np.ndarray, t: np.ndarray) -> np.ndarray:
@@ -234,82 +128,6 @@ def yaw_candidates(points: np.ndarray, target_center: np.ndarray, score: Silhoue
                              params.max_iterations)
         out.append((_about(R, c, t), float(val)))
     return out
-
-
-class AppearanceScore:
-    """How much better an object placed by dT explains the captures inside its move-in masks
-    than the pre-change model without it: err(with) / err(without), mean absolute RGB error over
-    the mask pixels the placed object covers (alpha > 0.5), pooled over the views. About 0.4-0.5
-    for the right object at the right pose, 0.8-1.0 for another object or a wrong pose.
-
-    Args:
-        render_fn: dT (4, 4) -> (rgb (V, H, W, 3) float 0-255 on black, alpha (V, H, W)) of the
-            object's Gaussians moved by dT at the views.
-        base: (V, H, W, 3) float renders of the model without the object; captures likewise;
-            masks (V, H, W) bool move-in masks. H x W may be a window of each view holding its
-            mask (render_fn rendering the same windows): only mask pixels are read.
-    """
-
-    def __init__(self, render_fn, base, captures, masks):
-        self.render_fn = render_fn
-        self.base = np.asarray(base, np.float32)
-        self.captures = np.asarray(captures, np.float32)
-        self.masks = np.asarray(masks, bool)
-        assert self.base.shape == self.captures.shape and self.base.shape[:3] == self.masks.shape
-        self.err_base = np.abs(self.base - self.captures).mean(-1)
-        self._seen: dict[bytes, float] = {}  # polish steps back onto poses it has scored
-        self.renders = 0
-
-    def __call__(self, dT: np.ndarray) -> float:
-        key = _pose_key(dT)
-        if key not in self._seen:
-            self._seen[key] = self._score(dT)
-        return self._seen[key]
-
-    def _covered(self, dT: np.ndarray):
-        """(sel (V, H, W) bool: the mask pixels the object placed by dT covers (alpha > 0.5),
-        composite (n, 3): the object over the model without it there, captures (n, 3) there),
-        the pixels in ``sel``'s row-major order; None where it covers none."""
-        rgb, alpha = self.render_fn(dT)
-        sel = self.masks & (alpha > 0.5)
-        if not sel.any():
-            return None
-        a = alpha[sel][:, None]
-        return sel, rgb[sel] + (1 - a) * self.base[sel], self.captures[sel]
-
-    def _score(self, dT: np.ndarray) -> float:
-        self.renders += 1
-        covered = self._covered(dT)
-        if covered is None:
-            return float("inf")
-        sel, comp, cap = covered
-        err = np.abs(comp - cap).mean(-1)
-        return float(err.mean() / max(self.err_base[sel].mean(), 1e-6))
-
-    def flat_ratio(self, dT: np.ndarray) -> float:
-        """How much better the object placed by dT explains the captures inside its move-in
-        masks than a flat patch of their colour does: err(with) / err(flat), mean absolute RGB
-        error over the mask pixels it covers (alpha > 0.5), pooled over the views, where each
-        view's flat patch is the captures' mean colour over those pixels and the object over the
-        model is first scaled, per view and channel, to that mean (a global exposure change is
-        not a texture mismatch). Below 1 where the object's texture explains the captures (the
-        right object: 0.30-0.79 on the synthetic scenes); 1-1.5 for another object of like
-        colours, whose ratio to the model without it (`__call__`) can still be low: the model
-        without it is the background behind, far from any object's colours. inf where the
-        object covers no mask pixel."""
-        covered = self._covered(dT)
-        if covered is None:
-            return float("inf")
-        sel, comp_all, cap_all = covered
-        view_of = np.nonzero(sel)[0]
-        err_with = err_flat = 0.0
-        for v in np.unique(view_of):
-            comp, cap = comp_all[view_of == v], cap_all[view_of == v]
-            mean = cap.mean(0)
-            gain = mean / np.maximum(comp.mean(0), 1e-6)
-            err_with += float(np.abs(comp * gain - cap).mean(-1).sum())
-            err_flat += float(np.abs(cap - mean).mean(-1).sum())
-        return err_with / max(err_flat, 1e-6)
 
 
 @dataclass
