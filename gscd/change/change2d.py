@@ -18,9 +18,11 @@ from dataclasses import dataclass, field, replace
 import cv2
 import numpy as np
 
-# The box and mask helpers live in gscd.change.prompts; re-exported here, where callers know them.
-from gscd.change.prompts import (ColorRef, PointContext, box_iou, changed_pixels, color_change, mask_box,  # noqa: F401
-                                 pixel_change_threshold, prompt_boxes, prompt_points, residual_changes, split_components,
+# The box, mask and point-prompt helpers live in gscd.change.prompts and point_prompts; re-exported
+# here, where callers know them.
+from gscd.change.point_prompts import PointContext, prompt_points  # noqa: F401
+from gscd.change.prompts import (ColorRef, box_iou, changed_pixels, color_change, mask_box,  # noqa: F401
+                                 pixel_change_threshold, prompt_boxes, residual_changes, split_components,
                                  transform_boxes)
 # So do the change mask's steps (gscd.change.change_mask).
 from gscd.change.change_mask import (SHIFT, UNSHIFT, blur, blur_kernel_size, check_rgb, color_cue_mask,  # noqa: F401
