@@ -2,7 +2,11 @@
 
 The candidate templates of `associate` (flagged ``t<k>.candidate``) are not classified: each
 becomes a ``candidate`` row after the others, which segment3d segments as a removed object's
-and `pair` keeps only where it explains an inserted object's group.
+and `pair` keeps only where it explains an inserted object's group. With ``held_groups``, each
+moved object's move-in group also gets a ``held`` row after those, which segment3d carves as an
+inserted object's and `pair` keeps, as an inserted object, only where it reports that moved
+object removed (no cue supports its PnP pose): the group is then what classify would have made
+of it had PnP failed.
 """
 
 from __future__ import annotations
@@ -40,6 +44,13 @@ class ClassifyStageParams:
     """A PnP counts only if its inlier count is unlikely by chance (a-contrario, as ORSA): the
     expected number of pairs reaching it with random matches in the move-in mask must stay below
     this. None = off (authors)."""
+    held_groups: bool = True
+    """Add a ``held`` row per moved object's move-in group (see above). Why: PnP can match a
+    removed object's template with an inserted object's masks (held-out mix seed 11 on session
+    31's host: can_2, removed, 10 inliers in one view on box_6's group); pair reports the can
+    removed, as no cue supports that pose, and box_6's group, a moved object's at segment3d's
+    time and so without a 3D mask, left the table (box_6 missed, F1 0.737). False: no such rows
+    (before session 31)."""
 
 
 def learned_matcher(name: str):
@@ -58,7 +69,7 @@ def learned_matcher(name: str):
 
 @stage(
     name="classify",
-    version="5",
+    version="6",
     params=ClassifyStageParams,
     inputs={"templates": "associate.templates", "move_in_groups": "associate.move_in_groups",
             "post_cameras": "localize.cameras", "move_in": "change2d.move_in", "masks": "change2d.masks"},
@@ -103,6 +114,9 @@ def classify(ctx: Ctx, params: ClassifyStageParams, templates, move_in_groups, p
     objects, pairs = classify_changes(ts[:n_kept], gs, cams.K, cams.w2c, size, lib, learned_matcher(params.matcher),
                                       n, in_masks)
     objects += [ChangedObject("candidate", np.eye(4), 0, ts[k].views, k, -1, -1) for k in range(n_kept, len(ts))]
+    if params.held_groups:
+        objects += [ChangedObject("held", np.eye(4), 0, gs[o.move_in_group].views, -1, o.move_in_group, -1)
+                    for o in objects if o.cls == "moved" and o.move_in_group >= 0]
     for o in objects:
         ctx.log(f"{o.cls}: template {o.template}, move-in group {o.move_in_group}, {o.inliers} inliers, views {o.views}")
     pnp = pa.table({
@@ -111,5 +125,5 @@ def classify(ctx: Ctx, params: ClassifyStageParams, templates, move_in_groups, p
         "inliers": [p.num_inliers for p in pairs], "success": [p.cam_from_old is not None for p in pairs],
         "silhouette_iou": pa.array([p.silhouette_iou for p in pairs], pa.float64()),
     })
-    counts = {c: sum(o.cls == c for o in objects) for c in ("moved", "removed", "inserted", "candidate")}
+    counts = {c: sum(o.cls == c for o in objects) for c in ("moved", "removed", "inserted", "candidate", "held")}
     return {"objects": objects_table(objects), "pnp": pnp, "stats": {"n_views": n, **counts}}

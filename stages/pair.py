@@ -20,8 +20,9 @@ objects' groups (``unexplained_take_inserted``) and those of the other badly exp
 objects (``unexplained_trade``): one that fits takes that group and pose.
 A moved object that neither cue supports at any pose and that took no other group is reported
 removed (``demote_unsupported``), unless its group with one view left out fits it
-(``leave_one_view_out``). Inserted objects segment3d gave no 3D mask that pair with
-nothing leave the table (``drop_maskless_inserted``), and so do removed objects whose old place
+(``leave_one_view_out``); its move-in group then becomes an inserted object, with the 3D mask
+segment3d carved for classify's ``held`` row of it. Inserted objects segment3d gave no 3D mask
+that pair with nothing leave the table (``drop_maskless_inserted``), and so do removed objects whose old place
 still shows them at the detection views (``removed_min_changed``, `gscd.change.old_place`).
 Last, each moved object's turn about the support's normal is scanned on refine's texture loss
 (``turn_scan_deg``, `stages.refine.texture_turns`): the appearance ratio leaves a can's turn
@@ -111,7 +112,10 @@ class PairStageParams:
     `max_appearance_ratio`) at its PnP pose and after the search, whose silhouettes fit its masks
     at neither pose (median IoU below `min_silhouette_iou`), and that took no other group, is
     reported removed: its old place did change, but no cue supports where PnP put it. Its group
-    has no 3D mask and leaves the table as `drop_maskless_inserted` says. Why: a few PnP matches
+    becomes the inserted object classify would have made of it had PnP failed (classify's
+    ``held`` row of it, with the 3D mask segment3d carved; without one, or where another object
+    holds the group or is seen again there (`given_up_covered`), it leaves the table as
+    `drop_maskless_inserted` says; before session 31 it always did). Why: a few PnP matches
     between look-alike faces can give a wrong pose whose masks are then projected in the
     evaluation views (swap seed 2 with `change2d.min_pixel_change`: box_1 112 deg / 78 mm off from
     6 inliers, on a group whose view-0 mask is the other box: F1 0.920, 0.975 with it). Both cues are
@@ -188,7 +192,7 @@ class PairStageParams:
 
 @stage(
     name="pair",
-    version="24",
+    version="25",
     params=PairStageParams,
     inputs={
         "objects": "classify.objects", "grids": "segment3d.grids", "gaussians": "segment3d.gaussians",
@@ -356,7 +360,7 @@ def pair(ctx: Ctx, params: PairStageParams, objects, grids, gaussians, move_in_g
                       "poses_replaced": int(sum(c.replaced for c in checks)), "demoted": len(oc.demoted),
                       "groups_given_up": len(extra), "unsupported_moved": oc.lost,
                       "kept_by_views_left_out": oc.kept_by_views, "inserted_without_mask": oc.maskless,
-                      "candidates_left_out": oc.unpaired,
+                      "candidates_left_out": oc.unpaired, "inserted_from_held_groups": oc.from_held,
                       "removed_still_there": still, "turn_scan_deg": {str(i): t for i, t in turns.items()}}}
 
 

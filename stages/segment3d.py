@@ -3,9 +3,10 @@
 Moved and removed objects: the template cloud is projected into every pre-change view and the
 box of its projection prompts the segmenter on the cached `embed_pre` embeddings; fused views
 vote a voxel grid (gscd.change.segment3d); classify's candidate rows (templates the view rule
-dropped) too, for `pair` to keep or leave out. Inserted objects: their move-in masks vote a grid
-over the scene box in the post-change detection views, cut by the scene's depth, by stereo and
-to their visible footprint (`stages.segment3d_inserted`, its params and jobs).
+dropped) too, for `pair` to keep or leave out. Inserted objects (and classify's ``held`` rows,
+moved objects' move-in groups): their move-in masks vote a grid over the scene box in the
+post-change detection views, cut by the scene's depth, by stereo and to their visible footprint
+(`stages.segment3d_inserted`, its params and jobs).
 
 Outputs: ``grids`` arrays ``o<id>.grid`` (Nx, Ny, Nz) uint8 occupancy and ``o<id>.box`` (2, 3)
 float64 box corners (node 0 / node N-1; pre-change frame for moved/removed, post-change frame
@@ -134,7 +135,7 @@ def _check(params: Segment3dStageParams) -> None:
 
 @stage(
     name="segment3d",
-    version="17",
+    version="18",
     params=Segment3dStageParams,
     inputs={
         "objects": "classify.objects", "templates": "associate.templates",
@@ -230,8 +231,9 @@ def segment3d(ctx: Ctx, params: Segment3dStageParams, objects, templates, move_i
     # grid is in the post-change frame, where the model has no Gaussians of it).
     inside = {k: gaussians_inside(results[k].grid, means) for k in old + candidates if results[k].grid is not None}
 
-    # Inserted objects: vote over their move-in masks in the detection views.
-    new = [k for k, o in enumerate(objs) if o.cls == "inserted"]
+    # Inserted objects: vote over their move-in masks in the detection views; so do moved objects'
+    # groups (classify's 'held' rows), for pair to keep where it reports the moved object removed.
+    new = [k for k, o in enumerate(objs) if o.cls in ("inserted", "held")]
     if new:
         gone = [inside[k] for k in old if k in inside]  # candidates may be unchanged
         gone = np.concatenate(gone) if gone else np.zeros(0, np.int64)

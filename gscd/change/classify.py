@@ -112,7 +112,9 @@ class ChangedObject:
 
     cls: str
     """'moved', 'removed' or 'inserted'; in classify's table also 'candidate' (a template the view
-    rule dropped, kept by `pair` only where it explains an inserted object's group)."""
+    rule dropped, kept by `pair` only where it explains an inserted object's group) and 'held' (a
+    moved object's move-in group, kept by `pair` as an inserted object only where it reports that
+    moved object removed)."""
     dT: np.ndarray
     """(4, 4) initial pose change, X_new = dT @ X_old (identity for removed / inserted)."""
     inliers: int

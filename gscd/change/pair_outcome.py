@@ -8,7 +8,7 @@ there.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Callable
 
 import numpy as np
@@ -32,7 +32,8 @@ class Outcome:
     """``objects``: one row per input row (changed where a pair, a check or a demotion says);
     ``drop``: the rows left out; ``extra``: new inserted rows (groups given up); ``demoted``:
     rows that became removed; ``took``: rows that took another object's group; ``lost``,
-    ``kept_by_views``, ``unpaired``, ``maskless``: object ids, for the stage's stats."""
+    ``kept_by_views``, ``unpaired``, ``maskless``, ``from_held`` (held rows kept as inserted
+    objects): object ids, for the stage's stats."""
 
     objects: list
     drop: set = field(default_factory=set)
@@ -43,11 +44,14 @@ class Outcome:
     kept_by_views: list = field(default_factory=list)
     unpaired: list = field(default_factory=list)
     maskless: list = field(default_factory=list)
+    from_held: list = field(default_factory=list)
 
 
 def decide(objs, ids, results, checks, rules: OutcomeRules, group_views: Callable[[int], list],
            log: Callable[[str], None], leave_one_out=None, has_mask=None, covered=None) -> Outcome:
-    """The object rows after pair's searches.
+    """The object rows after pair's searches. Classify's 'held' rows (moved objects' groups) become
+    inserted objects where their moved object is reported removed for want of support, and go
+    elsewhere; 'candidate' rows that took no group go.
 
     Args:
         objs: classify's `ChangedObject` rows; ids: their object ids.
@@ -88,6 +92,8 @@ def decide(objs, ids, results, checks, rules: OutcomeRules, group_views: Callabl
         if c.replaced and c.row not in oc.demoted:
             o = objs[c.row]
             out[c.row] = ChangedObject("moved", c.dT, o.inliers, o.views, o.template, o.move_in_group, o.best_view)
+    held_groups = {o.move_in_group for o in objs if o.cls == "held"}
+    unsupported = []  # rows reported removed as no cue supports their pose
     for c in checks:  # moved objects whose pose neither cue supports / that a subset of views does
         km = c.row
         if not (rules.demote_unsupported and min(c.appearance_pnp, c.appearance_fit) > rules.max_appearance_ratio
@@ -106,12 +112,27 @@ def decide(objs, ids, results, checks, rules: OutcomeRules, group_views: Callabl
         out[km] = ChangedObject("removed", np.eye(4), 0, o.views, o.template, -1, -1)
         oc.demoted.add(km)
         oc.lost.append(ids[km])
+        unsupported.append(km)
         log(f"moved {ids[km]}: neither its PnP pose (appearance {c.appearance_pnp:.3f}, silhouette IoU "
             f"{c.silhouette_pnp:.3f}) nor a search (silhouette IoU {c.silhouette_search:.3f}) explains its "
             "group: removed")
-        if not rules.drop_maskless_inserted:  # its group, with no 3D mask, as a given-up one
+        if not rules.drop_maskless_inserted and o.move_in_group not in held_groups:  # with no 3D mask
             oc.extra.append(ChangedObject("inserted", np.eye(4), 0, group_views(o.move_in_group), -1,
                                           o.move_in_group, -1))
+    # The group of a moved object reported so: the inserted object classify would have made of it
+    # had PnP failed (its 'held' row, carved by segment3d as an inserted object's); the other
+    # held rows go (their groups stay with their moved objects, or went to another object).
+    lost_groups = {objs[k].move_in_group for k in unsupported}
+    from_held = []
+    for k, o in enumerate(objs):
+        if o.cls != "held":
+            continue
+        if o.move_in_group in lost_groups:
+            out[k] = replace(o, cls="inserted")
+            from_held.append(k)
+            log(f"group {o.move_in_group}, of a moved object reported removed: inserted object {ids[k]}")
+        else:
+            oc.drop.add(k)
     unpaired = [k for k, o in enumerate(objs) if o.cls == "candidate" and k not in oc.took]
     oc.drop.update(unpaired)
     oc.unpaired = [ids[k] for k in unpaired]
@@ -123,6 +144,16 @@ def decide(objs, ids, results, checks, rules: OutcomeRules, group_views: Callabl
                 oc.drop.add(k)
                 oc.maskless.append(ids[k])
                 log(f"inserted object {ids[k]} has no 3D mask (segment3d.objects says why): left out")
+        for k in from_held:  # as a given-up group: not where another object holds it or is seen again
+            if k in oc.drop:
+                continue
+            others = {out[j].move_in_group for j in range(len(out)) if j not in oc.drop and j != k}
+            kept = [(ids[j], out[j]) for j in range(len(out)) if j not in oc.drop and j != k]
+            if out[k].move_in_group in others:
+                log(f"inserted object {ids[k]}: its group is held by another object: left out")
+                oc.drop.add(k)
+            elif covered is not None and rules.given_up_covered is not None and covered(out[k], kept):
+                oc.drop.add(k)
         held = {out[k].move_in_group for k in range(len(out)) if k not in oc.drop}
         for e in oc.extra:
             if e.move_in_group in held:
@@ -131,6 +162,7 @@ def decide(objs, ids, results, checks, rules: OutcomeRules, group_views: Callabl
         if covered is not None and rules.given_up_covered is not None and oc.extra:
             kept = [(ids[k], out[k]) for k in range(len(out)) if k not in oc.drop]
             oc.extra = [e for e in oc.extra if not covered(e, kept)]
+    oc.from_held = [ids[k] for k in from_held if k not in oc.drop]
     return oc
 
 

@@ -310,10 +310,16 @@ def test_classify_stage_passes_candidate_templates_on_unclassified(monkeypatch):
     monkeypatch.setattr(sc, "learned_matcher", lambda name: descriptor_matcher())
     out = sc.classify(_Ctx(), sc.ClassifyStageParams(), **_stage_inputs([False, False, True]))
     t = out["objects"].to_pydict()
-    assert t["class"] == ["moved", "removed", "inserted", "candidate"] and t["id"] == [0, 1, 2, 3]
+    # The moved object's group also gets a 'held' row, last, for pair to keep should it report the
+    # moved object removed.
+    assert t["class"] == ["moved", "removed", "inserted", "candidate", "held"] and t["id"] == [0, 1, 2, 3, 4]
     assert t["template"][3] == 2 and t["views"][3] == [1] and t["move_in_group"][3] == -1
+    assert t["move_in_group"][4] == t["move_in_group"][0] >= 0 and t["template"][4] == -1 and t["views"][4]
     assert 2 not in out["pnp"].column("template").to_pylist() and out["stats"]["candidate"] == 1
+    assert out["stats"]["held"] == 1
+    no_held = sc.classify(_Ctx(), sc.ClassifyStageParams(held_groups=False), **_stage_inputs([False, False, True]))
+    assert no_held["objects"].column("class").to_pylist() == ["moved", "removed", "inserted", "candidate"]
     plain = sc.classify(_Ctx(), sc.ClassifyStageParams(), **_stage_inputs([False, False, False]))
-    assert plain["objects"].column("class").to_pylist() == ["moved", "removed", "removed", "inserted"]
+    assert plain["objects"].column("class").to_pylist() == ["moved", "removed", "removed", "inserted", "held"]
     with pytest.raises(InputError, match="candidate"):
         sc.classify(_Ctx(), sc.ClassifyStageParams(), **_stage_inputs([False, True, False]))

@@ -83,3 +83,24 @@ def test_a_given_up_group_another_row_holds_or_a_moved_grid_covers_gets_no_row()
     covered, _ = _decide(objs, [PairResult(0, 1, _shift(0.1), 0.9, 0.4, accepted=True)], has_mask={11},
                          covered=lambda e, kept: e.move_in_group == 0)
     assert not covered.extra
+
+
+def test_a_demoted_moved_objects_group_becomes_its_held_row_an_inserted_object():
+    """Classify's 'held' row of a moved object's group: an inserted object where pair reports that
+    moved object removed for want of support, and gone elsewhere."""
+    objs = [_row("moved", template=0, group=0), _row("moved", template=1, group=2),
+            _row("held", group=0, views=(0, 1, 2)), _row("held", group=2, views=(2, 3))]
+    unsupported = _check(0, 0.9, 0.95, 0.1, 0.2)
+    oc, lines = _decide(objs, checks=[unsupported, _check(1, 0.4, 0.4, 0.8, 0.8)], has_mask={12, 13})
+    assert oc.objects[0].cls == "removed" and oc.objects[1].cls == "moved"
+    assert oc.objects[2].cls == "inserted" and oc.objects[2].move_in_group == 0 and oc.from_held == [12]
+    assert oc.drop == {3} and not oc.extra and any("inserted object 12" in line for line in lines)
+    # Without a 3D mask it leaves the table, as such a group did before held rows.
+    maskless, _ = _decide(objs, checks=[unsupported], has_mask={13})
+    assert {2, 3} <= maskless.drop and not maskless.from_held and maskless.maskless == [12]
+    # Where a kept moved object's grid covers the group's masks it is that object seen again.
+    covered, _ = _decide(objs, checks=[unsupported], has_mask={12, 13}, covered=lambda e, kept: True)
+    assert 2 in covered.drop and not covered.from_held
+    # Pair disabled (no checks): every held row goes.
+    off, _ = _decide(objs, has_mask=None)
+    assert {2, 3} <= off.drop and [o.cls for o in off.objects[:2]] == ["moved", "moved"]
