@@ -45,7 +45,9 @@ class ClassifyStageParams:
     expected number of pairs reaching it with random matches in the move-in mask must stay below
     this. None = off (authors)."""
     held_groups: bool = True
-    """Add a ``held`` row per moved object's move-in group (see above). Why: PnP can match a
+    """Add a ``held`` row per moved object's move-in group: segment3d carves it as an inserted
+    object's, and pair keeps it, as an inserted object, only where it reports that moved object
+    removed for want of support. Why: PnP can match a
     removed object's template with an inserted object's masks (held-out mix seed 11 on session
     31's host: can_2, removed, 10 inliers in one view on box_6's group); pair reports the can
     removed, as no cue supports that pose, and box_6's group, a moved object's at segment3d's

@@ -28,8 +28,8 @@ from stages.segment3d_inserted import InsertedStageParams, check_inserted, inser
 
 
 @dataclass
-class Segment3dStageParams(InsertedStageParams):
-    """Moved and removed objects' params here; the inserted objects' in `InsertedStageParams`."""
+class ObjectVoteParams:
+    """Moved and removed objects: their templates' box prompts on the pre views and the vote."""
 
     box_grow: float = 0.05
     """Prompt box growth: each dimension of the projected box grows by this fraction."""
@@ -87,6 +87,13 @@ class Segment3dStageParams(InsertedStageParams):
     removed object, and 1 gave demo F1 0.923 against 0.928 with 0, multi_move seed 1 0.950
     against 0.969, seed 4 0.873 against 0.911; `project.check_dilation` 5 keeps the depth
     check's reach)."""
+
+
+@dataclass
+class Segment3dStageParams(InsertedStageParams, ObjectVoteParams):
+    """The moved and removed objects' params (`ObjectVoteParams`, listed first), the inserted
+    objects' (`stages.segment3d_inserted.InsertedStageParams`) and these, which both use."""
+
     backend: str = "auto"
     """Renderer backend of the depth rendered here (as render_post): the detection views' for
     inserted objects, and the pre-change views' when no `render_pre.depth` is given."""
