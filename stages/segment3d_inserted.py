@@ -251,7 +251,7 @@ def inserted_jobs(params: InsertedStageParams, objs, ids, move_in_groups, move_i
     for o, oid in zip(objs, ids):
         g = o.move_in_group
         if f"g{g}.views" not in move_in_groups:
-            raise InputError(f"associate.move_in_groups: no g{g}.views for inserted object {oid}")
+            raise InputError(f"associate.move_in_groups: no g{g}.views for {o.cls} object {oid}")
         views = np.asarray(move_in_groups[f"g{g}.views"]).astype(int)
         midx = np.asarray(move_in_groups[f"g{g}.mask_index"]).astype(int)
         ms = [per_view[v][j] for v, j in zip(views, midx)]
