@@ -142,7 +142,7 @@ def _check(params: Segment3dStageParams) -> None:
 
 @stage(
     name="segment3d",
-    version="18",
+    version="19",
     params=Segment3dStageParams,
     inputs={
         "objects": "classify.objects", "templates": "associate.templates",

@@ -84,6 +84,12 @@ class InsertedStageParams:
     ``inserted_max_hidden``, the part with the most nodes no view hides: on session 20's host
     the erosion cut insert_only seed 0's can in two and the larger part was a hidden-side
     extension (F1 0.672). False = all (authors)."""
+    inserted_keep_under: bool = True
+    """Inserted objects, with the largest part: also keep the nodes of a part the erosion cut off
+    it that lie under it (in plan within its outline, below its top) when the two were one
+    before the erosion: a neck the stereo carved into an upright object, whose hidden lower part
+    lost the vote (held-out insert_only seed 0's can_4 lost its lower half). False = the largest
+    part alone."""
     inserted_footprint_margin: float | None = 1.0
     """Inserted objects: keep only the grid nodes within this many voxel spacings, in plan along
     the support normal, of the convex hull of the nodes the views see first (a shape prior: the

@@ -4,7 +4,8 @@ An inserted object has no pre-change views: its grid is voted over the detection
 masks (the authors sample points in the scene box and keep those inside every mask), then cut
 where the pre-change surface is in front, carved where stereo sees through it
 (`gscd.change.stereo`), eroded, kept to its largest piece (where views abstain on hidden
-nodes, the piece with the most nodes no view hides), cut to the footprint of its visible
+nodes, the piece with the most nodes no view hides; with ``inserted_keep_under``, what the
+erosion cut off under it too), cut to the footprint of its visible
 surface (`gscd.change.footprint`), and dropped when its silhouettes do not cover its masks.
 Parameters are `gscd.change.segment3d.Segment3DParams`'s ``inserted_*`` and ``stereo_*``.
 """
@@ -57,7 +58,8 @@ def segment_inserted(
             ``params.stereo_slanted_planes`` the stereo also sweeps planes level with it and
             upright (`gscd.change.stereo.slanted_families`).
     4. Carve (optionally, in this order) the nodes behind the surface of ``depths``, those a
-       capture sees through, erode, keep the largest piece, and cut to the footprint; a grid
+       capture sees through, erode, keep the largest piece (and the nodes under it that the
+       erosion cut off, `pieces_under`), and cut to the footprint; a grid
        whose silhouettes do not cover its masks is dropped.
     """
     V = len(masks)
@@ -129,6 +131,7 @@ def segment_inserted(
             return Segment3DResult(None, np.arange(V), masks, None,
                                    f"the views see the surface that was there before through {seen:.2f} of its grid")
         grid = carved
+    uneroded = grid.occupancy
     if params.inserted_erosion > 0:
         from scipy.ndimage import binary_erosion
 
@@ -137,7 +140,10 @@ def segment_inserted(
         # Where views abstain on hidden nodes, a piece only hidden views allow can outgrow the
         # part every view sees (erosion may cut the two apart): count the nodes no view hides.
         weight = None if unhidden is None else unhidden & grid.occupancy
-        grid = VoxelGrid(largest_component(grid.occupancy, weight), grid.bbox_min, grid.bbox_max)
+        keep = largest_component(grid.occupancy, weight)
+        if params.inserted_keep_under and up is not None:
+            keep |= pieces_under(grid, keep, uneroded, up)
+        grid = VoxelGrid(keep, grid.bbox_min, grid.bbox_max)
     if params.inserted_footprint_margin is not None and up is not None and grid.occupancy.any():
         from gscd.change.footprint import max_elevation_deg
 
@@ -245,6 +251,48 @@ def largest_component(occupancy: np.ndarray, weight: np.ndarray | None = None) -
     assert weight.shape == occupancy.shape, (weight.shape, occupancy.shape)
     sums = np.bincount(lab.ravel(), weights=np.asarray(weight, np.float64).ravel(), minlength=n + 1)[1:]
     return lab == (1 + int(np.lexsort((sizes, sums))[-1]))
+
+
+def pieces_under(grid: VoxelGrid, main: np.ndarray, joined: np.ndarray, up: np.ndarray,
+                 min_share: float = 0.1) -> np.ndarray:
+    """(X, Y, Z) bool: the nodes of ``grid`` outside ``main`` (X, Y, Z) bool that lie under it, in
+    the 26-connected pieces of ``grid`` that have at least ``min_share`` x ``main``'s node count
+    there and lie in a 26-connected piece of ``joined`` (X, Y, Z) bool (the grid before it was
+    eroded) that ``main`` is in. Under: in plan along ``up`` (3,) within the convex hull of
+    ``main``'s nodes grown by a node spacing, and below ``main``'s highest node. Why the share:
+    an object cut in two leaves two large pieces; the erosion's leftover fringe bits are small.
+    Empty when ``main`` spans no plan area."""
+    from scipy.ndimage import label
+    from scipy.spatial import ConvexHull, QhullError
+
+    from gscd.change.footprint import plan_basis
+
+    occ = grid.occupancy
+    assert main.shape == joined.shape == occ.shape, (main.shape, joined.shape, occ.shape)
+    out = np.zeros(occ.shape, bool)
+    if not main.any():
+        return out
+    jl, _ = label(joined | occ, structure=np.ones((3, 3, 3), bool))
+    near = occ & ~main & np.isin(jl, np.unique(jl[main]))
+    if not near.any():
+        return out
+    u = np.asarray(up, np.float64) / np.linalg.norm(up)
+    B = plan_basis(u)
+    pts_main = grid.bbox_min + np.argwhere(main) * grid.spacing
+    try:
+        hull = ConvexHull(pts_main @ B.T)
+    except QhullError:  # the kept piece lies on a line in plan
+        return out
+    idx = np.argwhere(near)
+    pts = grid.bbox_min + idx * grid.spacing
+    under = (((pts @ B.T) @ hull.equations[:, :2].T + hull.equations[:, 2] <= float(grid.spacing.max())).all(1)
+             & (pts @ u <= float((pts_main @ u).max())))
+    lab, n = label(near, structure=np.ones((3, 3, 3), bool))
+    pl = lab[tuple(idx.T)]
+    big = np.bincount(pl[under], minlength=n + 1) >= min_share * main.sum()
+    under &= big[pl]
+    out[tuple(idx[under].T)] = True
+    return out
 
 
 def mask_coverage(grid: VoxelGrid, masks: Sequence[np.ndarray], Ks: np.ndarray, w2cs: np.ndarray,

@@ -144,6 +144,16 @@ class Segment3DParams:
     masks cross away from it (through the views that abstain on hidden points, or past a
     carving), the grid keeps detached blobs that project beside the object in new views.
     False = every part (authors)."""
+    inserted_keep_under: bool = False
+    """With ``inserted_largest_component`` and ``up``: also keep the nodes of a piece the erosion
+    cut off the largest one that lie under it (in plan along the support normal within its
+    convex hull grown by a node spacing, below its top), when the two were one piece before the
+    erosion (`pieces_under`). Why: where the stereo carves a neck into an upright object (wrong
+    depths near an occluder's edge), the erosion cuts it in two, and the piece the views hide,
+    its lower part, loses to the one they see (held-out insert_only seed 0: can_4, behind a box
+    in two views, lost its lower half; the lowest quarter of the can 0.85 -> 0.00 inside the
+    grid). An object standing on the support is under its own top; the hull's wedge behind it
+    is not, and the footprint prior still bounds it. False = the largest piece alone."""
     inserted_footprint_margin: float | None = None
     """Inserted objects: keep only the grid nodes whose projection along the support normal
     falls within this many voxel spacings of the plan convex hull of the nodes the views see

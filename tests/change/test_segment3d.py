@@ -393,3 +393,36 @@ def test_largest_component_keeps_the_biggest_piece():
     w = largest_component(occ, seen)
     assert w.sum() == 8 and w[7:9, 7:9, 7:9].all()
     assert largest_component(occ, np.zeros(occ.shape)).sum() == 65
+
+
+def test_pieces_under_returns_a_cut_off_lower_part_and_not_the_wedge():
+    from gscd.change.inserted import pieces_under
+    from gscd.change.voxels import VoxelGrid
+
+    # An upright object (x, y in 4..9, z in 0..13) the erosion cut in two at z = 7: the top
+    # (the kept piece) and the bottom, which carries a wedge out along +x (x 10..15, z 0..2);
+    # before the erosion a one-node neck joined them.
+    occ = np.zeros((20, 14, 16), bool)
+    occ[4:10, 4:10, 8:14] = True  # top, 216 nodes
+    occ[4:10, 4:10, 0:7] = True  # bottom, 252 nodes
+    occ[10:16, 4:10, 0:3] = True  # the wedge, joined to the bottom
+    occ[15, 12, 0:2] = True  # a fringe bit outside everything
+    joined = occ.copy()
+    joined[6, 6, 7] = True  # the neck
+    grid = VoxelGrid(occ, np.zeros(3), np.array([19.0, 13.0, 15.0]))  # spacing 1
+    main = np.zeros_like(occ)
+    main[4:10, 4:10, 8:14] = True
+    up = np.array([0.0, 0.0, 1.0])
+    out = pieces_under(grid, main, joined, up)
+    assert out[4:10, 4:10, 0:7].all()  # the bottom, under the top's outline
+    assert not out[11:16].any()  # the wedge beyond the outline and its margin (one spacing)
+    assert not out[main].any() and not out[15, 12].any()
+    assert out.sum() == 252 + 6 * 3  # the wedge's first column, x = 10, is within the margin
+    # Not joined before the erosion: nothing; a piece under it with few nodes (fringe): nothing.
+    assert not pieces_under(grid, main, occ, up).any()
+    small = np.zeros_like(occ)
+    small[5:7, 5:7, 0:2] = True  # 8 nodes < 0.1 x 216
+    small_grid = VoxelGrid(main | small, grid.bbox_min, grid.bbox_max)
+    assert not pieces_under(small_grid, main, main | small | joined, up).any()
+    # Seen from below (up reversed) the bottom is above the top: not under it.
+    assert not pieces_under(grid, main, joined, -up)[4:10, 4:10, 0:7].any()
