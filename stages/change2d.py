@@ -94,8 +94,11 @@ class Change2dStageParams:
     """Point prompts: keep a candidate mask only above this predicted IoU."""
     point_inside_change: float = 0.8
     """Point prompts: ... and with at least this fraction inside the (grown) change mask."""
-    point_min_area_frac: float = 0.004
-    """Point prompts: smallest kept mask, as a fraction of H W."""
+    point_min_area_frac: float = 0.003
+    """Point prompts: smallest kept mask, as a fraction of H W (0.004 until session 32)."""
+    point_seed_min_area_frac: float | None = 0.004
+    """Point prompts: smallest unexplained changed part that gets a seed, as a fraction of H W;
+    None = ``point_min_area_frac`` (`gscd.change.change2d.Change2dParams`)."""
     point_refinements: int = 2
     """Point prompts: background points added where a candidate merged unchanged pixels."""
     point_refine_spilled: bool = True
@@ -153,6 +156,9 @@ def _check(p: Change2dStageParams) -> None:
         raise InputError(f"change2d.max_point_prompts: expected >= 0, got {p.max_point_prompts}")
     if not 0 < p.point_min_area_frac < 1:
         raise InputError(f"change2d.point_min_area_frac: expected in (0, 1), got {p.point_min_area_frac}")
+    if p.point_seed_min_area_frac is not None and not 0 < p.point_seed_min_area_frac < 1:
+        raise InputError("change2d.point_seed_min_area_frac: expected in (0, 1) or None, "
+                         f"got {p.point_seed_min_area_frac}")
     if p.point_refinements < 0:
         raise InputError(f"change2d.point_refinements: expected >= 0, got {p.point_refinements}")
     if not 0 <= p.point_score_threshold < 1:
@@ -173,7 +179,7 @@ def _check(p: Change2dStageParams) -> None:
 
 @stage(
     name="change2d",
-    version="14",
+    version="15",
     params=Change2dStageParams,
     inputs={"rgb": "render_post.rgb", "depth": "render_post.depth", "post_images": "ingest.post_images",
             "cameras": "localize.cameras", "pre_images": "ingest.pre_images", "pre_cameras": "sfm.cameras",

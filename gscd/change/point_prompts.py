@@ -116,6 +116,7 @@ def prompt_points(segmenter, residual: np.ndarray, seg_r, emb_r, seg_c, emb_c, c
             and the capture -> render homography. seen_out / seen_in: (H, W) bool
             masks found before on the render / capture. p: `Change2dParams` (max_point_prompts,
             point_score_threshold, point_inside_change, point_refinements, point_min_area_frac,
+            point_seed_min_area_frac,
             min_color_change, min_changed_fraction, max_duplicate_overlap).
         width: the blur kernel side (the change mask's halo; see `residual_changes`).
         offset: prompt index of the first seed among all prompts of the view.
@@ -128,7 +129,8 @@ def prompt_points(segmenter, residual: np.ndarray, seg_r, emb_r, seg_c, emb_c, c
     out_m, out_s, out_b, in_m, in_s, in_b, seeds, s_r, s_c = [], [], [], [], [], [], [], [], []
     seen_out, seen_in = seen_out.copy(), seen_in.copy()
     for _ in range(p.max_point_prompts):
-        parts = split_components(todo, p.point_min_area_frac)
+        seed_frac = p.point_min_area_frac if p.point_seed_min_area_frac is None else p.point_seed_min_area_frac
+        parts = split_components(todo, seed_frac)
         if not parts:
             break
         y, x = interior_point(parts[0] & ctx.changed_r) or interior_point(parts[0])

@@ -220,3 +220,24 @@ def test_point_prompts_correct_a_candidate_that_spilled_outside_the_change(monke
     r = c2.detect_changes(render, capture, seg, None, c2.Change2dParams(prealign=False, point_refine_spilled=True))
     assert len(r.move_in_masks) == 1 and (r.move_in_masks[0] == red).all()
     assert len(r.move_out_masks) == 0
+
+
+def test_point_seeds_and_point_masks_have_their_own_area_bounds(monkeypatch):
+    # The change no box mask explains is the whole 36 x 66 blob (the box's mask merged blue and
+    # red and was dropped); the point's mask is the red object, 900 px. A seed needs an
+    # unexplained part of point_seed_min_area_frac H W, the kept mask point_min_area_frac H W.
+    render, capture = _arrival_beside_unchanged(monkeypatch)
+    seg = _TouchingSegmenter()
+    red, blob = 900 / (H * W), 36 * 66 / (H * W)
+
+    def run(**kw):
+        return c2.detect_changes(render, capture, seg, None, c2.Change2dParams(prealign=False, **kw))
+
+    r = run(point_min_area_frac=0.5 * red, point_seed_min_area_frac=0.5 * red)
+    assert len(r.points) >= 1 and len(r.move_in_masks) == 1
+    r = run(point_min_area_frac=0.5 * red, point_seed_min_area_frac=1.1 * blob)  # no part that large
+    assert len(r.points) == 0 and len(r.move_in_masks) == 0
+    r = run(point_min_area_frac=1.5 * red, point_seed_min_area_frac=0.5 * red)  # seeded, mask too small
+    assert len(r.points) >= 1 and len(r.move_in_masks) == 0
+    # None: the seed's bound is the mask's.
+    assert len(run(point_min_area_frac=1.1 * blob, point_seed_min_area_frac=None).points) == 0
