@@ -88,7 +88,7 @@ class InsertedStageParams:
     """Inserted objects, with the largest part: also keep the nodes of a part the erosion cut off
     it that lie under it (in plan within its outline, below its top) when the two were one
     before the erosion: a neck the stereo carved into an upright object, whose hidden lower part
-    lost the vote (held-out insert_only seed 0's can_4 lost its lower half). False = the largest
+    lost the vote (insert_only seed 0's can_4 lost its lower half). False = the largest
     part alone."""
     inserted_footprint_margin: float | None = 1.0
     """Inserted objects: keep only the grid nodes within this many voxel spacings, in plan along

@@ -148,9 +148,10 @@ class Segment3DParams:
     """With ``inserted_largest_component`` and ``up``: also keep the nodes of a piece the erosion
     cut off the largest one that lie under it (in plan along the support normal within its
     convex hull grown by a node spacing, below its top), when the two were one piece before the
-    erosion (`pieces_under`). Why: where the stereo carves a neck into an upright object (wrong
+    erosion and it holds a tenth of the largest one's node count there (less is the erosion's
+    fringe; `pieces_under`). Why: where the stereo carves a neck into an upright object (wrong
     depths near an occluder's edge), the erosion cuts it in two, and the piece the views hide,
-    its lower part, loses to the one they see (held-out insert_only seed 0: can_4, behind a box
+    its lower part, loses to the one they see (insert_only seed 0: can_4, behind a box
     in two views, lost its lower half; the lowest quarter of the can 0.85 -> 0.00 inside the
     grid). An object standing on the support is under its own top; the hull's wedge behind it
     is not, and the footprint prior still bounds it. False = the largest piece alone."""
