@@ -139,14 +139,14 @@ class Change2dParams:
     (mix seed 2: a moved can 350 pixels in one view, 0.46 %; at 0.005 it lost the view's mask,
     and the can's new place its group). 0.004 until session 32: a far or half-hidden new object
     showing 270-306 pixels had a candidate wholly inside the change, of changed colour, scored
-    0.96-0.98, and lost only to the area (held-out insert_only seeds 14 and 17, mix seed 11)."""
+    0.95-0.98, and lost only to the area (insert_only seed 14, held-out seed 17, mix seed 11)."""
     point_seed_min_area_frac: float | None = 0.004
     """Smallest unexplained changed part (the residual, opened by the blur kernel) that gets a
     point prompt, as a fraction of H W; None = ``point_min_area_frac``. Why apart from the mask's
     bound: lowering it with the mask's (to 0.003) seeded slivers along the image border, whose
-    masks passed every test (insert_only and mix seed 10: a view's IoU 0.96 -> 0.81, 0.94 ->
-    0.89), and gave a view of a can showing its top alone behind a box, whose hull then grew a
-    wedge (insert_only seed 0 0.938 -> 0.920)."""
+    masks passed every test (insert_only seed 10: a view's IoU 0.96 -> 0.81), and gave a view
+    of a can showing its top alone behind a box, whose hull then grew a wedge (insert_only seed
+    0 0.938 -> 0.920)."""
     point_inside_change: float = 0.8
     """... and only with at least this fraction of it inside the change mask grown by the blur
     kernel (a point on a changed object's neighbour returns the neighbour, or the table)."""
