@@ -110,11 +110,13 @@ class Change2dStageParams:
     session never looked at shows no change one can tell, only the model's extrapolation
     (`gscd.change.seen_before`; false masks on walls out of the pre views: 0.27-0.81, every
     true mask of five scenes 1.0). None = keep all (authors)."""
-    max_pre_agreement: float | None = 0.5
+    max_pre_agreement: float | None = 0.75
     """Drop a mask whose capture colours agree with the nearest pre-change captures (at the
     rendered surface) better than this fraction of how they agree with the render: the content
     was there before and only the model renders it wrong (a floor stripe: 0.17; true masks of five
-    scenes 0.84-1.12). None = keep all (authors)."""
+    scenes 0.84-1.12). 0.5 until session 32: a floor patch the model lacks (mix and swap seed 3,
+    view 2; session 32's host) came out at 0.69-0.70 and stayed; over the 303 masks the 25
+    scenes run there kept on a true change the lowest was 0.88. None = keep all (authors)."""
     pre_views: int = 3
     """Pre-change captures compared per mask: the nearest by camera centre that see 90 % of it."""
     pre_depth_tolerance: float | None = 0.05

@@ -108,6 +108,33 @@ def test_the_stage_check_drops_the_mask_the_old_photos_show_and_names_bad_inputs
     assert out.move_in_box.tolist() == frustum_only.move_in_box.tolist() == [1]
 
 
+
+def test_the_stage_check_drops_a_mask_the_old_photos_show_three_quarters_as_well():
+    """A capture part way from the old photos to the model's wrong render (agreement ratio
+    0.67): the old photos explain it better than the render does, as on a patch the model
+    lacks; dropped at the default 0.75 (true changes measured 0.88-1.1), kept at 0.5."""
+    from gscd.cameras import CameraSet
+    from gscd.change.change2d import ChangeResult
+    from stages.change2d import Change2dStageParams, PreCaptureCheck
+
+    n = len(PRE)
+    cams = CameraSet([f"p{i}.png" for i in range(n)], [W] * n, [H] * n, np.repeat(K[None], n, 0),
+                     np.stack([_w2c(*c) for c in PRE]), [True] * n)
+    pre_images = np.stack([_image(*c).astype(np.uint8) for c in PRE])
+    base = _image(0.0)
+    render = base.copy()
+    render[MASK] = 90.0
+    capture = base.copy()
+    capture[MASK] = 0.6 * base[MASK] + 0.4 * 90.0
+    assert 0.55 < _check(MASK, capture, render, PRE).agreement_ratio < 0.72
+    r = ChangeResult(np.ones((H, W), np.float32), np.ones((H, W), bool), MASK, np.eye(3), np.zeros((0, 4)),
+                     np.zeros((0, H, W), bool), np.zeros(0, np.float32), np.zeros(0, np.int64),
+                     MASK[None], np.array([0.99], np.float32), np.array([0]), stats={"n_move_out": 0, "n_move_in": 1})
+    args = (render.astype(np.uint8), capture.astype(np.uint8), np.full((H, W), Z), K, _w2c(0.0))
+    assert len(PreCaptureCheck(Change2dStageParams(), pre_images, cams.to_table()).filter(r, *args).move_in_masks) == 0
+    kept = PreCaptureCheck(Change2dStageParams(max_pre_agreement=0.5), pre_images, cams.to_table()).filter(r, *args)
+    assert len(kept.move_in_masks) == 1
+
 def _hidden_in(centre, surface_points):
     """Pre-change capture at ``centre`` whose model has a red occluder at Z / 2 in front of the
     given points: (image, depth)."""
