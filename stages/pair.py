@@ -192,7 +192,7 @@ class PairStageParams:
 
 @stage(
     name="pair",
-    version="25",
+    version="26",
     params=PairStageParams,
     inputs={
         "objects": "classify.objects", "grids": "segment3d.grids", "gaussians": "segment3d.gaussians",

@@ -50,9 +50,15 @@ def silhouette(points: np.ndarray, K: np.ndarray, w2c: np.ndarray, H: int, W: in
 def footprint_radius(points: np.ndarray, spacing: float, K: np.ndarray, w2c: np.ndarray, n_points: int,
                      n_surface: int) -> int:
     """Square half-side (pixels) that closes the gaps between projected surface nodes: one node
-    spacing at the points' median depth, scaled up by sqrt(n_surface / n_points) for subsampling."""
-    z = np.median(points @ w2c[2, :3] + w2c[2, 3])
-    px = max(K[0, 0], K[1, 1]) * spacing / max(z, 1e-9) * np.sqrt(max(n_surface, 1) / max(n_points, 1))
+    spacing at the median depth of the points in front of the camera, scaled up by
+    sqrt(n_surface / n_points) for subsampling; 0 when none is in front (the view sees none of
+    them: a median over points behind it gave half-sides of 3e9 pixels, whose dilation kernel
+    could not be allocated)."""
+    z = points @ w2c[2, :3] + w2c[2, 3]
+    z = z[z > 1e-6]
+    if not len(z):
+        return 0
+    px = max(K[0, 0], K[1, 1]) * spacing / float(np.median(z)) * np.sqrt(max(n_surface, 1) / max(n_points, 1))
     return int(np.ceil(max(px - 1.0, 0.0) / 2))
 
 
@@ -70,7 +76,8 @@ class SilhouetteScore:
         self.points = np.asarray(points, np.float64)
         self.Ks, self.w2cs = np.asarray(Ks, np.float64), np.asarray(w2cs, np.float64)
         self.masks = np.asarray(masks, bool)
-        self.radii = [int(r) for r in radii]
+        # A footprint wider than the image covers it whole at any larger size.
+        self.radii = [min(int(r), max(self.masks.shape[1:], default=0)) for r in radii]
         assert self.masks.ndim == 3 and len(self.masks) == len(self.Ks) == len(self.w2cs) == len(self.radii)
         self.mask_area = self.masks.reshape(len(self.masks), -1).sum(1)
         self.mask_box = []

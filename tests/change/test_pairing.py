@@ -243,3 +243,19 @@ def test_leaving_a_view_out_fits_a_group_whose_masks_hold_another_object():
     assert left == 0 and s >= 0.5 and corner_error(dT_loo) < 0.03, (left, s, corner_error(dT_loo))
     assert pg.best_pose_leaving_views_out(pts, pg.SilhouetteScore(pts, Ks[:2], w2cs[:2], masks[:2], radii[:2]),
                                           app, up_axis(w2cs), params) is None  # two views: nothing to leave out
+
+
+def test_footprint_radius_counts_only_points_in_front_of_the_camera():
+    K = np.array([[70.0, 0, W / 2], [0, 70.0, H / 2], [0, 0, 1]])
+    w2c = np.eye(4)  # looking down +z from the origin
+    front = np.array([[0.0, 0.0, 1.0], [0.1, 0.0, 1.0], [0.0, 0.1, 1.0]])
+    behind = front * [1, 1, -1]
+    r = pg.footprint_radius(front, 0.1, K, w2c, 3, 3)
+    assert r == int(np.ceil((70.0 * 0.1 / 1.0 - 1.0) / 2))  # one spacing at 1 m: 7 px
+    assert pg.footprint_radius(np.concatenate([front, behind, behind]), 0.1, K, w2c, 9, 9) == r
+    assert pg.footprint_radius(behind, 0.1, K, w2c, 3, 3) == 0  # the view sees none of them
+    # A half-side wider than the image is the image: the score's window stays the image's size.
+    masks = np.zeros((1, H, W), bool)
+    masks[0, 30:40, 40:50] = True
+    score = pg.SilhouetteScore(front, K[None], w2c[None], masks, [10 ** 9])
+    assert score.radii == [W] and 0.0 < score(np.eye(4)) <= 1.0
