@@ -128,8 +128,8 @@ def prompt_points(segmenter, residual: np.ndarray, seg_r, emb_r, seg_c, emb_c, c
     Hinv = np.linalg.inv(ctx.Hcv)  # OpenCV convention: integer pixel centres
     out_m, out_s, out_b, in_m, in_s, in_b, seeds, s_r, s_c = [], [], [], [], [], [], [], [], []
     seen_out, seen_in = seen_out.copy(), seen_in.copy()
+    seed_frac = p.point_min_area_frac if p.point_seed_min_area_frac is None else p.point_seed_min_area_frac
     for _ in range(p.max_point_prompts):
-        seed_frac = p.point_min_area_frac if p.point_seed_min_area_frac is None else p.point_seed_min_area_frac
         parts = split_components(todo, seed_frac)
         if not parts:
             break
