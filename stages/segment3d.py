@@ -142,7 +142,7 @@ def _check(params: Segment3dStageParams) -> None:
 
 @stage(
     name="segment3d",
-    version="19",
+    version="20",
     params=Segment3dStageParams,
     inputs={
         "objects": "classify.objects", "templates": "associate.templates",

@@ -95,6 +95,17 @@ class InsertedStageParams:
     the support normal, of the convex hull of the nodes the views see first (a shape prior: the
     object does not reach beyond its visible surface seen from above; the views' cones leave a
     wedge behind it that no view sees into; gscd.change.footprint). None = off (authors)."""
+    inserted_footprint_top_layers: float = 2.0
+    """Footprint prior: the grid's nodes within this many voxel spacings (along the support
+    normal) of its highest node bound the footprint too, beside the visible nodes
+    (gscd.change.footprint.top_slab_nodes): a top without texture gives stereo nothing to
+    confirm, and no view's rays reach past its far rim at its own height. 0 = off (until
+    session 33). 2 against 0 over the 14 insert_only scenes: 7 higher by 0.002-0.006 (seed 7
+    0.944 -> 0.950, seed 4 0.950 -> 0.954), seed 11 0.957 -> 0.954 (the slab's own plan reaches
+    2 % past its box), the rest equal; mix seed 11 0.965 -> 0.963, the other 5 mix and the 10
+    swap and multi_move scenes equal; held-out insert_only seeds 18 and 19 0.963 -> 0.962 and
+    0.962 -> 0.969. 3 gained more on some (seed 5 0.930 -> 0.947) and lost more on others (seed
+    14 0.950 -> 0.934, seed 6 0.953 -> 0.945): a layer further down the hull's wedge begins."""
     inserted_footprint_erode_px: int = 1
     """Footprint prior: silhouette pixels next to the outline whose first node is not visible
     surface (rays past the object's sides reach into the wedge)."""
@@ -198,7 +209,8 @@ RULES = {
     "inserted_min_views": ">= 1", "inserted_depth_margin": ">= 0 or None", "inserted_max_hidden": "in [0, 1] or None",
     "inserted_percentile": "in (0, 100]", "inserted_erosion": ">= 0", "inserted_stereo_margin": "in [0, 1) or None",
     "inserted_min_coverage": "in [0, 1] or None", "inserted_median_coverage": "in [0, 1] or None",
-    "inserted_footprint_margin": ">= 0 voxel spacings or None", "inserted_footprint_erode_px": ">= 0 pixels",
+    "inserted_footprint_margin": ">= 0 voxel spacings or None",
+    "inserted_footprint_top_layers": ">= 0 voxel spacings", "inserted_footprint_erode_px": ">= 0 pixels",
     "inserted_footprint_min_elevation": "in [-90, 90] degrees",
     "inserted_footprint_min_confirmed": "in [0, 1] or None", "inserted_footprint_min_neighbours": "in [0, 26]",
     "inserted_footprint_cross_angle": "in [0, 90] degrees", "inserted_footprint_max_uncover": "in (0, 1] or None",

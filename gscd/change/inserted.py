@@ -179,7 +179,8 @@ def footprint_cut(grid: VoxelGrid, Ks: np.ndarray, w2cs: np.ndarray, masks: Sequ
         return cut_to_footprint(grid, Ks, w2cs, masks, up, params.inserted_footprint_margin,
                                 params.inserted_footprint_erode_px, stereo_depths, params.inserted_stereo_margin or 0.0,
                                 params.inserted_footprint_min_confirmed, params.inserted_footprint_cross_angle,
-                                params.inserted_footprint_min_neighbours, per_node)[0]
+                                params.inserted_footprint_min_neighbours, per_node,
+                                params.inserted_footprint_top_layers)[0]
 
     per_node = params.inserted_footprint_per_node and stereo_depths is not None
     out = cut(per_node)

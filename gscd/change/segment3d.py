@@ -163,6 +163,12 @@ class Segment3DParams:
     behind its 28 mm half-depth). A shape prior: the object does not reach, in plan, beyond its
     visible surface (views that look down see its top); an object hidden parts of which overhang
     it, as a handle at its back, loses them. None = off (authors)."""
+    inserted_footprint_top_layers: float = 0.0
+    """Footprint prior: the grid's nodes within this many voxel spacings (along the support
+    normal) of its highest node bound the footprint too, beside the visible nodes
+    (`gscd.change.footprint.top_slab_nodes`). Why: the stereo-confirmed nodes miss a top
+    without texture and the sides no view faces, while no view's cone reaches past the top's
+    far rim at the top's own height (the wedge widens only below it). 0 = off."""
     inserted_footprint_erode_px: int = 1
     """Footprint prior: silhouette pixels next to the outline whose first node is not taken as
     visible (a mask wider than the object puts rays past its sides into the wedge)."""

@@ -5,10 +5,10 @@ import pytest
 
 from cd2_geometry import box_mask, look_at_w2c, orbit_cameras, raycast_boxes_depth
 from gscd.change.footprint import (confirmed_nodes, confirmed_views, crossed_views, cut_to_footprint, max_elevation_deg,
-                                  plan_basis, surface_patch_nodes, visible_nodes, visible_nodes_per_view)
+                                  plan_basis, surface_patch_nodes, top_slab_nodes, visible_nodes, visible_nodes_per_view)
 from gscd.change.inserted import footprint_cut, mask_coverage, restore_uncovered, segment_inserted
 from gscd.change.segment3d import Segment3DParams
-from gscd.change.voxels import VoxelGrid
+from gscd.change.voxels import VoxelGrid, depth_at_points
 
 W, H = 160, 120
 # A thin box standing on the floor z = 0, seen by four views from its front (-y) side only.
@@ -284,3 +284,60 @@ def test_restore_uncovered_brings_back_a_cut_side_not_a_hidden_tail():
     three = restore_uncovered(g, no_end, masks, Ks, w2cs).occupancy
     x = g.node_points()[..., 0]
     assert three[left_end].any() and not three[left_end & (x < -0.2 - 3.5 * g.spacing[0])].any()
+
+
+def _front_face_depth(K, w2c):
+    """(H, W) z-depth of the box's front face (y = BOX[0][1]) where a ray meets it, NaN
+    elsewhere: stereo that confirms the textured front and neither the top nor the sides."""
+    R, t = w2c[:3, :3], w2c[:3, 3]
+    u, v = np.meshgrid(np.arange(W) + 0.5, np.arange(H) + 0.5)
+    d = np.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], np.ones_like(u)], -1) @ R
+    c = -R.T @ t
+    s = (BOX[0][1] - c[1]) / d[..., 1]
+    p = c + s[..., None] * d
+    on = (s > 0) & (p[..., 0] >= BOX[0][0]) & (p[..., 0] <= BOX[1][0]) & (p[..., 2] >= BOX[0][2]) & (p[..., 2] <= BOX[1][2])
+    return np.where(on, s, np.nan)
+
+
+def test_top_slab_nodes_are_those_near_the_highest_one():
+    pts = np.array([[0.0, 0.0, 0.0], [0.1, 0.0, 0.39], [0.2, 0.0, 0.4], [0.3, 0.0, 0.35]])
+    assert top_slab_nodes(pts, UP, 0.02).tolist() == [False, True, True, False]
+    assert top_slab_nodes(pts, -UP, 0.0).tolist() == [True, False, False, False]  # the lowest, along -up
+    assert top_slab_nodes(np.zeros((0, 3)), UP, 1.0).shape == (0,)
+
+
+def test_the_hull_s_top_slab_keeps_the_depth_the_stereo_does_not_confirm():
+    """The hull carved to the box's surface where the views see it (what the stereo carving
+    does), and stereo that confirms the box's front face alone: per node, the footprint is a
+    strip along the front and the cut takes most of the box. The carved hull's top layers span
+    the box's top from front to back (the views' cones reach past its back edge only below it),
+    so with them the box stays and the wedge behind it still goes."""
+    Ks, w2cs = _front_views()
+    masks = [box_mask(*BOX, K, T, W, H) for K, T in zip(Ks, w2cs)]
+    params = Segment3DParams(resolution=64, dilation=0, inserted_samples=150_000, seed=1, inserted_min_views=3,
+                             inserted_depth_margin=0.01)
+    scene = (np.array([-1.5, -1.5, -0.5]), np.array([1.5, 1.5, 1.5]))
+    hull = segment_inserted(masks, Ks, w2cs, *scene, params, depths=[_floor_depth(K, T) for K, T in zip(Ks, w2cs)]).grid
+    occ = hull.occupancy.reshape(-1).copy()
+    idx = np.flatnonzero(occ)
+    for K, T in zip(Ks, w2cs):  # carve what a view sees through: in front of the box's surface
+        z, d, ok = depth_at_points(hull.node_points().reshape(-1, 3)[idx], raycast_boxes_depth([BOX], K, T, W, H), K, T)
+        with np.errstate(invalid="ignore"):
+            occ[idx[ok & np.isfinite(d) & (z < d - 0.01)]] = False
+    hull = VoxelGrid(occ.reshape(hull.resolution), hull.bbox_min, hull.bbox_max)
+    depths = [_front_face_depth(K, T) for K, T in zip(Ks, w2cs)]
+    p0 = hull.occupied_points()
+    spacing = float(hull.spacing.max())
+    behind = lambda p: (p[:, 1] > BOX[1][1] + 3 * spacing).sum()  # noqa: E731
+    box = _inside_box(p0).sum()
+    assert behind(p0) > 0.3 * box
+
+    def cut(top_layers):
+        return cut_to_footprint(hull, Ks, w2cs, masks, UP, 1.0, depths=depths, rel_tol=0.01, per_node=True,
+                                top_layers=top_layers)[0].occupied_points()
+
+    front_only = cut(0.0)
+    assert _inside_box(front_only).sum() < 0.7 * box
+    with_top = cut(1.0)
+    assert _inside_box(with_top).sum() >= 0.95 * box
+    assert behind(with_top) < 0.05 * behind(p0)  # (0 here; a thicker slab reaches down into the wedge)
