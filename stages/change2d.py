@@ -119,6 +119,14 @@ class Change2dStageParams:
     scenes run there kept on a true change the lowest was 0.88. None = keep all (authors)."""
     pre_views: int = 3
     """Pre-change captures compared per mask: the nearest by camera centre that see 90 % of it."""
+    pre_partial_view_fraction: float | None = 0.5
+    """When no pre-change capture sees 90 % of a mask, compare with the nearest ``pre_views``
+    that see at least this fraction of it, each on what it sees (None: the mask has no ratio
+    then and stays, until session 33). Why: a patch at the edge of the pre-change coverage may
+    be seen whole only by the captures together (held-out insert_only seed 19, view 0: a floor
+    patch the model renders as a blur, 0.91 seen, no capture over 0.9; ratio 0.18 at 0.5, its
+    view's IoU 0.45). Over the 338 masks the 32 scenes run in session 33 keep on a true change
+    one had no such capture; its ratio at 0.5 is 0.96."""
     pre_depth_tolerance: float | None = 0.05
     """A mask's surface point counts as seen by a pre-change capture only where it lies at most
     this much (relative) behind the pre-change model's depth there (`render_pre`), and colours
@@ -173,6 +181,9 @@ def _check(p: Change2dStageParams) -> None:
         raise InputError(f"change2d.min_pre_seen: expected in (0, 1] or None, got {p.min_pre_seen}")
     if p.max_pre_agreement is not None and not p.max_pre_agreement > 0:
         raise InputError(f"change2d.max_pre_agreement: expected > 0 or None, got {p.max_pre_agreement}")
+    if p.pre_partial_view_fraction is not None and not 0 < p.pre_partial_view_fraction <= 0.9:
+        raise InputError(f"change2d.pre_partial_view_fraction: expected in (0, 0.9] or None, "
+                         f"got {p.pre_partial_view_fraction}")
     if p.pre_views < 1:
         raise InputError(f"change2d.pre_views: expected >= 1, got {p.pre_views}")
     if p.pre_depth_tolerance is not None and not p.pre_depth_tolerance >= 0:
@@ -181,7 +192,7 @@ def _check(p: Change2dStageParams) -> None:
 
 @stage(
     name="change2d",
-    version="15",
+    version="16",
     params=Change2dStageParams,
     inputs={"rgb": "render_post.rgb", "depth": "render_post.depth", "post_images": "ingest.post_images",
             "cameras": "localize.cameras", "pre_images": "ingest.pre_images", "pre_cameras": "sfm.cameras",
@@ -348,6 +359,7 @@ class PreCaptureCheck:
             for i, m in enumerate(masks):
                 sb = seen_before(m, capture_b, render_b, surface, w2c, self.Ks, self.w2cs, self.size,
                                  self._pre_blurred, n_views=p.pre_views,
+                                 partial_view_fraction=p.pre_partial_view_fraction,
                                  pre_depth=None if self.depth is None else self._pre_depth,
                                  depth_tolerance=p.pre_depth_tolerance or 0.0)
                 if p.min_pre_seen is not None and sb.seen_fraction < p.min_pre_seen:

@@ -86,6 +86,7 @@ def seen_before(
     min_view_fraction: float = 0.9,
     pre_depth=None,
     depth_tolerance: float = 0.05,
+    partial_view_fraction: float | None = None,
 ) -> SeenBefore:
     """Compare one change mask of a post-change view with the pre-change captures.
 
@@ -106,9 +107,16 @@ def seen_before(
             capture j; given, a point counts as seen by j only where it lies at most
             ``depth_tolerance`` (relative) behind that depth, and colours are compared there only.
             None: the frustum test alone.
+        partial_view_fraction: when no capture sees ``min_view_fraction`` of the mask's points,
+            compare with the nearest ``n_views`` that see at least this fraction, each on the
+            points it sees (None: the ratio is NaN then). Why: a patch at the edge of the
+            pre-change coverage is seen whole by the captures together, each showing a part of it
+            (held-out insert_only seed 19: a floor patch the model renders as a blur, 0.91 seen,
+            no capture over 0.9, ratio 0.13 against two captures that see over 0.7 of it).
     """
     assert mask.ndim == 2 and mask.shape == surface.shape[:2] == capture_b.shape[:2] == render_b.shape[:2]
     assert n_views >= 1 and 0 < min_view_fraction <= 1 and depth_tolerance >= 0
+    assert partial_view_fraction is None or 0 < partial_view_fraction <= min_view_fraction, partial_view_fraction
     ys, xs = np.nonzero(mask)
     if not len(xs):
         return SeenBefore(0.0, float("nan"), [])
@@ -117,15 +125,25 @@ def seen_before(
     e_render = float(np.abs(C - np.asarray(render_b, np.float32)[ys, xs]).mean())
     dist = np.linalg.norm(camera_center(pre_w2cs) - camera_center(w2c), axis=1)
     seen = np.zeros(len(X), bool)
-    errors, used = [], []
+    errors, used, partial = [], [], []
     Wp, Hp = pre_size
+
+    def error(j, uv, ok):
+        return float(np.abs(C[ok] - _sample(pre_image_b(int(j)), uv[ok])).mean())
+
     for j in np.argsort(dist, kind="stable"):
         uv, z, ok = _in_view(X, pre_Ks[j], pre_w2cs[j], Wp, Hp)
         if pre_depth is not None and ok.any():
             ok = _unhidden(uv, z, ok, pre_depth(int(j)), depth_tolerance)
         seen |= ok
         if len(used) < n_views and ok.mean() >= min_view_fraction:
-            errors.append(float(np.abs(C[ok] - _sample(pre_image_b(int(j)), uv[ok])).mean()))
+            errors.append(error(j, uv, ok))
             used.append(int(j))
+        elif (partial_view_fraction is not None and len(partial) < n_views
+              and ok.mean() >= partial_view_fraction):
+            partial.append((int(j), uv, ok))
+    if not errors and partial:  # nearest first, as above
+        errors = [error(j, uv, ok) for j, uv, ok in partial]
+        used = [j for j, _, _ in partial]
     ratio = float(np.median(errors)) / max(e_render, 1e-6) if errors else float("nan")
     return SeenBefore(float(seen.mean()), ratio, used)

@@ -175,3 +175,26 @@ def test_captures_whose_model_hides_the_mask_do_not_count():
     # With the unhidden capture gone, no capture sees the patch: unseen.
     none = seen_before(*args[:5], Ks[:3], pre_w2cs[:3], (W, H), lambda j: pre[j], pre_depth=lambda j: depths[j])
     assert none.seen_fraction == 0.0 and np.isnan(none.agreement_ratio) and none.views == []
+
+
+def test_captures_that_each_see_part_of_the_mask_compare_with_partial_view_fraction():
+    """Two pre-change captures 1.2 m either side each see 0.7 of the mask (x within +-0.13 of
+    its centre and beyond on their own side), together all of it: no capture reaches the 0.9 a
+    comparison needs, and the ratio is NaN, unless ``partial_view_fraction`` lets both compare on
+    what each sees."""
+    sides = [(1.2, 0.0), (-1.2, 0.0)]
+    render = _image(0.0)
+    capture = render.copy()
+    smeared = render.copy()
+    smeared[MASK] = 90.0  # the model renders the patch wrong; the capture is as before
+    plain = _check(MASK, capture, smeared, sides)
+    assert plain.seen_fraction == 1.0 and np.isnan(plain.agreement_ratio) and plain.views == []
+    wrong = _check(MASK, capture, smeared, sides, partial_view_fraction=0.5)
+    assert wrong.agreement_ratio < 0.2 and sorted(wrong.views) == [0, 1], wrong
+    new = render.copy()
+    new[MASK] = (200.0, 30.0, 30.0)  # something red stands there now
+    assert 0.8 < _check(MASK, new, render, sides, partial_view_fraction=0.5).agreement_ratio < 1.25
+    assert np.isnan(_check(MASK, capture, smeared, sides, partial_view_fraction=0.8).agreement_ratio)
+    # A capture that sees the whole mask is compared alone, as without the fraction.
+    both = _check(MASK, capture, smeared, [*sides, (0.1, 0.0)], partial_view_fraction=0.5)
+    assert both.views == [2]
