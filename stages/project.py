@@ -44,6 +44,17 @@ class ProjectStageParams:
     are the object's own pixels whose rendered depth strayed from the carved grid."""
     footprint_scale: float = 1.0
     """Each projected node covers a square of this many projected voxel spacings."""
+    footprint_closed: bool = True
+    """Moved and removed objects: close the gaps between the projected nodes' pixels and grow the
+    outline by half a footprint rounded, instead of growing every node's pixel by half a
+    footprint rounded up (gscd.change.project.initial_mask; False until session 33). Why: the
+    growth jumped from none to a pixel all round as a node's footprint passed 1 px, and the
+    depth check keeps that fringe where the background lies within its reach. Over the 16 mix,
+    swap and multi_move scenes: 10 higher by 0.001-0.007 (swap seed 8 0.971 -> 0.978, swap seed
+    2 0.976 -> 0.981, mix seed 3 0.963 -> 0.969), the demo 0.9571 -> 0.9568 (P 0.956 -> 0.964,
+    R 0.958 -> 0.950), 5 equal; held-out swap and multi_move seed 18 0.966 -> 0.969, 0.905 ->
+    0.909. Inserted grids keep the growth: they are eroded a node layer, and closed they lost
+    recall (insert_only seeds 3, 6, 8 -0.012..-0.017, seeds 0, 10 +0.003, +0.012)."""
     inserted_depth_margin: float = 0.02
     """Inserted objects: a pixel is occluded when the moved model's depth is nearer than the
     object's nearest projected voxel by more than this (normalised units)."""
@@ -130,7 +141,7 @@ def member_weights(g, members: np.ndarray, cams, backend: str = "auto") -> np.nd
 
 @stage(
     name="project",
-    version="4",
+    version="5",
     params=ProjectStageParams,
     inputs={"model": "train.model", "grids": "segment3d.grids", "gaussians": "segment3d.gaussians",
             "objects": "refine.objects", "cameras": "refine.cameras", "pre_cameras": "sfm.cameras"},

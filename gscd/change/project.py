@@ -19,7 +19,7 @@ from dataclasses import dataclass
 from typing import Sequence
 
 import numpy as np
-from scipy.ndimage import binary_dilation, binary_fill_holes
+from scipy.ndimage import binary_closing, binary_dilation, binary_fill_holes
 
 from gscd.cameras import check_rigid, invert_rigid
 from gscd.change.voxels import VoxelGrid, pixel_index
@@ -41,6 +41,10 @@ class ProjectParams:
     footprint_scale: float = 1.0
     """Each projected node covers a square of this many projected voxel spacings (>= 1 closes the
     gaps between neighbouring nodes)."""
+    footprint_closed: bool = False
+    """Close the gaps between node pixels and grow the outline by half a footprint rounded,
+    instead of growing every node pixel by half a footprint rounded up (`initial_mask`; the
+    project stage turns it on)."""
 
 
 @dataclass
@@ -56,8 +60,17 @@ class ProjectedMasks:
 
 
 def initial_mask(grid: VoxelGrid, dT: np.ndarray | None, K: np.ndarray, w2c: np.ndarray, W: int, H: int,
-                 footprint_scale: float = 1.0) -> np.ndarray:
-    """Project the occupied nodes (moved by dT when given) into a W x H view -> (H, W) bool."""
+                 footprint_scale: float = 1.0, closed: bool = False) -> np.ndarray:
+    """Project the occupied nodes (moved by dT when given) into a W x H view -> (H, W) bool.
+
+    Each node's pixel grows to the node's footprint (``footprint_scale`` spacings, ``px`` pixels
+    at the nodes' median depth): by ``ceil((px - 1) / 2)`` pixels, or with ``closed`` the gaps
+    between node pixels are closed by that radius and the outline grows by
+    ``round((px - 1) / 2)`` only. Why closed: the growth jumps from none to a pixel all round as
+    ``px`` passes 1 (a node 1.03 px across paints 3 x 3 pixels), while nodes under 2 px apart
+    leave gaps of at most a pixel, which the closing fills. Its outline lies on the outer nodes'
+    pixels: a grid whose outer nodes sit inside the object's surface (an eroded one) comes out
+    smaller than the object."""
     pts = grid.occupied_points()
     out = np.zeros((H, W), bool)
     if len(pts) == 0:
@@ -74,7 +87,13 @@ def initial_mask(grid: VoxelGrid, dT: np.ndarray | None, K: np.ndarray, w2c: np.
     z = (pts[ok] @ w2c[2, :3] + w2c[2, 3])
     px = footprint_scale * max(K[0, 0], K[1, 1]) * grid.spacing.max() / np.median(z)
     r = int(np.ceil((px - 1.0) / 2))
-    if r > 0:
+    if r > 0 and closed:
+        square = np.ones((2 * r + 1, 2 * r + 1), bool)
+        out = binary_closing(np.pad(out, r), structure=square)[r:-r, r:-r]  # padded: no loss at the border
+        grow = int(np.floor((px - 1.0) / 2 + 0.5))
+        if grow > 0:
+            out = binary_dilation(out, structure=np.ones((2 * grow + 1, 2 * grow + 1), bool))
+    elif r > 0:
         out = binary_dilation(out, structure=np.ones((2 * r + 1, 2 * r + 1), bool))
     return out
 
@@ -160,7 +179,7 @@ def project_masks(
     init = np.zeros((len(grids), H, W), bool)
     final = np.zeros_like(init)
     for k, (g, dT) in enumerate(zip(grids, dTs)):
-        init[k] = initial_mask(g, dT, K, w2c, W, H, params.footprint_scale)
+        init[k] = initial_mask(g, dT, K, w2c, W, H, params.footprint_scale, params.footprint_closed)
         final[k] = depth_check(g, dT, init[k], np.asarray(depth), K, w2c, params.check_dilation) if params.occlusion_check else init[k]
         if params.fill_holes and final[k].any():
             final[k] = binary_fill_holes(final[k])

@@ -39,6 +39,22 @@ def test_initial_mask_covers_the_silhouette_without_holes():
     assert _iou(m, truth) > 0.85
 
 
+def test_a_closed_footprint_fills_the_gaps_without_a_fringe():
+    """Nodes 1.06 px apart: grown by half a footprint rounded up, every node paints 3 x 3 pixels
+    and the mask gains a pixel all round; closed, the gaps between node pixels are filled and
+    the outline stays. Nodes 0.92 px apart are not grown either way."""
+    truth = box_mask(*CUBE, K, W2C, W, H)
+    g = _grid(*CUBE, res=35)
+    z = g.occupied_points() @ W2C[2, :3] + W2C[2, 3]
+    assert 1.0 < 150.0 * g.spacing.max() / np.median(z) < 1.1
+    grown = initial_mask(g, None, K, W2C, W, H)
+    closed = initial_mask(g, None, K, W2C, W, H, closed=True)
+    assert grown[truth].all() and (grown & ~truth).sum() > 0.15 * truth.sum()
+    assert closed[truth].all() and not (closed & ~truth).any()
+    fine = _grid(*CUBE, res=40)
+    assert np.array_equal(initial_mask(fine, None, K, W2C, W, H), initial_mask(fine, None, K, W2C, W, H, closed=True))
+
+
 def test_occluder_hides_half_the_object_move_out():
     # A plate between camera and object hides the object's left half (world x < 0).
     plate = (np.array([-1.0, -1.01, -1.0]), np.array([0.0, -1.0, 1.0]))
