@@ -187,8 +187,8 @@ def top_slab_nodes(points: np.ndarray, up: np.ndarray, thickness: float) -> np.n
     each view's cone is bounded, at the top's height, by the ray that grazes the top's far rim;
     the wedge no view sees into lies under those rays and widens only below the top. The
     stereo-confirmed nodes miss a top without texture and the sides no view faces (held-out
-    insert_only seed 16: the confirmed nodes' plan covers 0.80 of a can's, the hull's top three
-    layers add 0.05 with no area outside it)."""
+    insert_only seed 16: the confirmed nodes' plan covers 0.80 of a can's, the hull's top two
+    layers add 0.04 with no area outside it)."""
     P = np.asarray(points, np.float64).reshape(-1, 3)
     assert thickness >= 0, thickness
     if not len(P):

@@ -112,7 +112,7 @@ def seen_before(
             points it sees (None: the ratio is NaN then). Why: a patch at the edge of the
             pre-change coverage is seen whole by the captures together, each showing a part of it
             (held-out insert_only seed 19: a floor patch the model renders as a blur, 0.91 seen,
-            no capture over 0.9, ratio 0.13 against two captures that see over 0.7 of it).
+            no capture over 0.9; ratio 0.18 against the three nearest that see half of it).
     """
     assert mask.ndim == 2 and mask.shape == surface.shape[:2] == capture_b.shape[:2] == render_b.shape[:2]
     assert n_views >= 1 and 0 < min_view_fraction <= 1 and depth_tolerance >= 0
