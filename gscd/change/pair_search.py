@@ -127,8 +127,8 @@ class PairSearch:
             dT, s, a = pg.best_pose_restarted(pts, center, other_centers, sil, app, self.up, self.lib)
         else:
             dT, s, a = pg.best_pose(pts, center, sil, app, self.up, self.lib)
-        flat = app.flat_ratio(dT) if self.lib.max_flat_ratio is not None else None
-        return pg.PairResult(kr, ki, dT, s, a, flat=flat)
+        # Both texture tests are measured (the pairs table shows them); the params say which count.
+        return pg.PairResult(kr, ki, dT, s, a, flat=app.flat_ratio(dT), correlation=app.texture_correlation(dT))
 
     def run_job(self, job: tuple[str, object]):
         """``("check", row)`` or ``("pair", (row, row))``: `check` or `try_pair`."""

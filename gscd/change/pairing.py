@@ -162,6 +162,9 @@ class PairParams:
     max_flat_ratio: float | None = None
     """... and explain them better than a flat patch of their colour, err(with) / err(flat)
     at most this (`AppearanceScore.flat_ratio`; None: not asked)."""
+    min_texture_correlation: float | None = None
+    """... and its texture correlate with the captures' inside them at least this much
+    (`AppearanceScore.texture_correlation`; None: not asked)."""
 
 
 @dataclass
@@ -176,6 +179,8 @@ class PairResult:
     accepted: bool = False
     flat: float | None = None
     """`AppearanceScore.flat_ratio` at dT (None: not measured)."""
+    correlation: float | None = None
+    """`AppearanceScore.texture_correlation` at dT (None: not measured)."""
 
 
 def best_pose(points, target_center, silhouette_score: SilhouetteScore, appearance_score, up,
@@ -272,13 +277,16 @@ def polish(appearance_score, dT: np.ndarray, value: float, points: np.ndarray, u
 
 def greedy_pairs(results: list[PairResult], params: PairParams) -> list[PairResult]:
     """Accept pairs that pass the tests (silhouette, appearance and, when
-    ``params.max_flat_ratio`` is set, the flat-patch test, which a pair whose ``flat`` was not
-    measured fails), best appearance first, each object at most once."""
+    ``params.max_flat_ratio`` / ``params.min_texture_correlation`` is set, the flat-patch /
+    texture-correlation test, which a pair whose ``flat`` / ``correlation`` was not measured
+    fails), best appearance first, each object at most once."""
     used_r, used_i = set(), set()
     for r in sorted(results, key=lambda r: r.appearance):
         flat_ok = params.max_flat_ratio is None or (r.flat is not None and r.flat <= params.max_flat_ratio)
+        corr_ok = params.min_texture_correlation is None or (
+            r.correlation is not None and r.correlation >= params.min_texture_correlation)
         if (r.silhouette >= params.min_silhouette_iou and r.appearance <= params.max_appearance_ratio and flat_ok
-                and r.removed not in used_r and r.inserted not in used_i):
+                and corr_ok and r.removed not in used_r and r.inserted not in used_i):
             r.accepted = True
             used_r.add(r.removed)
             used_i.add(r.inserted)

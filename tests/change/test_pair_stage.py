@@ -138,9 +138,11 @@ def test_pair_stage_joins_a_removed_and_an_inserted_object_only_when_it_is_the_s
         # Same shape, other colours: the silhouettes fit, the appearance does not.
         assert pairs["silhouette_iou"][0] > 0.5 and pairs["appearance_ratio"][0] > 0.65
         assert pairs["flat_ratio"][0] > 0.9  # and no better than a flat patch of the captures' colour
+        assert pairs["texture_correlation"][0] < 0.5
         assert t["class"] == ["removed", "inserted"] and t["id"] == [0, 1]
         return
     assert pairs["accepted"] == [True] and pairs["appearance_ratio"][0] < 0.5 and pairs["flat_ratio"][0] < 0.5
+    assert pairs["texture_correlation"][0] > 0.7
     assert t["id"] == [0] and t["class"] == ["moved"] and t["move_in_group"] == [0]
     e = _error(t["dT"][0], dT_true)
     assert e.rotation_deg < 4.0 and e.center_displacement < 0.02, e
@@ -290,6 +292,7 @@ def test_pair_stage_with_a_single_detection_view():
 @pytest.mark.parametrize("bad, match", [({"min_silhouette_iou": 0.0}, "min_silhouette_iou"),
                                         ({"max_appearance_ratio": -1.0}, "max_appearance_ratio"),
                                         ({"max_flat_ratio": 0.0}, "max_flat_ratio"),
+                                        ({"min_texture_correlation": 1.5}, "min_texture_correlation"),
                                         ({"given_up_covered": 1.5}, "given_up_covered"),
                                         ({"yaw_steps": 0}, "yaw_steps"),
                                         ({"turn_scan_deg": -1.0}, "turn_scan_deg"),

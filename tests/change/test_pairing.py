@@ -153,6 +153,51 @@ def test_flat_ratio_tells_the_object_s_texture_from_like_colours():
     assert score.flat_ratio(_dT(0, [0, 0, 0])) == float("inf")
 
 
+def test_texture_correlation_ignores_exposure_and_contrast_but_not_layout():
+    rng = np.random.default_rng(0)
+    Hh, Ww = 30, 40
+    texture = rng.uniform(50, 200, (Hh, Ww, 3)).astype(np.float32)
+    masks = np.zeros((2, Hh, Ww), bool)
+    masks[:, 5:25, 10:30] = True
+    base = np.full((2, Hh, Ww, 3), 80.0, np.float32)
+    cap = np.stack([texture, texture[::-1]])  # two views, each its own texture
+
+    def placed(rgb):  # an object covering each view's mask square, whatever dT is
+        alpha = masks.astype(np.float32)
+        return lambda dT: (rgb * alpha[..., None], alpha)
+
+    def score(rgb):
+        return pg.AppearanceScore(placed(rgb), base, cap, masks)
+
+    at = np.eye(4)
+    assert score(cap).texture_correlation(at) == pytest.approx(1.0)
+    # Another exposure and a third of the contrast (a blurred render): still the same texture,
+    # though its error nears a flat patch's.
+    faded = 0.7 * (cap - cap.mean((1, 2), keepdims=True)) / 3 + 120
+    assert score(faded).texture_correlation(at) == pytest.approx(1.0)
+    assert score(faded).flat_ratio(at) > 0.6
+    # Another texture of the same colours: uncorrelated.
+    other = np.stack([rng.permutation(texture.reshape(-1, 3)).reshape(Hh, Ww, 3) for _ in range(2)])
+    assert abs(score(other).texture_correlation(at)) < 0.1
+    # A flat object, and one that covers no mask pixel.
+    assert score(np.full_like(cap, 150.0)).texture_correlation(at) == 0.0
+    nowhere = pg.AppearanceScore(lambda dT: (np.zeros_like(cap), np.zeros(masks.shape, np.float32)), base, cap, masks)
+    assert nowhere.texture_correlation(at) == 0.0
+
+
+def test_greedy_pairs_asks_the_correlation_test_only_when_set():
+    eye = np.eye(4)
+    res = [pg.PairResult(0, 5, eye, 0.8, 0.50, flat=0.95, correlation=0.3),
+           pg.PairResult(1, 6, eye, 0.8, 0.55, flat=0.95, correlation=0.6), pg.PairResult(2, 7, eye, 0.8, 0.40)]
+    P = pg.PairParams(min_silhouette_iou=0.5, max_appearance_ratio=0.65, max_flat_ratio=1.0,
+                      min_texture_correlation=0.5)
+    assert [(r.removed, r.inserted) for r in pg.greedy_pairs(res, P) if r.accepted] == [(1, 6)]
+    for r in res:
+        r.accepted = False
+    P = pg.PairParams(min_silhouette_iou=0.5, max_appearance_ratio=0.65, max_flat_ratio=1.0)
+    assert [(r.removed, r.inserted) for r in pg.greedy_pairs(res, P) if r.accepted] == [(0, 5), (1, 6)]
+
+
 def test_greedy_pairs_asks_the_flat_test_only_when_set():
     eye = np.eye(4)
     res = [pg.PairResult(0, 5, eye, 0.8, 0.50, flat=1.2), pg.PairResult(1, 6, eye, 0.8, 0.55, flat=0.6),
