@@ -7,7 +7,8 @@ and *inserted* at its new one. Here each such pair is tested by shape and appear
 object's voxel grid is turned about the support-plane normal and slid until its silhouettes
 cover the inserted object's move-in masks, and its
 Gaussians, moved there, must explain the captures inside those masks much better than the model
-without them. An accepted pair becomes a moved object (the removed row, with the pose change
+without them, no worse than their mean colour, and with a texture that correlates with theirs
+(`max_flat_ratio`, `min_texture_correlation`). An accepted pair becomes a moved object (the removed row, with the pose change
 found and the inserted row's move-in group); the inserted row goes. The 3DGS-CD paper has no
 such step (method notes step 6): ``enabled = false`` tests no pair and no pose.
 

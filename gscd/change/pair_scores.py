@@ -209,9 +209,9 @@ class AppearanceScore:
         inside its move-in masks, over the mask pixels it covers (alpha > 0.5): each view's and
         channel's values less their mean there, sum(a b) / sqrt(sum(a^2) sum(b^2)) pooled over
         the views and channels. In [-1, 1]; blind to a gain and an offset per view and channel
-        (exposure) and, unlike `flat_ratio`, to how much contrast the model's texture keeps (a
-        blurred render of the right object correlates as well as a sharp one, while its error
-        to the captures nears a flat patch's). Measured on 13 synthetic scenes: right pairs
+        (exposure) and, unlike `flat_ratio`, to how much contrast the model's texture keeps (the
+        right object rendered at a third of its contrast correlates as well, while its error to
+        the captures nears a flat patch's). Measured on 13 synthetic scenes: right pairs
         0.59-0.94, wrong ones 0.00-0.43 (look-alikes aside). 0 where it covers no mask pixel or
         either side is flat."""
         covered = self._covered(dT)
