@@ -151,6 +151,7 @@ class AppearanceScore:
         assert self.base.shape == self.captures.shape and self.base.shape[:3] == self.masks.shape
         self.err_base = np.abs(self.base - self.captures).mean(-1)
         self._seen: dict[bytes, float] = {}  # polish steps back onto poses it has scored
+        self._last_covered: tuple[bytes, object] | None = None  # the texture tests read one pose twice
         self.renders = 0
 
     def __call__(self, dT: np.ndarray) -> float:
@@ -163,12 +164,17 @@ class AppearanceScore:
         """(sel (V, H, W) bool: the mask pixels the object placed by dT covers (alpha > 0.5),
         composite (n, 3): the object over the model without it there, captures (n, 3) there),
         the pixels in ``sel``'s row-major order; None where it covers none."""
+        key = pose_key(dT)
+        if self._last_covered is not None and self._last_covered[0] == key:
+            return self._last_covered[1]
         rgb, alpha = self.render_fn(dT)
         sel = self.masks & (alpha > 0.5)
-        if not sel.any():
-            return None
-        a = alpha[sel][:, None]
-        return sel, rgb[sel] + (1 - a) * self.base[sel], self.captures[sel]
+        out = None
+        if sel.any():
+            a = alpha[sel][:, None]
+            out = sel, rgb[sel] + (1 - a) * self.base[sel], self.captures[sel]
+        self._last_covered = (key, out)
+        return out
 
     def _score(self, dT: np.ndarray) -> float:
         self.renders += 1
