@@ -176,6 +176,16 @@ class AppearanceScore:
         self._last_covered = (key, out)
         return out
 
+    def _covered_views(self, dT: np.ndarray):
+        """`_covered` split by view: [(composite (n_v, 3), captures (n_v, 3))] of the views the
+        object placed by dT covers mask pixels of, in view order; None where it covers none."""
+        covered = self._covered(dT)
+        if covered is None:
+            return None
+        sel, comp, cap = covered
+        view_of = np.nonzero(sel)[0]
+        return [(comp[view_of == v], cap[view_of == v]) for v in np.unique(view_of)]
+
     def _score(self, dT: np.ndarray) -> float:
         self.renders += 1
         covered = self._covered(dT)
@@ -196,14 +206,11 @@ class AppearanceScore:
         colours, whose ratio to the model without it (`__call__`) can still be low: the model
         without it is the background behind, far from any object's colours. inf where the
         object covers no mask pixel."""
-        covered = self._covered(dT)
-        if covered is None:
+        views = self._covered_views(dT)
+        if views is None:
             return float("inf")
-        sel, comp_all, cap_all = covered
-        view_of = np.nonzero(sel)[0]
         err_with = err_flat = 0.0
-        for v in np.unique(view_of):
-            comp, cap = comp_all[view_of == v], cap_all[view_of == v]
+        for comp, cap in views:
             mean = cap.mean(0)
             gain = mean / np.maximum(comp.mean(0), 1e-6)
             err_with += float(np.abs(comp * gain - cap).mean(-1).sum())
@@ -220,14 +227,12 @@ class AppearanceScore:
         the captures nears a flat patch's). Measured on 13 synthetic scenes: right pairs
         0.59-0.94, wrong ones 0.00-0.43 (look-alikes aside). 0 where it covers no mask pixel or
         either side is flat."""
-        covered = self._covered(dT)
-        if covered is None:
+        views = self._covered_views(dT)
+        if views is None:
             return 0.0
-        sel, comp_all, cap_all = covered
-        view_of = np.nonzero(sel)[0]
         num = sq_a = sq_b = 0.0
-        for v in np.unique(view_of):
-            a, b = comp_all[view_of == v].astype(np.float64), cap_all[view_of == v].astype(np.float64)
+        for comp, cap in views:
+            a, b = comp.astype(np.float64), cap.astype(np.float64)
             a, b = a - a.mean(0), b - b.mean(0)
             num, sq_a, sq_b = num + float((a * b).sum()), sq_a + float((a * a).sum()), sq_b + float((b * b).sum())
         den = np.sqrt(sq_a * sq_b)
